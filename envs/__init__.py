@@ -1,0 +1,1 @@
+"""Simulation: tracks, pymunk world, vehicle model, lidar and the gymnasium env."""

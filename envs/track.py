@@ -1,0 +1,326 @@
+"""Tracks: ROS occupancy maps -> wall polygons, and raceline/centerline CSVs -> reference waypoints.
+
+Everything downstream (world, planner, renderer) reads a `Track`. Waypoint arrays are (n, 5)
+`[x, y, v, theta, kappa]`; the loop is open (the last row is not a copy of the first) and its
+direction is the order of the rows. Headings are always derived from the x/y geometry; a file's
+`psi_rad` column is only used to report which convention it follows (TUM tools measure psi from
++y, F1TENTH's converted files from +x, and nothing in the header says which).
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
+CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
+
+
+class TrackError(ValueError):
+    """A track file is missing or malformed; the message names the file and the problem."""
+
+
+def wrap_angle(a):
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+# --------------------------------------------------------------------------- occupancy maps
+
+
+@dataclass
+class OccupancyMap:
+    """A ROS map_server map: `occupied[row, col]` with row 0 at the bottom (world y up)."""
+
+    occupied: np.ndarray
+    resolution: float
+    origin: tuple[float, float, float]
+    path: Path | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.occupied.shape  # (rows, cols)
+
+    def pixel_to_world(self, cols: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (col, row from the bottom; pixel centres at +0.5) -> world (n, 2)."""
+        ox, oy, yaw = self.origin
+        u = np.asarray(cols, dtype=float) * self.resolution
+        v = np.asarray(rows, dtype=float) * self.resolution
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.stack([ox + c * u - s * v, oy + s * u + c * v], axis=-1)
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        """World (n, 2) -> continuous pixel coordinates (col, row from the bottom)."""
+        ox, oy, yaw = self.origin
+        d = np.asarray(xy, dtype=float) - (ox, oy)
+        c, s = np.cos(yaw), np.sin(yaw)
+        u = c * d[..., 0] + s * d[..., 1]
+        v = -s * d[..., 0] + c * d[..., 1]
+        return np.stack([u, v], axis=-1) / self.resolution
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """World bounding box (xmin, ymin, xmax, ymax) of the image."""
+        rows, cols = self.shape
+        corners = self.pixel_to_world(np.array([0, cols, 0, cols]), np.array([0, 0, rows, rows]))
+        return (*corners.min(axis=0), *corners.max(axis=0))
+
+
+def load_map(yaml_path: str | Path) -> OccupancyMap:
+    """Load a ROS map_server yaml + image, honouring resolution, origin, negate, occupied_thresh."""
+    yaml_path = Path(yaml_path)
+    if not yaml_path.is_file():
+        raise TrackError(f"map file not found: {yaml_path}")
+    try:
+        meta = yaml.safe_load(yaml_path.read_text())
+    except yaml.YAMLError as e:
+        raise TrackError(f"{yaml_path}: not valid YAML ({e.__class__.__name__})") from None
+    if not isinstance(meta, dict):
+        raise TrackError(f"{yaml_path}: expected a ROS map_server yaml mapping")
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise TrackError(f"{yaml_path}: missing key {key!r} (ROS map_server format)")
+    resolution = float(meta["resolution"])
+    if not resolution > 0:
+        raise TrackError(f"{yaml_path}: resolution must be > 0, got {meta['resolution']}")
+    origin = [float(v) for v in meta["origin"]] + [0.0] * 3
+    image_path = Path(meta["image"])
+    if not image_path.is_absolute():
+        image_path = yaml_path.parent / image_path
+    img = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise TrackError(f"{yaml_path}: cannot read map image {image_path}")
+    if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
+        img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
+    img = img.astype(float)
+    if img.max() > 255:  # 16-bit images
+        img = img / 257.0
+    negate = int(meta.get("negate", 0))
+    occ_prob = img / 255.0 if negate else (255.0 - img) / 255.0
+    occupied = occ_prob > float(meta.get("occupied_thresh", 0.65))
+    return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
+
+
+def wall_polygons(occ: OccupancyMap, tolerance_px: float = 1.0) -> list[np.ndarray]:
+    """Closed wall polygons (world, (m, 2) each, not repeating the first vertex).
+
+    OpenCV contours run through the centres of the boundary pixels; each polygon is simplified
+    (Douglas-Peucker, `tolerance_px`) and then pushed half a pixel towards free space so that the
+    walls lie on the pixel edges, where the occupied cells really end.
+    """
+    mask = occ.occupied.astype(np.uint8)
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    polygons = []
+    for k, contour in enumerate(contours):
+        is_hole = hierarchy[0][k][3] != -1
+        pts = cv2.approxPolyDP(contour, tolerance_px, True)[:, 0, :].astype(float)
+        if len(pts) < 3:  # a speck or a one-pixel line: its bounding box
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            pts = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+            is_hole = False
+            if np.allclose(lo, hi):
+                pts = pts + np.array([[-1e-3, -1e-3], [1e-3, -1e-3], [1e-3, 1e-3], [-1e-3, 1e-3]])
+        pts = _offset_polygon(pts, 0.5 * (-1.0 if is_hole else 1.0))
+        polygons.append(occ.pixel_to_world(pts[:, 0] + 0.5, pts[:, 1] + 0.5))
+    return polygons
+
+
+def _offset_polygon(pts: np.ndarray, distance: float) -> np.ndarray:
+    """Move each vertex by `distance` along the outward miter (negative = inward); miter capped."""
+    area2 = np.sum(pts[:, 0] * np.roll(pts[:, 1], -1) - np.roll(pts[:, 0], -1) * pts[:, 1])
+    edge = np.roll(pts, -1, axis=0) - pts
+    edge /= np.maximum(np.linalg.norm(edge, axis=1, keepdims=True), 1e-12)
+    normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)
+    n_in, n_out = np.roll(normal, 1, axis=0), normal  # normals of the edges into / out of a vertex
+    miter = n_in + n_out
+    denom = 1.0 + np.sum(n_in * n_out, axis=1, keepdims=True)
+    miter = miter / np.maximum(denom, 0.25)  # cap spikes at sharp corners (length <= 2 |distance|)
+    return pts + distance * miter
+
+
+# --------------------------------------------------------------------------- waypoint files
+
+
+def _read_numeric(path: Path, delimiter: str, expected: tuple[str, ...]) -> np.ndarray:
+    if not path.is_file():
+        raise TrackError(f"waypoint file not found: {path}")
+    try:
+        data = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2)
+    except ValueError as e:
+        raise TrackError(f"{path}: cannot parse as {delimiter!r}-separated numbers ({e})") from None
+    if data.shape[1] < len(expected):
+        raise TrackError(
+            f"{path}: expected {len(expected)} columns ({', '.join(expected)}), got {data.shape[1]}"
+        )
+    if not np.all(np.isfinite(data)):
+        raise TrackError(f"{path}: contains non-finite values")
+    if len(data) < 4:
+        raise TrackError(f"{path}: need at least 4 waypoints for a closed loop, got {len(data)}")
+    return data
+
+
+def read_raceline_csv(path: str | Path) -> np.ndarray:
+    """Raw rows (n, 7) `s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2`."""
+    return _read_numeric(Path(path), ";", RACELINE_COLUMNS)[:, :7]
+
+
+def read_centerline_csv(path: str | Path) -> np.ndarray:
+    """Raw rows (n, 4) `x_m, y_m, w_tr_right_m, w_tr_left_m`."""
+    data = _read_numeric(Path(path), ",", CENTERLINE_COLUMNS)[:, :4]
+    if np.any(data[:, 2:4] <= 0):
+        raise TrackError(f"{path}: track widths must be > 0")
+    return data
+
+
+def write_raceline_csv(path: str | Path, waypoints: np.ndarray, accel: np.ndarray | None = None,
+                       psi_convention: str = "north", comment: str = "") -> None:
+    """Write (n, 5) waypoints as a closed raceline CSV (the first row repeated at the end).
+
+    `psi_convention="north"` writes psi = theta - pi/2 (the TUM/skir convention), "x" writes theta.
+    """
+    wp = np.asarray(waypoints, dtype=float)
+    closed = np.vstack([wp, wp[:1]])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(closed[:, :2], axis=0).T))])
+    psi = wrap_angle(closed[:, 3] - (np.pi / 2 if psi_convention == "north" else 0.0))
+    ax = np.zeros(len(closed)) if accel is None else np.append(accel, accel[0])
+    rows = np.column_stack([s, closed[:, 0], closed[:, 1], psi, closed[:, 4], closed[:, 2], ax])
+    header = f"{comment}\n" if comment else ""
+    header += f"psi convention: {psi_convention}\n" + "; ".join(RACELINE_COLUMNS)
+    np.savetxt(path, rows, fmt="%.7f", delimiter="; ", header=header, comments="# ")
+
+
+def _drop_closing_duplicate(xy: np.ndarray) -> np.ndarray:
+    """Drop trailing rows that repeat the first point (closed files list it twice)."""
+    step = np.median(np.hypot(*np.diff(xy[:, :2], axis=0).T))
+    while len(xy) > 3 and np.hypot(*(xy[-1, :2] - xy[0, :2])) < 0.25 * step:
+        xy = xy[:-1]
+    return xy
+
+
+def loop_heading_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Heading and curvature of a closed polyline from its geometry (central differences)."""
+    nxt, prv = np.roll(xy, -1, axis=0), np.roll(xy, 1, axis=0)
+    d = nxt - prv
+    theta = np.arctan2(d[:, 1], d[:, 0])
+    ds = np.hypot(*(nxt - xy).T) + np.hypot(*(xy - prv).T)
+    kappa = wrap_angle(np.roll(theta, -1) - np.roll(theta, 1)) / np.maximum(
+        np.roll(ds, -1) * 0.5 + np.roll(ds, 1) * 0.5, 1e-9)
+    return theta, kappa
+
+
+def detect_psi_convention(psi: np.ndarray, theta: np.ndarray, tol: float = 0.3) -> str:
+    """Which convention a psi column follows against the geometric heading theta.
+
+    Returns "x" (psi = theta), "north" (psi = theta - pi/2, TUM tools) or "unknown".
+    """
+    err_x = np.median(np.abs(wrap_angle(psi - theta)))
+    err_n = np.median(np.abs(wrap_angle(psi + np.pi / 2 - theta)))
+    if min(err_x, err_n) > tol:
+        return "unknown"
+    return "x" if err_x <= err_n else "north"
+
+
+def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.ndarray, dict]:
+    """Waypoints (n, 5) `[x, y, v, theta, kappa]` from a raceline or centerline CSV, plus metadata.
+
+    The format is told by the delimiter of the first data line (';' = raceline). Heading always
+    comes from the x/y geometry; `meta["psi_convention"]` reports what the file's psi followed
+    (a warning is issued when it follows neither). Centerlines get `v = speed` (default 2 m/s),
+    heading and curvature from a smoothing periodic spline, and `meta["widths"]` (n, 2) right/left.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TrackError(f"waypoint file not found: {path}")
+    first = next((ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), "")
+    meta: dict = {"path": str(path)}
+    if ";" in first:
+        raw = _drop_closing_duplicate(read_raceline_csv(path))
+        xy = raw[:, 1:3]
+        theta, kappa_geo = loop_heading_curvature(xy)
+        conv = detect_psi_convention(raw[:, 3], theta)
+        if conv == "unknown":
+            warnings.warn(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
+                          "using the heading of the x/y geometry", stacklevel=2)
+        meta.update(format="raceline", psi_convention=conv)
+        kappa = raw[:, 4]
+        if np.corrcoef(kappa, kappa_geo)[0, 1] < 0:  # sign convention opposite to the geometry
+            kappa = -kappa
+            meta["kappa_flipped"] = True
+        v = raw[:, 5] if speed is None else np.full(len(raw), float(speed))
+        wp = np.column_stack([xy, v, theta, kappa])
+    else:
+        raw = _drop_closing_duplicate(read_centerline_csv(path))
+        xy, theta, kappa = _smooth_loop(raw[:, :2])
+        meta.update(format="centerline", psi_convention="none", widths=raw[:, 2:4].copy())
+        v = np.full(len(xy), 2.0 if speed is None else float(speed))
+        wp = np.column_stack([xy, v, theta, kappa])
+    if np.min(np.hypot(*np.diff(wp[:, :2], axis=0).T)) <= 0:
+        raise TrackError(f"{path}: consecutive duplicate waypoints")
+    return wp, meta
+
+
+def _smooth_loop(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Heading/curvature of a (possibly pixel-jagged) closed loop from a smoothing periodic spline.
+
+    The points keep their positions; only the derivatives come from the spline.
+    """
+    from scipy.interpolate import splev, splprep
+
+    closed = np.vstack([xy, xy[:1]])
+    step = np.median(np.hypot(*np.diff(closed, axis=0).T))
+    tck, u = splprep(closed.T, s=len(closed) * (0.5 * step) ** 2, per=True, quiet=2)
+    dx, dy = splev(u[:-1], tck, der=1)
+    ddx, ddy = splev(u[:-1], tck, der=2)
+    theta = np.arctan2(dy, dx)
+    kappa = (dx * ddy - dy * ddx) / np.maximum((dx * dx + dy * dy) ** 1.5, 1e-12)
+    return xy, theta, kappa
+
+
+# --------------------------------------------------------------------------- track
+
+
+@dataclass
+class Track:
+    """A track: reference waypoints (closed loop), wall polygons and (optionally) the map image."""
+
+    name: str
+    waypoints: np.ndarray
+    walls: list[np.ndarray] = field(default_factory=list)
+    occupancy: OccupancyMap | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        wp = np.asarray(self.waypoints, dtype=float)
+        if wp.ndim != 2 or wp.shape[1] != 5 or len(wp) < 4:
+            raise TrackError(f"track {self.name}: waypoints must be (n >= 4, 5), got {wp.shape}")
+        self.waypoints = wp
+        seg = np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)
+        # s[i] = arc length at waypoint i; s[n] = length (the closing segment included).
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self.s[-1])
+
+    @classmethod
+    def load(cls, map: str | Path | None = None, raceline: str | Path | None = None,
+             centerline: str | Path | None = None, name: str | None = None,
+             speed: float | None = None, wall_tolerance_px: float = 1.0) -> "Track":
+        """Load from a ROS map yaml and a raceline CSV (or a centerline CSV: its middle line)."""
+        source = raceline if raceline is not None else centerline
+        if source is None:
+            raise TrackError("a track needs a raceline or a centerline CSV")
+        waypoints, meta = load_waypoints(source, speed=speed)
+        occupancy, walls = None, []
+        if map is not None:
+            occupancy = load_map(map)
+            walls = wall_polygons(occupancy, wall_tolerance_px)
+        if name is None:
+            name = Path(map).stem.removesuffix("_map") if map is not None else Path(source).stem
+        return cls(name, waypoints, walls, occupancy, meta)
+
+    def closest_index(self, xy) -> int:
+        """Index of the waypoint nearest to `xy` (global search)."""
+        d = self.waypoints[:, 0:2] - np.asarray(xy, dtype=float)[:2]
+        return int(np.argmin(np.einsum("ij,ij->i", d, d)))

@@ -1,0 +1,78 @@
+"""Interfaces shared by envs, controllers and agents (they never import each other sideways).
+
+A controller is handed a path and a vehicle state; it does not know the env. The env calls
+`set_path` once per planning step and `control` once per simulation substep.
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import pydantic
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """F1TENTH car defaults (DESIGN.md §4); reference point = centre of the rear axle."""
+
+    lf: float = 0.15875
+    lr: float = 0.17145
+    width: float = 0.31
+    length: float = 0.58
+    max_steer: float = 0.4189
+    max_steer_rate: float = 3.2
+    max_accel: float = 9.51
+    v_min: float = -5.0
+    v_max: float = 20.0
+
+    @property
+    def wheelbase(self) -> float:
+        return self.lf + self.lr
+
+    @property
+    def rear_overhang(self) -> float:
+        """Distance from the rear axle to the rear bumper (body centred on the wheelbase)."""
+        return 0.5 * (self.length - self.wheelbase)
+
+
+class StrictModel(pydantic.BaseModel):
+    """Base for every config model: unknown keys are errors, values are validated on assignment."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class Controller(abc.ABC):
+    """Path-tracking controller: modified path + state -> (steering angle, speed command).
+
+    Subclasses declare `Params` (a StrictModel) and are registered with
+    `@register("controller", name)`. Paths are arrays (n, 4) of world-frame [x, y, v, theta];
+    states are [x, y, v, theta] of the rear axle.
+    """
+
+    Params: ClassVar[type[StrictModel]] = StrictModel
+
+    def __init__(self, vehicle: VehicleParams = VehicleParams(), dt: float = 0.01, **params: Any):
+        self.vehicle = vehicle
+        self.dt = float(dt)
+        self.params = self.Params(**params)
+        self.path = np.zeros((0, 4))
+        # What the renderer may draw (e.g. "lookahead_point", "predicted_path").
+        self.debug: dict[str, np.ndarray] = {}
+        # Counters reported per episode (e.g. "mpc_fallbacks"); reset() zeroes them.
+        self.stats: dict[str, float] = {}
+
+    def reset(self) -> None:
+        """Forget all state between episodes."""
+        self.path = np.zeros((0, 4))
+        self.debug = {}
+        self.stats = {k: 0 for k in self.stats}
+
+    def set_path(self, path: np.ndarray) -> None:
+        """New reference path (n, 4) world [x, y, v, theta]; called once per planning step."""
+        self.path = np.asarray(path, dtype=float)
+
+    @abc.abstractmethod
+    def control(self, state: np.ndarray) -> tuple[float, float]:
+        """(steering angle [rad], speed [m/s]) for state [x, y, v, theta]; once per substep."""

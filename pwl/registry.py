@@ -1,0 +1,76 @@
+"""A small name -> factory registry linking config files to controllers, agents and friends.
+
+`@register("controller", "pure_pursuit")` on a class (or factory) makes it buildable from a
+config with `make("controller", "pure_pursuit", **params)`. A class may carry a pydantic model
+`Params` (extra keys forbidden); `validate_params` checks a config section against it before any
+work starts, so a typo is a one-line error naming the key.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import pydantic
+
+_REGISTRY: dict[str, dict[str, Callable[..., Any]]] = {}
+
+
+class RegistryError(KeyError):
+    """Unknown kind or name; the message lists what is registered."""
+
+    def __str__(self) -> str:  # KeyError would repr() the message
+        return str(self.args[0])
+
+
+def register(kind: str, name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator registering `obj` as `name` of `kind`. Re-registering the same object is a no-op."""
+
+    def deco(obj: Callable[..., Any]) -> Callable[..., Any]:
+        entries = _REGISTRY.setdefault(kind, {})
+        old = entries.get(name)
+        if old is not None and getattr(old, "__qualname__", old) != getattr(obj, "__qualname__", obj):
+            raise ValueError(f"{kind} {name!r} is already registered as {old!r}")
+        entries[name] = obj
+        return obj
+
+    return deco
+
+
+def names(kind: str) -> list[str]:
+    """Registered names of `kind`, sorted."""
+    _load_builtin(kind)
+    return sorted(_REGISTRY.get(kind, {}))
+
+
+def get(kind: str, name: str) -> Callable[..., Any]:
+    """The registered class/factory; RegistryError lists the allowed names if unknown."""
+    _load_builtin(kind)
+    entries = _REGISTRY.get(kind, {})
+    if name not in entries:
+        allowed = ", ".join(sorted(entries)) or "(none registered)"
+        raise RegistryError(f"unknown {kind} {name!r}; allowed: {allowed}")
+    return entries[name]
+
+
+def params_model(kind: str, name: str) -> type[pydantic.BaseModel] | None:
+    """The pydantic `Params` model of a registered entry, if it declares one."""
+    return getattr(get(kind, name), "Params", None)
+
+
+def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, Any]:
+    """Validate `params` against the entry's `Params` model; returns them with defaults filled."""
+    model = params_model(kind, name)
+    if model is None:
+        return dict(params)
+    return model(**params).model_dump()
+
+
+def make(kind: str, name: str, **kwargs: Any) -> Any:
+    """Build the registered entry `name` of `kind` with keyword arguments."""
+    return get(kind, name)(**kwargs)
+
+
+def _load_builtin(kind: str) -> None:
+    """Import the package that registers the built-in entries of `kind` (idempotent)."""
+    module = {"controller": "controllers", "agent": "agents"}.get(kind)
+    if module is not None:
+        __import__(module)
