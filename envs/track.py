@@ -16,17 +16,14 @@ import cv2
 import numpy as np
 import yaml
 
+from pwl.planning import wrap_angle
+
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
 
 
 class TrackError(ValueError):
     """A track file is missing or malformed; the message names the file and the problem."""
-
-
-def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
 # --------------------------------------------------------------------------- occupancy maps
@@ -193,12 +190,14 @@ def write_raceline_csv(path: str | Path, waypoints: np.ndarray, accel: np.ndarra
     np.savetxt(path, rows, fmt="%.7f", delimiter="; ", header=header, comments="# ")
 
 
-def _drop_closing_duplicate(xy: np.ndarray) -> np.ndarray:
+def _drop_closing_duplicate(rows: np.ndarray, xy_cols: slice) -> np.ndarray:
     """Drop trailing rows that repeat the first point (closed files list it twice)."""
-    step = np.median(np.hypot(*np.diff(xy[:, :2], axis=0).T))
-    while len(xy) > 3 and np.hypot(*(xy[-1, :2] - xy[0, :2])) < 0.25 * step:
-        xy = xy[:-1]
-    return xy
+    xy = rows[:, xy_cols]
+    step = np.median(np.hypot(*np.diff(xy, axis=0).T))
+    n = len(rows)
+    while n > 3 and np.hypot(*(xy[n - 1] - xy[0])) < 0.25 * step:
+        n -= 1
+    return rows[:n]
 
 
 def loop_heading_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -238,7 +237,7 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
     first = next((ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), "")
     meta: dict = {"path": str(path)}
     if ";" in first:
-        raw = _drop_closing_duplicate(read_raceline_csv(path))
+        raw = _drop_closing_duplicate(read_raceline_csv(path), slice(1, 3))
         xy = raw[:, 1:3]
         theta, kappa_geo = loop_heading_curvature(xy)
         conv = detect_psi_convention(raw[:, 3], theta)
@@ -253,12 +252,12 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
         v = raw[:, 5] if speed is None else np.full(len(raw), float(speed))
         wp = np.column_stack([xy, v, theta, kappa])
     else:
-        raw = _drop_closing_duplicate(read_centerline_csv(path))
+        raw = _drop_closing_duplicate(read_centerline_csv(path), slice(0, 2))
         xy, theta, kappa = _smooth_loop(raw[:, :2])
         meta.update(format="centerline", psi_convention="none", widths=raw[:, 2:4].copy())
         v = np.full(len(xy), 2.0 if speed is None else float(speed))
         wp = np.column_stack([xy, v, theta, kappa])
-    if np.min(np.hypot(*np.diff(wp[:, :2], axis=0).T)) <= 0:
+    if np.min(np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)) <= 0:
         raise TrackError(f"{path}: consecutive duplicate waypoints")
     return wp, meta
 

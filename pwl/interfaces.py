@@ -76,3 +76,25 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def control(self, state: np.ndarray) -> tuple[float, float]:
         """(steering angle [rad], speed [m/s]) for state [x, y, v, theta]; once per substep."""
+
+
+class Agent(abc.ABC):
+    """A planning policy: observation -> H lateral offsets (metres, left positive).
+
+    Built by `make("agent", name, obs_spec=..., action_dim=..., **params)`; `obs_spec` is the
+    env's `obs_spec` dict, which checkpoints record and check on load.
+    """
+
+    Params: ClassVar[type[StrictModel]] = StrictModel
+
+    def __init__(self, obs_spec: dict[str, Any], action_dim: int, **params: Any):
+        self.obs_spec = dict(obs_spec)
+        self.action_dim = int(action_dim)
+        self.params = self.Params(**params)
+
+    def reset(self) -> None:
+        """Called at the start of every episode."""
+
+    @abc.abstractmethod
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Offsets (action_dim,) for one observation (obs_dim,)."""

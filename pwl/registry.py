@@ -14,11 +14,8 @@ import pydantic
 _REGISTRY: dict[str, dict[str, Callable[..., Any]]] = {}
 
 
-class RegistryError(KeyError):
+class RegistryError(ValueError):
     """Unknown kind or name; the message lists what is registered."""
-
-    def __str__(self) -> str:  # KeyError would repr() the message
-        return str(self.args[0])
 
 
 def register(kind: str, name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
@@ -61,7 +58,30 @@ def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, A
     model = params_model(kind, name)
     if model is None:
         return dict(params)
-    return model(**params).model_dump()
+    try:
+        return model(**params).model_dump()
+    except pydantic.ValidationError as e:
+        raise ValueError(f"{kind} {name!r}: {describe_validation_error(e, model)}") from None
+
+
+def describe_validation_error(e: pydantic.ValidationError, model: type[pydantic.BaseModel]) -> str:
+    """One line for the first error of `e`: the dotted key, the problem and the allowed keys."""
+    err = e.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        parent = model
+        for part in err["loc"][:-1]:
+            field = getattr(parent, "model_fields", {}).get(part)
+            ann = getattr(field, "annotation", None)
+            parent = ann if isinstance(ann, type) and issubclass(ann, pydantic.BaseModel) else None
+            if parent is None:
+                break
+        allowed = ", ".join(parent.model_fields) if parent is not None else "?"
+        return f"unknown key {loc!r}; allowed: {allowed}"
+    msg = err["msg"].removeprefix("Value error, ")
+    if "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
+        msg += f" (got {err['input']!r})"
+    return f"{loc}: {msg}" if loc else msg
 
 
 def make(kind: str, name: str, **kwargs: Any) -> Any:
@@ -71,6 +91,6 @@ def make(kind: str, name: str, **kwargs: Any) -> Any:
 
 def _load_builtin(kind: str) -> None:
     """Import the package that registers the built-in entries of `kind` (idempotent)."""
-    module = {"controller": "controllers", "agent": "agents"}.get(kind)
+    module = {"controller": "controllers", "agent": "agents", "stage": "pwl.stages"}.get(kind)
     if module is not None:
         __import__(module)

@@ -1,0 +1,122 @@
+"""The env's configuration: defaults that run out of the box on skir, validated overrides.
+
+The same sections appear in an experiment YAML (`track`, `obstacles`, `env`, `controller`) and in
+`gym.make("pwl/PathPlanning-v0", config={...})`. Unknown keys and wrong types are errors.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import pydantic
+
+from pwl import registry
+from pwl.interfaces import StrictModel
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+SKIR = ASSETS / "tracks" / "skir"
+
+ObservationPart = Literal["lidar", "horizon_path", "pose"]
+
+
+class TrackConfig(StrictModel):
+    """Where the track comes from: a ROS map (walls) and a raceline or centerline CSV."""
+
+    map: Optional[Path] = SKIR / "skir_map.yaml"
+    raceline: Optional[Path] = SKIR / "skir_raceline.csv"
+    centerline: Optional[Path] = None
+    name: Optional[str] = None
+
+    @pydantic.model_validator(mode="after")
+    def _needs_waypoints(self):
+        if self.raceline is None and self.centerline is None:
+            raise ValueError("track needs a raceline or a centerline")
+        return self
+
+
+class ObstaclesConfig(StrictModel):
+    """Box obstacles: `layout: none | <name in file> | random` (random: `count` boxes per episode)."""
+
+    layout: str = "none"
+    file: Optional[Path] = None  # default: obstacles.yaml next to the track's map
+    count: int = pydantic.Field(0, ge=0)
+    size: float = pydantic.Field(0.35, gt=0)
+    min_spacing_m: float = pydantic.Field(3.0, gt=0)
+    start_clearance_m: float = pydantic.Field(2.0, ge=0)
+    lateral_jitter_m: float = pydantic.Field(0.0, ge=0)
+
+    @pydantic.model_validator(mode="after")
+    def _count_for_random(self):
+        if self.layout == "random" and self.count < 1:
+            raise ValueError("layout 'random' needs obstacles.count >= 1")
+        return self
+
+
+class RewardConfig(StrictModel):
+    """Coefficients of the named reward terms (paper eq. 10 with the extra L1 term)."""
+
+    survival: float = 100.0  # per simulated second survived (= 1 per 0.01 s substep)
+    offset_l2: float = 1.0  # times -||o||_2
+    offset_l1: float = 0.0  # times -||o||_1 (1.0 in the nudging experiments)
+    collision: float = 1000.0  # paid once, on collision
+    progress: float = 0.0  # per metre of raceline progress (off in the paper)
+
+
+class EnvConfig(StrictModel):
+    """Planning loop, sensors, action bounds and episode limits."""
+
+    planner_hz: float = pydantic.Field(10.0, gt=0)
+    dt: float = pydantic.Field(0.01, gt=0)
+    horizon: int = pydantic.Field(10, ge=2)
+    predict_time: float = pydantic.Field(1.0, gt=0)
+    speed: Optional[float] = pydantic.Field(2.0, gt=0)  # None: the raceline's vx
+    lidar_beams: int = pydantic.Field(108, ge=1)
+    lidar_fov_deg: float = pydantic.Field(270.0, gt=0, le=360)
+    lidar_range: float = pydantic.Field(30.0, gt=0)
+    lidar_offset: float = 0.0  # m ahead of the rear axle
+    max_offset: float = pydantic.Field(1.0, gt=0)
+    laps: int = pydantic.Field(1, ge=1)
+    time_limit_s: Optional[float] = pydantic.Field(None, gt=0)  # None: 2x the nominal lap time + 10 s
+    start_speed: float = pydantic.Field(0.0, ge=0)
+    random_start: bool = True
+    observation: list[ObservationPart] = ["lidar", "horizon_path", "pose"]
+    reward: RewardConfig = RewardConfig()
+
+    @pydantic.model_validator(mode="after")
+    def _substeps(self):
+        n = 1.0 / (self.planner_hz * self.dt)
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(f"1 / (planner_hz * dt) must be a whole number of substeps, got {n:g}")
+        if not self.observation:
+            raise ValueError("observation needs at least one component")
+        return self
+
+    @property
+    def substeps(self) -> int:
+        return int(round(1.0 / (self.planner_hz * self.dt)))
+
+
+class ControllerConfig(pydantic.BaseModel):
+    """`name` of a registered controller plus its own parameters (validated by its Params)."""
+
+    model_config = pydantic.ConfigDict(extra="allow")
+    name: str = "pure_pursuit"
+
+    @pydantic.model_validator(mode="after")
+    def _known(self):
+        registry.get("controller", self.name)  # RegistryError lists the names
+        registry.validate_params("controller", self.name, self.params)
+        return self
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class PathEnvConfig(StrictModel):
+    """Everything the env reads: the env-facing sections of an experiment."""
+
+    track: TrackConfig = pydantic.Field(default_factory=TrackConfig)
+    obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
+    env: EnvConfig = pydantic.Field(default_factory=EnvConfig)
+    controller: ControllerConfig = pydantic.Field(default_factory=ControllerConfig)

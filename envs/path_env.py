@@ -1,0 +1,291 @@
+"""The gymnasium env `pwl/PathPlanning-v0`: one step = one planning step (paper Fig. 3-4).
+
+action  = H lateral offsets o in [-max_offset, max_offset] (left positive)
+step    : t_m = modified_path(t_h, o) -> controller every substep -> bicycle model -> collisions
+obs     = [lidar ranges, local horizon path (x, y) x H, pose (x, y)] (components configurable)
+reward  = named terms (survival, offset_l2, offset_l1, collision, progress), listed in info
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from envs.config import PathEnvConfig
+from envs.obstacles import load_layouts, random_layout, start_is_clear
+from envs.track import Track, TrackError
+from envs.vehicle import BicycleModel
+from envs.world import World
+from pwl import registry
+from pwl.interfaces import VehicleParams
+from pwl.planning import ReferencePath, modified_path, world_to_car
+
+
+class PathPlanningEnv(gym.Env):
+    """Learned path planning on an F1TENTH track: offsets bend the horizon path, a controller tracks it."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: dict | PathEnvConfig | None = None, render_mode: str | None = None,
+                 track: Track | None = None):
+        self.cfg = config if isinstance(config, PathEnvConfig) else PathEnvConfig(**(config or {}))
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: rgb_array")
+        self.render_mode = render_mode
+        cfg, tc = self.cfg.env, self.cfg.track
+        self.metadata = {**self.metadata, "render_fps": cfg.planner_hz}
+
+        self.track = track or Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline,
+                                         name=tc.name)
+        self.ref = ReferencePath(self.track.waypoints)
+        self.vehicle = VehicleParams()
+        self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
+                           cfg.lidar_range, cfg.lidar_offset)
+        self.model = BicycleModel(self.vehicle, cfg.dt)
+        ctrl = self.cfg.controller
+        self.controller = registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **ctrl.params)
+        self.substeps = cfg.substeps
+        self.horizon_points = cfg.horizon
+        self.time_limit = cfg.time_limit_s or (2.0 * cfg.laps * self.ref.length / (cfg.speed or 2.0) + 10.0)
+
+        self._layouts, self._obstacle_size = self._load_obstacles()
+        self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
+        self.observation_space = self._make_observation_space()
+        self._renderer = None
+        # Keep a drawable snapshot of each planning step (rendering, steps CSVs); off for training.
+        self.record_frames = render_mode is not None
+        self._frame: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ set-up helpers
+
+    def _load_obstacles(self) -> tuple[dict[str, np.ndarray], tuple[float, float]]:
+        oc = self.cfg.obstacles
+        size = (oc.size, oc.size)
+        if oc.layout in ("none", "random"):
+            return {}, size
+        file = oc.file
+        if file is None:
+            if self.cfg.track.map is None:
+                raise TrackError("obstacles.layout needs obstacles.file when the track has no map")
+            file = Path(self.cfg.track.map).parent / "obstacles.yaml"
+        layouts, size = load_layouts(file)
+        if oc.layout not in layouts:
+            raise TrackError(f"obstacles.layout {oc.layout!r} is not in {file}; "
+                             f"allowed: none, random, {', '.join(layouts)}")
+        return layouts, size
+
+    def _make_observation_space(self) -> gym.spaces.Box:
+        cfg = self.cfg.env
+        reach = (cfg.speed or float(self.track.waypoints[:, 2].max())) * cfg.predict_time + 10.0
+        if self.track.occupancy is not None:
+            xmin, ymin, xmax, ymax = self.track.occupancy.extent
+        else:
+            (xmin, ymin), (xmax, ymax) = self.track.waypoints[:, :2].min(0) - 10, self.track.waypoints[:, :2].max(0) + 10
+        lows, highs = [], []
+        for part in cfg.observation:
+            if part == "lidar":
+                lows.append(np.zeros(cfg.lidar_beams))
+                highs.append(np.full(cfg.lidar_beams, cfg.lidar_range))
+            elif part == "horizon_path":
+                lows.append(np.full(2 * cfg.horizon, -reach))
+                highs.append(np.full(2 * cfg.horizon, reach))
+            elif part == "pose":
+                lows.append(np.array([xmin - 5.0, ymin - 5.0]))
+                highs.append(np.array([xmax + 5.0, ymax + 5.0]))
+        return gym.spaces.Box(np.concatenate(lows).astype(np.float32), np.concatenate(highs).astype(np.float32),
+                              dtype=np.float32)
+
+    @property
+    def obs_spec(self) -> dict[str, Any]:
+        """What a policy trained on this env must match: components and their sizes."""
+        cfg = self.cfg.env
+        return {"observation": list(cfg.observation), "lidar_beams": cfg.lidar_beams, "horizon": cfg.horizon,
+                "predict_time": cfg.predict_time, "max_offset": cfg.max_offset,
+                "obs_dim": int(self.observation_space.shape[0])}
+
+    # ------------------------------------------------------------------ gym API
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cfg, oc = self.cfg.env, self.cfg.obstacles
+        rng = self.np_random
+        start_s = float(rng.uniform(0.0, self.ref.length)) if cfg.random_start else 0.0
+        if oc.layout == "random":
+            obstacles = random_layout(self.ref, oc.count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
+                                      oc.lateral_jitter_m)
+        elif oc.layout == "none":
+            obstacles = np.zeros((0, 2))
+        else:
+            obstacles = self._layouts[oc.layout]
+            for _ in range(1000):
+                if start_is_clear(self.ref, start_s, obstacles, oc.start_clearance_m):
+                    break
+                start_s = float(rng.uniform(0.0, self.ref.length))
+            else:
+                raise TrackError(f"no start pose clear of the obstacles of layout {oc.layout!r}")
+        self.world.set_obstacles(obstacles, self._obstacle_size)
+
+        x, y, _, theta = self.ref.sample(np.array([start_s]))[0]
+        self.model.reset(x, y, theta, v=cfg.start_speed)
+        self.world.set_car_pose(x, y, theta)
+        self.controller.reset()
+
+        self._s, self._idx, lateral = self.ref.project((x, y))
+        self._progress = 0.0
+        self._time = 0.0
+        self._steps = 0
+        self._lap_time = math.nan
+        self._stats = {"cte_sum": abs(lateral), "cte_max": abs(lateral), "cte_n": 1, "abs_offset_sum": 0.0,
+                       "min_clearance": self.world.obstacle_clearance(near=math.inf) if len(obstacles) else math.inf}
+        obs = self._observe()
+        self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
+        return obs, {"s": self._s, "start_s": start_s, "obstacles": obstacles.copy()}
+
+    def step(self, action):
+        cfg, rew = self.cfg.env, self.cfg.env.reward
+        o = np.asarray(action, dtype=np.float64).reshape(-1)
+        if o.shape != (cfg.horizon,):
+            raise ValueError(f"action must have {cfg.horizon} offsets, got shape {np.shape(action)}")
+        if not np.all(np.isfinite(o)):
+            raise ValueError(f"action contains non-finite offsets: {o.tolist()}")
+        o = np.clip(o, -cfg.max_offset, cfg.max_offset)
+        modified = modified_path(self._horizon, o)
+        self.controller.set_path(modified)
+
+        model, world, controller = self.model, self.world, self.controller
+        have_obstacles = len(world.obstacles) > 0
+        survived, collided = 0, False
+        for k in range(self.substeps):
+            steer, speed = controller.control(model.state)
+            if k == 0 and self.record_frames:
+                self._frame = self._snapshot(o, modified)
+            model.step(steer, speed)
+            world.set_car_pose(model.x, model.y, model.theta)
+            if world.car_collides():
+                collided = True
+                break
+            survived += 1
+            if have_obstacles:
+                self._stats["min_clearance"] = min(self._stats["min_clearance"], world.obstacle_clearance())
+        if collided and have_obstacles:
+            self._stats["min_clearance"] = min(self._stats["min_clearance"], max(world.obstacle_clearance(), 0.0))
+        step_time = (survived + (1 if collided else 0)) * cfg.dt
+        self._time += step_time
+        self._steps += 1
+
+        s_new, self._idx, lateral = self.ref.project((model.x, model.y), hint=self._idx)
+        ds = self.ref.advance(self._s, s_new)
+        self._s = s_new
+        goal = cfg.laps * self.ref.length
+        lap_completed = False
+        if not collided and self._progress + ds >= goal:
+            frac = (goal - self._progress) / ds if ds > 0 else 1.0
+            self._lap_time = self._time - step_time * (1.0 - frac)
+            lap_completed = True
+        self._progress += ds
+        st = self._stats
+        st["cte_sum"] += abs(lateral)
+        st["cte_max"] = max(st["cte_max"], abs(lateral))
+        st["cte_n"] += 1
+        st["abs_offset_sum"] += float(np.mean(np.abs(o)))
+
+        terms = {
+            "survival": rew.survival * survived * cfg.dt,
+            "offset_l2": -rew.offset_l2 * float(np.sqrt(o @ o)),
+            "offset_l1": -rew.offset_l1 * float(np.abs(o).sum()),
+            "collision": -rew.collision if collided else 0.0,
+            "progress": rew.progress * ds,
+        }
+        reward = float(sum(terms.values()))
+        terminated = collided or lap_completed
+        truncated = (not terminated) and self._time >= self.time_limit - 1e-9
+        obs = self._observe()
+        info = {"reward_terms": terms, "collided": collided, "lap_completed": lap_completed,
+                "cte": abs(lateral), "progress": self._progress / goal, "sim_time": self._time}
+        if terminated or truncated:
+            info["episode_stats"] = self.episode_stats(collided, lap_completed)
+        return obs, reward, terminated, truncated, info
+
+    def episode_stats(self, collided: bool, lap_completed: bool) -> dict[str, Any]:
+        """The per-episode figures of episodes.csv (DESIGN.md §5)."""
+        st = self._stats
+        return {
+            "lap_completed": bool(lap_completed),
+            "collided": bool(collided),
+            "lap_time_s": float(self._lap_time) if lap_completed else math.nan,
+            "progress": float(min(max(self._progress / (self.cfg.env.laps * self.ref.length), 0.0), 1.0)),
+            "mean_cte_m": st["cte_sum"] / st["cte_n"],
+            "max_cte_m": st["cte_max"],
+            "mean_abs_offset_m": st["abs_offset_sum"] / max(self._steps, 1),
+            "min_clearance_m": st["min_clearance"] if math.isfinite(st["min_clearance"]) else math.nan,
+            "steps": self._steps,
+            "sim_time_s": self._time,
+            **{f"controller_{k}": v for k, v in self.controller.stats.items()},
+        }
+
+    # ------------------------------------------------------------------ observation
+
+    def _observe(self) -> np.ndarray:
+        cfg = self.cfg.env
+        m = self.model
+        speed = cfg.speed if cfg.speed is not None else float(self.ref.sample(np.array([self._s]))[0, 2])
+        self._horizon = self.ref.horizon(self._s, speed * cfg.predict_time, cfg.horizon, speed)
+        pose = (m.x, m.y, m.theta)
+        parts = []
+        self._scan = None
+        for part in cfg.observation:
+            if part == "lidar":
+                self._scan = self.world.lidar.scan(*pose)
+                parts.append(self._scan)
+            elif part == "horizon_path":
+                parts.append(world_to_car(self._horizon, pose).ravel())
+            elif part == "pose":
+                parts.append(np.array([m.x, m.y]))
+        return np.concatenate(parts).astype(np.float32)
+
+    @property
+    def local_horizon_path(self) -> np.ndarray:
+        """The current horizon path in the car frame (H, 2), as the policy sees it."""
+        m = self.model
+        return world_to_car(self._horizon, (m.x, m.y, m.theta))
+
+    @property
+    def horizon_path(self) -> np.ndarray:
+        """The current horizon path t_h in the world frame (H, 4) [x, y, v, theta]."""
+        return self._horizon
+
+    # ------------------------------------------------------------------ rendering
+
+    def _snapshot(self, offsets: np.ndarray, modified: np.ndarray) -> dict[str, Any]:
+        """The planning step as decided: pose, horizon path, offsets, modified path, controller aims."""
+        m = self.model
+        scan = self._scan if self._scan is not None else self.world.lidar.scan(m.x, m.y, m.theta)
+        frame = {
+            "t": self._time, "x": m.x, "y": m.y, "theta": m.theta, "v": m.v, "steer": m.steer,
+            "offsets": np.array(offsets, dtype=float),
+            "horizon_path": self._horizon[:, :2].copy(),
+            "modified_path": modified[:, :2].copy(),
+            "lidar": np.array(scan, dtype=float),
+        }
+        for key in ("lookahead_point", "predicted_path"):
+            if key in self.controller.debug:
+                frame[key] = np.array(self.controller.debug[key], dtype=float)
+        return frame
+
+    def frame_data(self) -> dict[str, Any]:
+        """The last planning step (see `_snapshot`); needs `record_frames` (on when rendering)."""
+        if not self._frame:
+            raise RuntimeError("no frame recorded: set env.unwrapped.record_frames = True before reset()")
+        return self._frame
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from envs.render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.track, self.world.lidar)
+        return self._renderer.draw(self.frame_data(), self.world.obstacle_corners(), self.vehicle)

@@ -1,0 +1,154 @@
+"""The pymunk world: walls and box obstacles as static shapes, the car as a kinematic box, a lidar.
+
+The car's pose is set from the bicycle model every substep; a collision is the car shape
+overlapping a wall or an obstacle (a pymunk shape query), never a lidar shortcut. Each env owns
+its own World (no scan simulator shared between instances).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymunk
+
+from pwl.interfaces import VehicleParams
+
+# Collision categories: the lidar and the car see the world, never the car itself.
+CAT_WORLD = 0b01
+CAT_CAR = 0b10
+WORLD_FILTER = pymunk.ShapeFilter(categories=CAT_WORLD, mask=CAT_CAR)
+CAR_FILTER = pymunk.ShapeFilter(categories=CAT_CAR, mask=CAT_WORLD)
+LIDAR_FILTER = pymunk.ShapeFilter(mask=CAT_WORLD)
+
+
+def box_corners(x: float, y: float, theta: float, front: float, rear: float, half_width: float) -> np.ndarray:
+    """Corners (4, 2) of a box around (x, y) heading theta, `front`/`rear` along the heading."""
+    c, s = math.cos(theta), math.sin(theta)
+    local = np.array([[front, half_width], [-rear, half_width], [-rear, -half_width], [front, -half_width]])
+    return np.column_stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]])
+
+
+class Lidar:
+    """A planar 2D lidar made of pymunk segment queries.
+
+    Beam i of n points at -fov/2 + i * fov / (n - 1) from the car's heading (DESIGN.md §4). Only
+    the configured beams are cast. `scan` returns ranges; `points` the Cartesian hits in the car
+    frame (paper eq. 1, S = T_p^c S_p).
+    """
+
+    def __init__(self, space: pymunk.Space, beams: int = 108, fov: float = math.radians(270.0),
+                 max_range: float = 30.0, offset: float = 0.0):
+        if beams < 1:
+            raise ValueError(f"lidar needs at least one beam, got {beams}")
+        self.space = space
+        self.beams = int(beams)
+        self.max_range = float(max_range)
+        self.offset = float(offset)  # mounting point, metres ahead of the rear axle
+        self.angles = (np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1))
+        self._angles = [float(a) for a in self.angles]
+
+    def scan(self, x: float, y: float, theta: float) -> np.ndarray:
+        """Ranges (beams,) in metres, `max_range` where nothing is hit."""
+        ox, oy = x + self.offset * math.cos(theta), y + self.offset * math.sin(theta)
+        query, r = self.space.segment_query_first, self.max_range
+        origin = (ox, oy)
+        out = []
+        append = out.append
+        for a in self._angles:
+            phi = theta + a
+            hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
+            append(r if hit is None else hit.alpha * r)
+        return np.array(out)
+
+    def points(self, ranges: np.ndarray) -> np.ndarray:
+        """Polar ranges -> Cartesian points (beams, 2) in the car (rear-axle) frame (paper eq. 1)."""
+        return np.column_stack([self.offset + ranges * np.cos(self.angles), ranges * np.sin(self.angles)])
+
+
+class World:
+    """pymunk Space holding the track walls, box obstacles and the car."""
+
+    def __init__(self, walls: list[np.ndarray], vehicle: VehicleParams = VehicleParams(),
+                 lidar_beams: int = 108, lidar_fov: float = math.radians(270.0),
+                 lidar_range: float = 30.0, lidar_offset: float = 0.0):
+        self.vehicle = vehicle
+        self.space = pymunk.Space()
+        self.walls = [np.asarray(w, dtype=float) for w in walls]
+        wall_shapes = []
+        for poly in self.walls:
+            for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+                seg = pymunk.Segment(self.space.static_body, tuple(a), tuple(b), 0.0)
+                seg.filter = WORLD_FILTER
+                wall_shapes.append(seg)
+        self.space.add(*wall_shapes)
+        self.obstacle_shapes: list[pymunk.Poly] = []
+        self.obstacles = np.zeros((0, 2))
+        self.obstacle_size = (0.35, 0.35)
+
+        # The body frame is the rear axle: the box spans [-rear_overhang, length - rear_overhang].
+        p = vehicle
+        self._front, self._rear, self._half_w = p.length - p.rear_overhang, p.rear_overhang, p.width / 2
+        self.car_body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        verts = box_corners(0.0, 0.0, 0.0, self._front, self._rear, self._half_w)
+        self.car_shape = pymunk.Poly(self.car_body, [tuple(v) for v in verts])
+        self.car_shape.filter = CAR_FILTER
+        self.space.add(self.car_body, self.car_shape)
+        self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
+
+    # ---------------------------------------------------------------- obstacles
+
+    def set_obstacles(self, centres: np.ndarray, size=(0.35, 0.35)) -> None:
+        """Replace the box obstacles by axis-aligned boxes of `size` at `centres` (k, 2)."""
+        if self.obstacle_shapes:
+            self.space.remove(*self.obstacle_shapes)
+        self.obstacles = np.asarray(centres, dtype=float).reshape(-1, 2)
+        self.obstacle_size = (float(size[0]), float(size[1]))
+        hx, hy = self.obstacle_size[0] / 2, self.obstacle_size[1] / 2
+        self.obstacle_shapes = []
+        for cx, cy in self.obstacles:
+            box = pymunk.Poly(self.space.static_body,
+                              [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)])
+            box.filter = WORLD_FILTER
+            self.obstacle_shapes.append(box)
+        if self.obstacle_shapes:
+            self.space.add(*self.obstacle_shapes)
+
+    def obstacle_corners(self) -> np.ndarray:
+        """Corners (k, 4, 2) of the obstacle boxes."""
+        hx, hy = self.obstacle_size[0] / 2, self.obstacle_size[1] / 2
+        d = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+        return self.obstacles[:, None, :] + d[None]
+
+    # ---------------------------------------------------------------- car
+
+    def set_car_pose(self, x: float, y: float, theta: float) -> None:
+        self.car_body.position = (x, y)
+        self.car_body.angle = theta
+
+    def car_collides(self) -> bool:
+        """True if the car footprint overlaps a wall or an obstacle (at the body's current pose)."""
+        return bool(self.space.shape_query(self.car_shape))
+
+    def car_corners(self, x: float, y: float, theta: float) -> np.ndarray:
+        return box_corners(x, y, theta, self._front, self._rear, self._half_w)
+
+    def obstacle_clearance(self, near: float = 1.5) -> float:
+        """Smallest distance from the car footprint to any obstacle box within `near` m (inf if none).
+
+        For two convex polygons that do not overlap, the distance is attained at a vertex of one of
+        them, so vertex-to-shape point queries in both directions give it exactly; an overlap gives
+        a negative distance.
+        """
+        best = math.inf
+        cx, cy = self.car_body.position
+        car_verts = None
+        for (ox, oy), shape in zip(self.obstacles, self.obstacle_shapes):
+            if (ox - cx) ** 2 + (oy - cy) ** 2 > (near + 1.0) ** 2:
+                continue
+            if car_verts is None:
+                car_verts = [self.car_body.local_to_world(v) for v in self.car_shape.get_vertices()]
+            for v in car_verts:
+                best = min(best, shape.point_query(v).distance)
+            for v in shape.get_vertices():
+                best = min(best, self.car_shape.point_query(v).distance)
+        return best

@@ -1,0 +1,205 @@
+"""Experiment files: one YAML -> a validated `Experiment`, or a one-line `ConfigError`.
+
+Top level: name, seed, stages, track, obstacles, env, controller, agent, train, eval, output.
+Paths are relative to the YAML's own folder unless absolute. `--set a.b=value` overrides are
+parsed as YAML scalars. Everything is checked before any work starts: unknown keys, types,
+registry names (controller, agent, stage) and missing files.
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import pydantic
+import yaml
+
+from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvConfig, TrackConfig
+from pwl import registry
+from pwl.interfaces import StrictModel
+
+
+class ConfigError(ValueError):
+    """An experiment file is invalid; the message is one line naming the key and what is allowed."""
+
+
+class ExperimentTrack(TrackConfig):
+    """`raceline: optimize` computes a minimum-curvature raceline from the centerline (cached)."""
+
+    raceline: Optional[Union[Literal["optimize"], Path]] = TrackConfig.model_fields["raceline"].default
+
+
+class AgentConfig(pydantic.BaseModel):
+    """`name` of a registered agent (+ `checkpoint` to evaluate, `init` to start training from)."""
+
+    model_config = pydantic.ConfigDict(extra="allow")
+    name: str = "zero"
+    checkpoint: Optional[Path] = None
+    init: Optional[Path] = None
+
+    @pydantic.model_validator(mode="after")
+    def _known(self):
+        registry.validate_params("agent", self.name, self.params)
+        return self
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class EvalConfig(StrictModel):
+    """Evaluation episodes and what they write."""
+
+    episodes: int = pydantic.Field(5, ge=1)
+    seed: Optional[int] = None  # default: experiment seed + 1_000_000 (never a training seed)
+    deterministic: bool = True
+    save_steps: bool = False
+    video: bool = True
+    video_episodes: int = pydantic.Field(1, ge=0)
+    frames: int = pydantic.Field(3, ge=0)  # PNG snapshots of the first video episode
+    ppm: float = pydantic.Field(30.0, gt=0)  # render scale, pixels per metre
+    progress_bar: bool = True
+
+
+class Experiment(StrictModel):
+    """A whole experiment: what to simulate, which stages to run, where to write."""
+
+    name: str
+    seed: int = 0
+    stages: list[str] = ["eval"]
+    track: ExperimentTrack = pydantic.Field(default_factory=ExperimentTrack)
+    obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
+    env: EnvConfig = pydantic.Field(default_factory=EnvConfig)
+    controller: ControllerConfig = pydantic.Field(default_factory=ControllerConfig)
+    agent: AgentConfig = pydantic.Field(default_factory=AgentConfig)
+    train: dict[str, dict[str, Any]] = {}
+    eval: EvalConfig = pydantic.Field(default_factory=EvalConfig)
+    output: Optional[Path] = None
+
+    @pydantic.field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not v or "/" in v or v.startswith("."):
+            raise ValueError("name must be a plain folder name (no '/')")
+        return v
+
+    @pydantic.model_validator(mode="after")
+    def _stages(self):
+        for stage in self.stages:
+            registry.get("stage", stage)
+        for stage, params in self.train.items():
+            if stage not in registry.names("stage"):
+                raise ValueError(f"train.{stage}: not a stage; allowed: {', '.join(registry.names('stage'))}")
+            registry.validate_params("stage", stage, params)
+        return self
+
+    @property
+    def output_dir(self) -> Path:
+        return self.output if self.output is not None else Path("results") / self.name
+
+    def stage_params(self, stage: str) -> dict[str, Any]:
+        """The validated `train.<stage>` section with defaults filled in."""
+        return registry.validate_params("stage", stage, self.train.get(stage, {}))
+
+    def env_config(self, raceline: Path | None = None) -> PathEnvConfig:
+        """The env-facing sections (`raceline` replaces `optimize` once it is computed)."""
+        track = self.track.model_dump()
+        if track["raceline"] == "optimize":
+            track["raceline"] = raceline
+        return PathEnvConfig(track=track, obstacles=self.obstacles, env=self.env,
+                             controller=self.controller.model_dump())
+
+
+# Keys holding paths, resolved against the YAML's folder.
+PATH_KEYS = [("track", "map"), ("track", "raceline"), ("track", "centerline"), ("obstacles", "file"),
+             ("agent", "checkpoint"), ("agent", "init"), ("output",)]
+
+
+def apply_override(data: dict, assignment: str) -> None:
+    """Apply `a.b.c=value` (value parsed as a YAML scalar) to nested dicts in place."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set expects dotted.key=value, got {assignment!r}")
+    key, raw = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set: bad key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    node = data
+    for p in parts[:-1]:
+        if node.get(p) is None:
+            node[p] = {}
+        if not isinstance(node[p], dict):
+            raise ConfigError(f"--set {key}: {p!r} is not a section")
+        node = node[p]
+    node[parts[-1]] = value
+
+
+def _resolve_paths(data: dict, base: Path) -> None:
+    for keys in PATH_KEYS:
+        node = data
+        for k in keys[:-1]:
+            node = node.get(k) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                break
+        else:
+            v = node.get(keys[-1]) if isinstance(node, dict) else None
+            if isinstance(v, str) and v != "optimize":
+                p = Path(v).expanduser()
+                node[keys[-1]] = str(p if p.is_absolute() else (base / p).resolve())
+
+
+def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Experiment:
+    """Read, override, resolve and validate an experiment file (ConfigError on any problem)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"experiment file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where} not valid YAML") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    data = copy.deepcopy(data)
+    data.setdefault("name", path.stem)
+    for assignment in overrides or []:
+        apply_override(data, assignment)
+    _resolve_paths(data, path.parent.resolve())
+    return validate(data, source=str(path))
+
+
+def validate(data: dict, source: str = "config") -> Experiment:
+    try:
+        exp = Experiment(**data)
+    except pydantic.ValidationError as e:
+        raise ConfigError(f"{source}: {registry.describe_validation_error(e, Experiment)}") from None
+    except ValueError as e:  # registry errors raised outside pydantic's wrapping
+        raise ConfigError(f"{source}: {e}") from None
+    _check_files(exp, source)
+    return exp
+
+
+def _check_files(exp: Experiment, source: str) -> None:
+    produced = set()  # stages that write a checkpoint earlier in this run
+    checks = [("track.map", exp.track.map), ("track.centerline", exp.track.centerline),
+              ("obstacles.file", exp.obstacles.file)]
+    if exp.track.raceline != "optimize":
+        checks.append(("track.raceline", exp.track.raceline))
+    elif exp.track.centerline is None and exp.track.map is None:
+        raise ConfigError(f"{source}: track.raceline: 'optimize' needs track.centerline or track.map")
+    for stage in exp.stages:
+        produced |= set(getattr(registry.get("stage", stage), "produces", ()))
+    if "checkpoint" not in produced:
+        checks.append(("agent.checkpoint", exp.agent.checkpoint))
+        checks.append(("agent.init", exp.agent.init))
+    for key, p in checks:
+        if p is not None and not Path(p).is_file():
+            raise ConfigError(f"{source}: {key}: file not found: {p}")
+    if exp.obstacles.layout not in ("none", "random") and exp.obstacles.file is None and exp.track.map is None:
+        raise ConfigError(f"{source}: obstacles.layout {exp.obstacles.layout!r} needs obstacles.file")
