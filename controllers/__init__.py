@@ -1,0 +1,1 @@
+from controllers import pure_pursuit  # noqa: F401
