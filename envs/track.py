@@ -246,7 +246,7 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
                           "using the heading of the x/y geometry", stacklevel=2)
         meta.update(format="raceline", psi_convention=conv)
         kappa = raw[:, 4]
-        if np.corrcoef(kappa, kappa_geo)[0, 1] < 0:  # sign convention opposite to the geometry
+        if np.dot(kappa, kappa_geo) < 0:  # sign convention opposite to the geometry
             kappa = -kappa
             meta["kappa_flipped"] = True
         v = raw[:, 5] if speed is None else np.full(len(raw), float(speed))

@@ -13,6 +13,11 @@ import pymunk
 
 from pwl.interfaces import VehicleParams
 
+try:  # the C library behind pymunk's queries (see Lidar.scan); the public API is the fallback
+    from pymunk._chipmunk import ffi as _ffi, lib as _cp
+except ImportError:  # pragma: no cover
+    _ffi = _cp = None
+
 # Collision categories: the lidar and the car see the world, never the car itself.
 CAT_WORLD = 0b01
 CAT_CAR = 0b10
@@ -46,18 +51,29 @@ class Lidar:
         self.offset = float(offset)  # mounting point, metres ahead of the rear axle
         self.angles = (np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1))
         self._angles = [float(a) for a in self.angles]
+        self._info = _ffi.new("cpSegmentQueryInfo *") if _cp is not None else None
 
     def scan(self, x: float, y: float, theta: float) -> np.ndarray:
         """Ranges (beams,) in metres, `max_range` where nothing is hit."""
         ox, oy = x + self.offset * math.cos(theta), y + self.offset * math.sin(theta)
-        query, r = self.space.segment_query_first, self.max_range
+        r = self.max_range
         origin = (ox, oy)
         out = []
         append = out.append
-        for a in self._angles:
-            phi = theta + a
-            hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
-            append(r if hit is None else hit.alpha * r)
+        if _cp is not None:
+            # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus
+            # the wrapper's per-call result objects (2/3 of the cost). alpha = 1 when nothing is hit.
+            query, space, info = _cp.cpSpaceSegmentQueryFirst, self.space._space, self._info
+            for a in self._angles:
+                phi = theta + a
+                query(space, origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER, info)
+                append(info.alpha * r)
+        else:
+            query = self.space.segment_query_first
+            for a in self._angles:
+                phi = theta + a
+                hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
+                append(r if hit is None else hit.alpha * r)
         return np.array(out)
 
     def points(self, ranges: np.ndarray) -> np.ndarray:

@@ -1,0 +1,133 @@
+"""Controller benchmarks (MPC solve time, per-step cost) and the closed-loop lap they run on.
+
+`closed_loop_lap` drives the kinematic bicycle around a closed raceline with a controller,
+cutting a 10-point horizon path ahead of the car every planning step (a stand-in for the planning
+module, so controllers are tested on their own); the controller tests use it too.
+`python -m pwl.bench_controllers` prints the figures.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from envs.track import load_waypoints
+from envs.vehicle import BicycleModel
+from pwl.interfaces import Controller, VehicleParams
+
+SKIR_RACELINE = Path(__file__).resolve().parents[1] / "assets" / "tracks" / "skir" / "skir_raceline.csv"
+
+
+class LoopReference:
+    """A closed raceline: projection to arc length, horizon cutting and cross-track error."""
+
+    def __init__(self, waypoints: np.ndarray):
+        wp = np.asarray(waypoints, dtype=float)
+        self.xy = wp[:, :2]
+        self.v = wp[:, 2]
+        closed = np.vstack([self.xy, self.xy[:1]])
+        self.seg = np.diff(closed, axis=0)
+        self.len2 = np.einsum("ij,ij->i", self.seg, self.seg)
+        self.s = np.concatenate([[0.0], np.cumsum(np.sqrt(self.len2))])
+        self.length = float(self.s[-1])
+
+    def _closest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points (T, 2): index of the nearest segment, its parameter and the distance."""
+        d = xy[:, None, :] - self.xy[None, :, :]                     # (T, n, 2)
+        t = np.clip(np.einsum("tij,ij->ti", d, self.seg) / self.len2, 0.0, 1.0)
+        off = d - t[..., None] * self.seg
+        dist2 = np.einsum("tij,tij->ti", off, off)
+        i = np.argmin(dist2, axis=1)
+        rows = np.arange(len(xy))
+        return i, t[rows, i], np.sqrt(dist2[rows, i])
+
+    def arc_length(self, x: float, y: float) -> float:
+        i, t, _ = self._closest(np.array([[x, y]]))
+        return float(self.s[i[0]] + t[0] * np.sqrt(self.len2[i[0]]))
+
+    def cross_track_error(self, xy: np.ndarray) -> np.ndarray:
+        """Distance of each point (T, 2) to the raceline polyline (exact, not to its vertices)."""
+        return self._closest(np.asarray(xy, dtype=float).reshape(-1, 2))[2]
+
+    def horizon(self, s0: float, length: float, n: int, speed: float | None = None) -> np.ndarray:
+        """(n, 4) [x, y, v, theta] evenly spaced over `length` metres of raceline from s0."""
+        s = s0 + np.linspace(0.0, length, n)
+        x = np.interp(s, self.s, np.append(self.xy[:, 0], self.xy[0, 0]), period=self.length)
+        y = np.interp(s, self.s, np.append(self.xy[:, 1], self.xy[0, 1]), period=self.length)
+        v = (np.interp(s, self.s, np.append(self.v, self.v[0]), period=self.length)
+             if speed is None else np.full(n, float(speed)))
+        theta = np.arctan2(np.gradient(y), np.gradient(x))
+        return np.column_stack([x, y, v, theta])
+
+
+def closed_loop_lap(controller: Controller, waypoints: np.ndarray | None = None, *,
+                    start_index: int = 0, lateral_offset: float = 0.0, v0: float = 0.0,
+                    horizon_length: float = 2.0, horizon_points: int = 10, substeps: int = 10,
+                    dt: float = 0.01, max_time: float = 60.0, vehicle: VehicleParams = VehicleParams(),
+                    ) -> dict:
+    """One lap of the BicycleModel plant driven by `controller`, starting on waypoint
+    `start_index` (shifted `lateral_offset` to the left). Returns the poses, commands, per-call
+    control() times and the cross-track error (distance of the rear axle to the raceline)."""
+    if waypoints is None:
+        waypoints = load_waypoints(SKIR_RACELINE)[0]
+    ref = LoopReference(waypoints)
+    x0, y0, _, th0 = waypoints[start_index, :4]
+    car = BicycleModel(vehicle, dt)
+    car.reset(x0 - lateral_offset * np.sin(th0), y0 + lateral_offset * np.cos(th0), th0, v=v0)
+    controller.reset()
+    s_prev = ref.arc_length(car.x, car.y)
+    progress, poses, commands, call_ns, solved = 0.0, [], [], [], []
+    for k in range(int(round(max_time / dt))):
+        if k % substeps == 0:
+            s_car = ref.arc_length(car.x, car.y)
+            progress += (s_car - s_prev + 0.5 * ref.length) % ref.length - 0.5 * ref.length
+            s_prev = s_car
+            if progress >= ref.length:
+                break
+            controller.set_path(ref.horizon(s_car, horizon_length, horizon_points))
+        solves = controller.stats.get("mpc_solves", 0)
+        t0 = time.perf_counter_ns()
+        steer, speed = controller.control(car.state)
+        call_ns.append(time.perf_counter_ns() - t0)
+        solved.append(controller.stats.get("mpc_solves", 0) != solves)
+        commands.append((steer, speed))
+        car.step(steer, speed)
+        poses.append(car.state)
+    poses = np.array(poses)
+    cte = ref.cross_track_error(poses[:, :2])
+    return dict(completed=progress >= ref.length, lap_time=len(poses) * dt, poses=poses,
+                commands=np.array(commands), cte=cte, cte_mean=float(cte.mean()),
+                cte_max=float(cte.max()), control_us=np.array(call_ns) / 1e3,
+                solved=np.array(solved))
+
+
+def bench_controllers(speed: float = 2.0) -> dict:
+    """Per-controller cost and tracking on one skir lap at `speed` m/s.
+
+    MPC: median/p95 of the control() calls that solved (reference + QP update + OSQP solve);
+    the others: median control() call. Also the lap's mean/max cross-track error.
+    """
+    from pwl.registry import make
+
+    out: dict = {}
+    for name in ("pure_pursuit", "stanley", "lqr", "mpc"):
+        controller = make("controller", name, speed=speed)
+        closed_loop_lap(controller)  # warm-up: caches, allocator, branch predictors
+        lap = closed_loop_lap(controller)
+        if name == "mpc":
+            solve_us = lap["control_us"][lap["solved"]]
+            out["mpc_solve_us_median"] = float(np.median(solve_us))
+            out["mpc_solve_us_p95"] = float(np.percentile(solve_us, 95))
+            out["mpc_fallbacks"] = int(controller.stats["mpc_fallbacks"])
+        else:
+            out[f"{name}_step_us"] = float(np.median(lap["control_us"]))
+        out[f"{name}_cte_mean_m"] = lap["cte_mean"]
+        out[f"{name}_cte_max_m"] = lap["cte_max"]
+        out[f"{name}_lap_time_s"] = lap["lap_time"]
+    return out
+
+
+if __name__ == "__main__":
+    for key, value in bench_controllers().items():
+        print(f"{key:28s} {value:10.3f}" if isinstance(value, float) else f"{key:28s} {value:10d}")

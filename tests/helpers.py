@@ -1,0 +1,40 @@
+"""Test helpers: small synthetic ROS maps and racelines written to tmp folders."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def write_map(folder: Path, occupied: np.ndarray, resolution: float = 0.05, origin=(0.0, 0.0, 0.0),
+              negate: int = 0, name: str = "map") -> Path:
+    """Write a ROS map (pgm + yaml) whose occupied[row, col] has row 0 at the BOTTOM."""
+    img = np.where(occupied, 0, 254).astype(np.uint8)[::-1]  # image row 0 is the top
+    if negate:
+        img = 255 - img
+    cv2.imwrite(str(folder / f"{name}.pgm"), img)
+    (folder / f"{name}.yaml").write_text(
+        f"image: {name}.pgm\nresolution: {resolution}\norigin: [{origin[0]}, {origin[1]}, {origin[2]}]\n"
+        f"negate: {negate}\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    return folder / f"{name}.yaml"
+
+
+def write_circle_track(folder: Path, radius: float = 4.0, width: float = 2.0, resolution: float = 0.05,
+                       n: int = 200, ccw: bool = True) -> tuple[Path, Path]:
+    """A ring track (map + raceline CSV in the x convention) centred at (6, 6)."""
+    size = int(12 / resolution)
+    c = (np.arange(size) + 0.5) * resolution
+    X, Y = np.meshgrid(c, c)
+    r = np.hypot(X - 6, Y - 6)
+    occupied = (r < radius - width / 2) | (r > radius + width / 2)
+    yaml_path = write_map(folder, occupied, resolution, name="ring")
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False) * (1 if ccw else -1)
+    x, y = 6 + radius * np.cos(t), 6 + radius * np.sin(t)
+    psi = t + (np.pi / 2 if ccw else -np.pi / 2)
+    s = radius * np.abs(t)
+    rows = np.column_stack([s, x, y, np.angle(np.exp(1j * psi)), np.full(n, 1 / radius), np.full(n, 2.0),
+                            np.zeros(n)])
+    csv = folder / "ring_raceline.csv"
+    np.savetxt(csv, rows, delimiter="; ", fmt="%.7f", header="s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2")
+    return yaml_path, csv

@@ -1,0 +1,149 @@
+"""The gymnasium env: API contract, determinism, episode logic, and zero-offset Pure Pursuit laps."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import pwl  # noqa: F401  (registers the env)
+from envs.path_env import PathPlanningEnv
+from helpers import write_circle_track
+
+
+def run(env, seed, policy=None):
+    obs, _ = env.reset(seed=seed)
+    done = False
+    while not done:
+        a = np.zeros(env.action_space.shape) if policy is None else policy(obs)
+        obs, r, term, trunc, info = env.step(a)
+        done = term or trunc
+    return info["episode_stats"]
+
+
+def test_gym_make_defaults_and_check_env():
+    env = gym.make("pwl/PathPlanning-v0")
+    assert env.observation_space.shape == (108 + 20 + 2,)
+    assert env.action_space.shape == (10,)
+    check_env(env.unwrapped, skip_render_check=True)
+    env_r = gym.make("pwl/PathPlanning-v0", render_mode="rgb_array")
+    env_r.reset(seed=0)
+    env_r.step(np.zeros(10))
+    img = env_r.render()
+    assert img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] == 3
+
+
+def test_observation_layout():
+    env = PathPlanningEnv()
+    obs, _ = env.reset(seed=3)
+    u = env
+    np.testing.assert_allclose(obs[:108], u.world.lidar.scan(u.model.x, u.model.y, u.model.theta), rtol=1e-6)
+    local = obs[108:128].reshape(10, 2)
+    np.testing.assert_allclose(local, u.local_horizon_path, atol=1e-5)
+    assert local[0, 0] == pytest.approx(0.0, abs=0.05)  # the horizon starts at the car
+    assert np.hypot(*np.diff(local, axis=0).T).sum() == pytest.approx(2.0, rel=0.02)  # 1 s at 2 m/s
+    np.testing.assert_allclose(obs[128:], [u.model.x, u.model.y], rtol=1e-6)
+    env2 = PathPlanningEnv({"env": {"observation": ["horizon_path"], "predict_time": 2.0}})
+    obs2, _ = env2.reset(seed=0)
+    assert obs2.shape == (20,)
+    assert np.hypot(*np.diff(obs2.reshape(10, 2), axis=0).T).sum() == pytest.approx(4.0, rel=0.02)
+
+
+def test_same_seed_same_episode_and_seeds_differ():
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3}})
+    o1, i1 = env.reset(seed=7)
+    o2, i2 = env.reset(seed=7)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(i1["obstacles"], i2["obstacles"])
+    _, i3 = env.reset(seed=8)
+    assert not np.allclose(i1["obstacles"], i3["obstacles"])
+    # unseeded resets continue the generator: a new layout each episode
+    _, i4 = env.reset()
+    _, i5 = env.reset()
+    assert not np.allclose(i4["obstacles"], i5["obstacles"])
+
+
+def test_reward_terms_and_action_checks():
+    env = PathPlanningEnv({"env": {"reward": {"offset_l1": 1.0}}})
+    env.reset(seed=0)
+    o = np.full(10, 0.05)
+    _, r, term, trunc, info = env.step(o)
+    t = info["reward_terms"]
+    assert t["survival"] == pytest.approx(10.0)  # 100 per simulated second, 10 substeps of 0.01 s
+    assert t["offset_l2"] == pytest.approx(-np.linalg.norm(o))
+    assert t["offset_l1"] == pytest.approx(-0.5)
+    assert r == pytest.approx(sum(t.values()))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(np.full(10, np.nan))
+    with pytest.raises(ValueError, match="10 offsets"):
+        env.step(np.zeros(3))
+    _, _, _, _, info = env.step(np.full(10, 50.0))  # clipped to max_offset
+    assert info["reward_terms"]["offset_l2"] == pytest.approx(-np.sqrt(10.0))
+
+
+def test_collision_terminates_with_penalty():
+    env = PathPlanningEnv()
+    env.reset(seed=0)
+    done, info = False, {}
+    for _ in range(200):  # hard left: into a wall
+        _, r, term, trunc, info = env.step(np.ones(10))
+        if term or trunc:
+            break
+    assert term and info["collided"]
+    assert info["reward_terms"]["collision"] == -1000.0
+    assert info["episode_stats"]["collided"] and not info["episode_stats"]["lap_completed"]
+
+
+def test_time_limit_truncates():
+    env = PathPlanningEnv({"env": {"time_limit_s": 1.0}})
+    env.reset(seed=0)
+    for k in range(10):
+        _, _, term, trunc, _ = env.step(np.zeros(10))
+    assert trunc and not term
+
+
+def test_zero_offset_pure_pursuit_laps_skir():
+    env = PathPlanningEnv()
+    stats = [run(env, seed) for seed in range(20)]
+    laps = sum(s["lap_completed"] for s in stats)
+    assert laps >= 19
+    assert np.mean([s["mean_cte_m"] for s in stats]) < 0.1
+    lap_times = [s["lap_time_s"] for s in stats if s["lap_completed"]]
+    assert np.mean(lap_times) == pytest.approx(env.ref.length / 2.0, rel=0.05)  # 2 m/s
+
+
+def test_obstacles_on_the_racing_line_are_real():
+    env = PathPlanningEnv({"obstacles": {"layout": "4obs"}})
+    stats = [run(env, seed) for seed in range(10)]
+    assert sum(s["collided"] for s in stats) >= 8
+    assert all(np.isfinite(s["min_clearance_m"]) for s in stats)
+
+
+def test_start_pose_never_on_an_obstacle():
+    env = PathPlanningEnv({"obstacles": {"layout": "4obs"}})
+    for seed in range(30):
+        env.reset(seed=seed)
+        assert not env.world.car_collides()
+        assert env.world.obstacle_clearance(near=np.inf) > 0.5
+
+
+def test_any_track_ring_both_directions(tmp_path):
+    for ccw in (True, False):
+        folder = tmp_path / ("ccw" if ccw else "cw")
+        folder.mkdir()
+        yaml_path, csv = write_circle_track(folder, ccw=ccw)
+        env = PathPlanningEnv({"track": {"map": str(yaml_path), "raceline": str(csv)}})
+        stats = [run(env, seed) for seed in range(3)]
+        assert all(s["lap_completed"] for s in stats)
+        assert np.mean([s["mean_cte_m"] for s in stats]) < 0.1
+
+
+def test_bad_config_errors():
+    with pytest.raises(Exception, match="planner_hz"):
+        PathPlanningEnv({"env": {"planner_hz": -1}})
+    with pytest.raises(Exception, match="whole number"):
+        PathPlanningEnv({"env": {"planner_hz": 30}})
+    with pytest.raises(Exception, match="bogus"):
+        PathPlanningEnv({"env": {"bogus": 1}})
+    with pytest.raises(Exception, match="allowed: none, random"):
+        PathPlanningEnv({"obstacles": {"layout": "7obs"}})
+    with pytest.raises(Exception, match="unknown controller"):
+        PathPlanningEnv({"controller": {"name": "nope"}})

@@ -1,0 +1,112 @@
+"""The runner: config validation (one-line errors, exit 2, nothing written), eval outputs, determinism."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from pwl.config import ConfigError, apply_override, load_experiment
+from pwl.run import main
+
+ROOT = Path(__file__).resolve().parent.parent
+QUICK = ROOT / "assets" / "experiments" / "quickstart.yaml"
+
+
+def write(tmp_path, data, name="exp.yaml"):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def base(tmp_path, **extra):
+    skir = ROOT / "assets" / "tracks" / "skir"
+    d = {"name": "t", "track": {"map": str(skir / "skir_map.yaml"), "raceline": str(skir / "skir_raceline.csv")},
+         "eval": {"episodes": 2, "video": False, "progress_bar": False}, "output": str(tmp_path / "out")}
+    for k, v in extra.items():
+        d.setdefault(k, {}).update(v) if isinstance(v, dict) else d.__setitem__(k, v)
+    return d
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"env": {"bogus": 1}}, "unknown key 'env.bogus'; allowed: planner_hz"),
+    ({"env": {"planner_hz": "fast"}}, "env.planner_hz"),
+    ({"controller": {"name": "nope"}}, "unknown controller 'nope'; allowed: "),
+    ({"controller": {"lookahead": -1}}, "lookahead"),
+    ({"agent": {"name": "nope"}}, "unknown agent 'nope'"),
+    ({"stages": ["nope"]}, "unknown stage 'nope'"),
+    ({"track": {"map": "/does/not/exist.yaml"}}, "track.map: file not found"),
+    ({"obstacles": {"layout": "9obs"}}, "allowed: none, random, 2obs"),
+    ({"obstacles": {"layout": "random"}}, "count"),
+    ({"zzz": 1}, "unknown key 'zzz'"),
+])
+def test_bad_configs_are_one_line_errors_and_write_nothing(tmp_path, capsys, change, message):
+    path = write(tmp_path, base(tmp_path, **change))
+    assert main([str(path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_exit_code_and_no_traceback(tmp_path):
+    path = write(tmp_path, base(tmp_path, env={"lidar_beams": 0}))
+    proc = subprocess.run([sys.executable, "-m", "pwl.run", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "env.lidar_beams" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_overrides_are_yaml_scalars(tmp_path):
+    d = {}
+    apply_override(d, "eval.video=false")
+    apply_override(d, "eval.episodes=3")
+    apply_override(d, "env.speed=1.5")
+    apply_override(d, "name=abc")
+    assert d == {"eval": {"video": False, "episodes": 3}, "env": {"speed": 1.5}, "name": "abc"}
+    with pytest.raises(ConfigError):
+        apply_override(d, "novalue")
+
+
+def test_paths_relative_to_yaml(tmp_path):
+    exp = load_experiment(QUICK)
+    assert exp.track.map == (ROOT / "assets" / "tracks" / "skir" / "skir_map.yaml").resolve()
+
+
+def test_eval_writes_results_and_is_deterministic(tmp_path):
+    for run in ("a", "b"):
+        path = write(tmp_path, {**base(tmp_path), "output": str(tmp_path / run),
+                                "obstacles": {"layout": "random", "count": 2},
+                                "eval": {"episodes": 3, "video": True, "save_steps": True, "progress_bar": False}})
+        assert main([str(path)]) == 0
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert (a / "episodes.csv").read_bytes() == (b / "episodes.csv").read_bytes()
+    df = pd.read_csv(a / "episodes.csv")
+    for col in ["episode", "seed", "track", "controller", "agent", "obstacles", "lap_completed", "collided",
+                "lap_time_s", "progress", "mean_cte_m", "max_cte_m", "mean_abs_offset_m", "min_clearance_m", "steps"]:
+        assert col in df.columns
+    assert len(df) == 3 and (df.obstacles == "random2").all()
+    cfg = yaml.safe_load((a / "config.yaml").read_text())
+    assert cfg["env"]["planner_hz"] == 10 and cfg["controller"]["lookahead"] == 0.8
+    assert (a / "episode_000.mp4").stat().st_size > 1000
+    assert len(list((a / "frames").glob("*.png"))) == 3
+    steps = pd.read_csv(a / "steps" / "000.csv")
+    assert len(steps) == df.steps[0] and "modified_path_x_9" in steps.columns
+
+
+def test_offline_render_matches_live(tmp_path):
+    import cv2
+
+    from pwl.render import main as render_main
+
+    path = write(tmp_path, {**base(tmp_path), "obstacles": {"layout": "2obs"},
+                            "eval": {"episodes": 1, "video": True, "save_steps": True, "frames": 2,
+                                     "progress_bar": False}})
+    assert main([str(path)]) == 0
+    out = tmp_path / "out"
+    assert render_main([str(out)]) == 0
+    live = sorted((out / "frames").glob("*.png"))
+    offline = sorted((out / "render" / "frames").glob("*.png"))
+    assert [p.name for p in live] == [p.name for p in offline] and live
+    for a, b in zip(live, offline):
+        assert (cv2.imread(str(a)) == cv2.imread(str(b))).all()

@@ -1,0 +1,136 @@
+"""Track loading: ROS maps -> walls, raceline/centerline CSVs -> waypoints, heading conventions."""
+import warnings
+
+import numpy as np
+import pytest
+
+from envs.track import (Track, TrackError, detect_psi_convention, load_map, load_waypoints, read_raceline_csv,
+                        wall_polygons, write_raceline_csv)
+from pwl.planning import wrap_angle
+from helpers import write_map
+
+
+def test_map_rectangle_gives_its_walls(tmp_path):
+    # A 40 x 20 px occupied block with its lower-left pixel at (col 30, row 10), 0.05 m/px, origin (-1, 2).
+    occ = np.zeros((60, 100), bool)
+    occ[10:30, 30:70] = True
+    m = load_map(write_map(tmp_path, occ, 0.05, origin=(-1.0, 2.0, 0.0)))
+    assert m.occupied.shape == (60, 100) and m.occupied[10, 30] and not m.occupied[9, 30]
+    polys = wall_polygons(m)
+    # the image border of free space is no wall; the block is one polygon with 4 corners
+    assert len(polys) == 1
+    p = polys[0]
+    assert len(p) == 4
+    xmin, ymin = -1.0 + 30 * 0.05, 2.0 + 10 * 0.05
+    xmax, ymax = -1.0 + 70 * 0.05, 2.0 + 30 * 0.05
+    np.testing.assert_allclose(p.min(axis=0), [xmin, ymin], atol=1e-9)
+    np.testing.assert_allclose(p.max(axis=0), [xmax, ymax], atol=1e-9)
+
+
+def test_map_negate_and_rows_flipped(tmp_path):
+    occ = np.zeros((20, 30), bool)
+    occ[0:5, :] = True  # bottom rows occupied
+    m = load_map(write_map(tmp_path, occ, negate=1))
+    assert m.occupied[0:5].all() and not m.occupied[5:].any()
+    # pixel (col 0, row 0) lower-left corner is the origin
+    np.testing.assert_allclose(m.pixel_to_world(np.array([0.0]), np.array([0.0]))[0], [0.0, 0.0])
+
+
+def test_map_errors(tmp_path):
+    with pytest.raises(TrackError, match="not found"):
+        load_map(tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    with pytest.raises(TrackError, match="cannot read map image"):
+        load_map(tmp_path / "bad.yaml")
+    (tmp_path / "bad2.yaml").write_text("image: x.pgm\n")
+    with pytest.raises(TrackError, match="resolution"):
+        load_map(tmp_path / "bad2.yaml")
+
+
+def test_skir_heading_matches_direction_of_travel(skir):
+    wp, meta = load_waypoints(skir / "skir_raceline.csv")
+    assert meta["psi_convention"] == "north"  # the skir file measures psi from +y
+    step = np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]
+    travel = np.arctan2(step[:, 1], step[:, 0])
+    # the heading at each waypoint points towards the next one (row order = loop direction)
+    assert np.max(np.abs(wrap_angle(wp[:, 3] - travel))) < 0.2
+    # and agrees with the file's psi + pi/2
+    raw = read_raceline_csv(skir / "skir_raceline.csv")[: len(wp)]
+    assert np.median(np.abs(wrap_angle(raw[:, 3] + np.pi / 2 - wp[:, 3]))) < 0.05
+    # skir is counter-clockwise: positive signed area and mostly positive curvature
+    x, y = wp[:, 0], wp[:, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0
+
+
+def test_x_convention_file_detected_and_same_geometry(skir, tmp_path):
+    """An F1TENTH-style conversion of the same raceline (psi from +x) loads to the same headings."""
+    raw = read_raceline_csv(skir / "skir_raceline.csv")
+    conv = raw.copy()
+    conv[:, 3] = wrap_angle(raw[:, 3] + np.pi / 2)
+    path = tmp_path / "x_conv.csv"
+    np.savetxt(path, conv, delimiter="; ", fmt="%.7f", header="s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2")
+    a, meta_a = load_waypoints(skir / "skir_raceline.csv")
+    b, meta_b = load_waypoints(path)
+    assert meta_b["psi_convention"] == "x"
+    np.testing.assert_allclose(a, b)
+
+
+def test_unknown_psi_convention_warns(skir, tmp_path):
+    raw = read_raceline_csv(skir / "skir_raceline.csv")
+    raw[:, 3] = np.random.default_rng(0).uniform(-np.pi, np.pi, len(raw))
+    path = tmp_path / "junk_psi.csv"
+    np.savetxt(path, raw, delimiter="; ", fmt="%.7f")
+    with pytest.warns(UserWarning, match="neither"):
+        wp, meta = load_waypoints(path)
+    assert meta["psi_convention"] == "unknown"
+
+
+def test_reversed_file_drives_the_other_way(skir, tmp_path):
+    raw = read_raceline_csv(skir / "skir_raceline.csv")[:-1][::-1].copy()
+    raw[:, 3] = wrap_angle(raw[:, 3] + np.pi)
+    path = tmp_path / "rev.csv"
+    np.savetxt(path, raw, delimiter="; ", fmt="%.7f")
+    fwd, _ = load_waypoints(skir / "skir_raceline.csv")
+    rev, meta = load_waypoints(path)
+    assert meta["psi_convention"] == "north"
+    np.testing.assert_allclose(wrap_angle(rev[::-1, 3] - fwd[:, 3] - np.pi), 0, atol=0.05)
+
+
+def test_centerline_loader(skir):
+    wp, meta = load_waypoints(skir / "skir_centerline.csv")
+    assert meta["format"] == "centerline" and meta["widths"].shape == (len(wp), 2)
+    step = np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]
+    travel = np.arctan2(step[:, 1], step[:, 0])
+    assert np.median(np.abs(wrap_angle(wp[:, 3] - travel))) < 0.3
+    assert np.all(wp[:, 2] == 2.0)
+
+
+def test_malformed_waypoint_files(tmp_path):
+    p = tmp_path / "short.csv"
+    p.write_text("# s_m; x_m; y_m\n0; 1; 2\n1; 2; 3\n")
+    with pytest.raises(TrackError, match="expected 7 columns"):
+        load_waypoints(p)
+    p.write_text("1,2,3,4\n")
+    with pytest.raises(TrackError, match="at least 4"):
+        load_waypoints(p)
+    p.write_text("a;b;c\n")
+    with pytest.raises(TrackError):
+        load_waypoints(p)
+    with pytest.raises(TrackError, match="not found"):
+        load_waypoints(tmp_path / "missing.csv")
+
+
+def test_raceline_csv_round_trip(skir, tmp_path):
+    wp, _ = load_waypoints(skir / "skir_raceline.csv")
+    out = tmp_path / "rt.csv"
+    write_raceline_csv(out, wp)
+    back, meta = load_waypoints(out)
+    assert meta["psi_convention"] == "north"
+    np.testing.assert_allclose(back, wp, atol=1e-6)
+
+
+def test_skir_track_loads(skir):
+    t = Track.load(map=skir / "skir_map.yaml", raceline=skir / "skir_raceline.csv")
+    assert t.name == "skir" and 30 < t.length < 32
+    # simplified contours: a few hundred segments at most
+    assert 3 <= sum(len(w) for w in t.walls) < 500

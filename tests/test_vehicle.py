@@ -1,0 +1,60 @@
+"""Bicycle model against closed forms."""
+import math
+
+import numpy as np
+import pytest
+
+from envs.vehicle import BicycleModel
+from pwl.interfaces import VehicleParams
+
+
+def test_constant_steering_drives_circle_of_radius_L_over_tan_delta():
+    p = VehicleParams()
+    m = BicycleModel(p, dt=0.01)
+    delta = 0.3
+    m.reset(0.0, 0.0, 0.0, v=2.0, steer=delta)
+    R = p.wheelbase / math.tan(delta)
+    centre = np.array([0.0, R])  # left turn from the origin heading +x
+    for _ in range(1000):
+        m.step(delta, 2.0)
+        assert math.hypot(m.x - centre[0], m.y - centre[1]) == pytest.approx(R, abs=1e-6)
+    # 10 s at 2 m/s: heading advanced by v t / R
+    assert math.cos(m.theta) == pytest.approx(math.cos(20.0 / R), abs=1e-6)
+
+
+def test_straight_line_and_speed_limits():
+    p = VehicleParams()
+    m = BicycleModel(p, dt=0.01)
+    m.reset(1.0, 2.0, math.pi / 2, v=0.0)
+    for _ in range(200):
+        m.step(0.0, 2.0)
+    assert m.v == pytest.approx(2.0)
+    assert m.x == pytest.approx(1.0, abs=1e-12)
+    # acceleration limit: from rest, speed after 0.1 s <= a_max * 0.1
+    m.reset(0, 0, 0, v=0.0)
+    for _ in range(10):
+        m.step(0.0, 20.0)
+    assert m.v <= p.max_accel * 0.1 + 1e-9
+    m.reset(0, 0, 0, v=0.0)
+    for _ in range(1000):
+        m.step(0.0, 100.0)
+    assert m.v == pytest.approx(p.v_max)
+
+
+def test_steering_rate_and_angle_limits():
+    p = VehicleParams()
+    m = BicycleModel(p, dt=0.01)
+    m.reset(0, 0, 0, v=1.0)
+    m.step(1.0, 1.0)
+    assert m.steer == pytest.approx(p.max_steer_rate * 0.01)
+    for _ in range(100):
+        m.step(1.0, 1.0)
+    assert m.steer == pytest.approx(p.max_steer)
+
+
+def test_heading_wraps():
+    m = BicycleModel(dt=0.01)
+    m.reset(0, 0, math.pi - 1e-3, v=2.0, steer=0.4)
+    for _ in range(50):
+        m.step(0.4, 2.0)
+        assert -math.pi < m.theta <= math.pi
