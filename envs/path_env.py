@@ -57,6 +57,9 @@ class PathPlanningEnv(gym.Env):
         self._renderer = None
         # Keep a drawable snapshot of each planning step (rendering, steps CSVs); off for training.
         self.record_frames = render_mode is not None
+        # Keep the rear-axle positions of every substep of the last step (demonstration labels).
+        self.record_trajectory = False
+        self.trajectory: list[tuple[float, float]] = []
         self._frame: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ set-up helpers
@@ -158,12 +161,15 @@ class PathPlanningEnv(gym.Env):
         model, world, controller = self.model, self.world, self.controller
         have_obstacles = len(world.obstacles) > 0
         survived, collided = 0, False
+        trajectory = self.trajectory = [] if self.record_trajectory else None
         for k in range(self.substeps):
             steer, speed = controller.control(model.state)
             if k == 0 and self.record_frames:
                 self._frame = self._snapshot(o, modified)
             model.step(steer, speed)
             world.set_car_pose(model.x, model.y, model.theta)
+            if trajectory is not None:
+                trajectory.append((model.x, model.y))
             if world.car_collides():
                 collided = True
                 break

@@ -47,3 +47,7 @@ def eval_stage(exp, ctx: RunContext) -> None:
 
 
 eval_stage.Params = EvalStageParams
+
+
+# Stages defined next to their algorithms register themselves on import.
+from agents import bc as _bc  # noqa: E402,F401

@@ -1,0 +1,322 @@
+"""Behavioral Cloning for path tracking (paper eq. 5): demonstrations (`collect`) and training (`bc`).
+
+collect: the expert (the configured controller tracking the raceline, offsets 0) drives from
+         seeded random starts; DART-style noise perturbs the executed steering so off-nominal
+         states are visited. Each planning step records the policy observation and two labels:
+           zero         eq. 5b: the expert tracks the waypoints, its offsets are 0
+           expert_path  eq. 5a: offsets that move the horizon path onto the path the car actually
+                        drove over the next predict_time (the expert's own tracking error)
+bc:      supervised regression of the actor (the PPO actor, 4 x 256 tanh) onto a label set,
+         L1 by default, Adam, minibatches; the budget is counted in training samples.
+"""
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
+import pydantic
+import torch
+from tqdm import tqdm
+
+from agents.networks import Actor
+from agents.policy import CheckpointError, check_obs_spec, save_policy
+from pwl.interfaces import Controller, StrictModel
+from pwl.planning import lateral_offsets
+from pwl.registry import register
+from pwl.results import CsvLog, atomic_write_bytes
+
+DATASET_FORMAT = "pwl-demos/1"
+
+
+# --------------------------------------------------------------------------- demonstrations
+
+
+class NoisyController(Controller):
+    """Wraps the expert: adds Gaussian steering noise, redrawn every planning step (DART).
+
+    The label is the expert's intention (offsets 0 / the path it is steering for); the noise only
+    decides which states get visited.
+    """
+
+    def __init__(self, expert: Controller, rng: np.random.Generator, steer_std: float):
+        self.expert, self.rng, self.steer_std = expert, rng, float(steer_std)
+        self.noise = 0.0
+
+    @property
+    def debug(self):
+        return self.expert.debug
+
+    @property
+    def stats(self):
+        return self.expert.stats
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def set_path(self, path: np.ndarray) -> None:
+        self.expert.set_path(path)
+        self.noise = float(self.rng.normal(0.0, self.steer_std)) if self.steer_std > 0 else 0.0
+
+    def control(self, state) -> tuple[float, float]:
+        steer, speed = self.expert.control(state)
+        return steer + self.noise, speed
+
+
+class CollectParams(StrictModel):
+    """Stage `collect`: expert demonstrations."""
+
+    steps: int = pydantic.Field(20_000, ge=10, description="planning steps of demonstrations")
+    steer_noise: float = pydantic.Field(0.05, ge=0, description="DART steering noise std [rad]")
+    noise_fraction: float = pydantic.Field(0.8, ge=0, le=1, description="share of episodes with noise")
+    max_episode_steps: Optional[int] = pydantic.Field(None, ge=1, description="cut episodes (default: a lap)")
+    progress_bar: bool = True
+
+
+def dataset_meta(exp, env) -> dict[str, Any]:
+    """What a dataset was collected with; `bc` refuses a dataset that does not fit its env."""
+    return {"format": DATASET_FORMAT, "controller": exp.controller.name, "track": env.track.name,
+            "predict_time": exp.env.predict_time, "horizon": exp.env.horizon, "seed": exp.seed,
+            "obs_spec": env.obs_spec}
+
+
+def collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
+    """Roll out the noisy expert; returns obs, expert_path labels and their validity mask."""
+    rng = np.random.default_rng(seed)
+    expert = env.controller
+    noisy = NoisyController(expert, rng, params.steer_noise)
+    env.record_trajectory = True
+    H = env.horizon_points
+    future = int(round(exp.env.predict_time * exp.env.planner_hz))  # planning steps in predict_time
+    obs_all, lab_all, ok_all = [], [], []
+    bar = tqdm(total=params.steps, desc="collect", unit="step", disable=not params.progress_bar, dynamic_ncols=True)
+    episode = 0
+    try:
+        while sum(len(o) for o in obs_all) < params.steps:
+            env.controller = noisy if rng.random() < params.noise_fraction else expert
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            obs_ep, horizons, traj = [], [], [[(env.model.x, env.model.y)]]
+            done, k = False, 0
+            while not done:
+                obs_ep.append(obs)
+                horizons.append(env.horizon_path.copy())
+                obs, _, term, trunc, _ = env.step(np.zeros(H))
+                traj.append(env.trajectory)
+                k += 1
+                done = term or trunc or (params.max_episode_steps is not None and k >= params.max_episode_steps)
+            labels, valid = expert_path_labels(horizons, traj, future)
+            obs_all.append(np.asarray(obs_ep, dtype=np.float32))
+            lab_all.append(labels.astype(np.float32))
+            ok_all.append(valid)
+            bar.update(len(obs_ep))
+            episode += 1
+    finally:
+        env.controller = expert
+        env.record_trajectory = False
+        bar.close()
+    n = params.steps
+    return {"obs": np.concatenate(obs_all)[:n], "expert_path": np.concatenate(lab_all)[:n],
+            "expert_path_valid": np.concatenate(ok_all)[:n], "episodes": np.array(episode)}
+
+
+def expert_path_labels(horizons: list[np.ndarray], traj: list[list[tuple[float, float]]],
+                       future: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (steps, H) of each horizon path to the path driven over the next `future` steps.
+
+    `traj[0]` is the start pose and `traj[k + 1]` the substep positions driven during step k.
+    A label is valid when its whole future window was driven (not cut by the episode's end).
+    """
+    points = np.array([p for seg in traj for p in seg], dtype=float)
+    ends = np.cumsum([len(seg) for seg in traj])  # points up to and including traj[k]
+    last = len(traj) - 1
+    labels = np.zeros((len(horizons), horizons[0].shape[0]))
+    valid = np.zeros(len(horizons), dtype=bool)
+    for k, horizon in enumerate(horizons):
+        driven = points[ends[k] - 1: ends[min(k + future, last)]]  # from the pose at step k on
+        valid[k] = k + future <= last and len(driven) >= 2
+        if len(driven) >= 2:
+            labels[k] = lateral_offsets(horizon, driven)
+    return labels, valid
+
+
+def save_dataset(path: Path, data: dict[str, np.ndarray], meta: dict) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, meta=np.array(json.dumps(meta)), **data)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_dataset(path: Path, expect: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and metadata; with `expect`, every metadata entry but the seed must match."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"dataset not found: {path}")
+    with np.load(path, allow_pickle=False) as z:
+        if "meta" not in z:
+            raise CheckpointError(f"{path}: not a pwl demonstration dataset")
+        meta = json.loads(str(z["meta"]))
+        data = {k: z[k] for k in z.files if k != "meta"}
+    if meta.get("format") != DATASET_FORMAT:
+        raise CheckpointError(f"{path}: dataset format {meta.get('format')!r}, expected {DATASET_FORMAT}")
+    if expect is not None:
+        check_obs_spec(meta["obs_spec"], expect["obs_spec"], f"dataset {path}")
+        diff = [f"{k}: dataset {meta.get(k)!r}, experiment {expect[k]!r}"
+                for k in ("controller", "track", "predict_time", "horizon") if meta.get(k) != expect[k]]
+        if diff:
+            raise CheckpointError(f"dataset {path} was collected differently ({'; '.join(diff)})")
+    return data, meta
+
+
+@register("stage", "collect")
+def collect_stage(exp, ctx) -> None:
+    params = CollectParams(**exp.stage_params("collect"))
+    env = ctx.make_env(exp)
+    t0 = time.perf_counter()
+    data = collect(exp, env, params, seed=exp.seed)
+    path = ctx.out_dir / "demos.npz"
+    save_dataset(path, data, {**dataset_meta(exp, env), "steer_noise": params.steer_noise,
+                              "noise_fraction": params.noise_fraction})
+    ctx.dataset = path
+    print(f"collect: {len(data['obs'])} samples from {int(data['episodes'])} episodes in "
+          f"{time.perf_counter() - t0:.1f} s -> {path}")
+
+
+collect_stage.Params = CollectParams
+collect_stage.produces = ("dataset",)
+
+
+# --------------------------------------------------------------------------- training
+
+
+class BCParams(StrictModel):
+    """Stage `bc`: supervised training of the actor on demonstrations."""
+
+    samples: int = pydantic.Field(1_000_000, ge=1, description="training samples (the paper's timesteps)")
+    target: Literal["zero", "expert_path"] = "zero"
+    loss: Literal["l1", "l2"] = "l1"
+    lr: float = pydantic.Field(3e-4, gt=0)
+    lr_anneal: bool = pydantic.Field(True, description="decay the learning rate linearly to 0")
+    batch_size: int = pydantic.Field(256, ge=1)
+    val_fraction: float = pydantic.Field(0.1, ge=0, lt=1)
+    eval_every: int = pydantic.Field(100_000, ge=1, description="samples between closed-loop evaluations")
+    eval_episodes: int = pydantic.Field(3, ge=0)
+    dataset: Optional[Path] = None  # default: the preceding collect stage's demos.npz
+    init_out_std: float = pydantic.Field(1.0, gt=0, description="output-layer init scale (1: random offsets)")
+    progress_bar: bool = True
+
+
+def closed_loop_eval(env, actor: Actor, episodes: int, seed: int) -> dict[str, float]:
+    """Mean return, lap rate and CTE of the deterministic policy from seeded random starts."""
+    if episodes == 0:
+        return {"eval_return": float("nan"), "eval_lap_rate": float("nan"), "eval_mean_cte_m": float("nan")}
+    returns, laps, ctes = [], [], []
+    actor.eval()
+    with torch.no_grad():
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=seed + ep)
+            total, done = 0.0, False
+            while not done:
+                action = actor(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+                obs, r, term, trunc, info = env.step(action)
+                total += r
+                done = term or trunc
+            returns.append(total)
+            laps.append(info["episode_stats"]["lap_completed"])
+            ctes.append(info["episode_stats"]["mean_cte_m"])
+    actor.train()
+    return {"eval_return": float(np.mean(returns)), "eval_lap_rate": float(np.mean(laps)),
+            "eval_mean_cte_m": float(np.mean(ctes))}
+
+
+def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams, generator: torch.Generator,
+             env=None, eval_seed: int = 0, log: CsvLog | None = None) -> list[dict[str, float]]:
+    """Minibatch regression of actor(obs) onto labels for `params.samples` samples."""
+    n = len(obs)
+    perm = torch.randperm(n, generator=generator)
+    n_val = int(round(params.val_fraction * n)) if n > 10 else 0
+    val_idx, train_idx = perm[:n_val], perm[n_val:]
+    X = torch.as_tensor(obs, dtype=torch.float32)
+    Y = torch.as_tensor(labels, dtype=torch.float32)
+    mean, std = X[train_idx].mean(0), X[train_idx].std(0)
+    actor.norm.set(mean.numpy(), std.numpy())
+    opt = torch.optim.Adam([p for name, p in actor.named_parameters() if name != "log_std"], lr=params.lr)
+    loss_fn = torch.nn.functional.l1_loss if params.loss == "l1" else torch.nn.functional.mse_loss
+    rows: list[dict[str, float]] = []
+    seen, next_eval, t0 = 0, params.eval_every, time.perf_counter()
+    running, count = 0.0, 0
+    bar = tqdm(total=params.samples, desc="bc", unit="sample", unit_scale=True, disable=not params.progress_bar,
+               dynamic_ncols=True)
+
+    def report():
+        val = float("nan")
+        if n_val:
+            with torch.no_grad():
+                val = float(loss_fn(actor(X[val_idx]), Y[val_idx]))
+        row = {"samples": seen, "loss": running / max(count, 1), "val_loss": val,
+               **(closed_loop_eval(env, actor, params.eval_episodes, eval_seed) if env is not None else {}),
+               "wall_time_s": time.perf_counter() - t0}
+        rows.append(row)
+        if log is not None:
+            log.write(row)
+        bar.set_postfix(loss=f"{row['loss']:.4f}", val=f"{val:.4f}", laps=row.get("eval_lap_rate", ""))
+
+    order = train_idx[torch.randperm(len(train_idx), generator=generator)]
+    pos = 0
+    while seen < params.samples:
+        if pos >= len(order):
+            order, pos = train_idx[torch.randperm(len(train_idx), generator=generator)], 0
+        idx = order[pos:pos + params.batch_size]
+        pos += len(idx)
+        if params.lr_anneal:  # small residual offsets need a small final step size
+            opt.param_groups[0]["lr"] = params.lr * max(1.0 - seen / params.samples, 0.02)
+        loss = loss_fn(actor(X[idx]), Y[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        seen += len(idx)
+        running += loss.item() * len(idx)
+        count += len(idx)
+        bar.update(len(idx))
+        if seen >= next_eval or seen >= params.samples:
+            running /= max(count, 1)
+            count = 1
+            report()
+            running, count = 0.0, 0
+            next_eval += params.eval_every
+    bar.close()
+    return rows
+
+
+@register("stage", "bc")
+def bc_stage(exp, ctx) -> None:
+    params = BCParams(**exp.stage_params("bc"))
+    env = ctx.make_env(exp)
+    dataset = params.dataset or ctx.dataset
+    if dataset is None:
+        raise CheckpointError("stage bc needs demonstrations: run `collect` first or set train.bc.dataset")
+    data, meta = load_dataset(dataset, expect=dataset_meta(exp, env))
+    obs = data["obs"]
+    if params.target == "zero":
+        labels = np.zeros((len(obs), env.action_space.shape[0]), dtype=np.float32)
+    else:
+        keep = data["expert_path_valid"]
+        obs, labels = obs[keep], data["expert_path"][keep]
+    torch.manual_seed(exp.seed)
+    generator = torch.Generator().manual_seed(exp.seed)
+    actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
+    with CsvLog(ctx.out_dir / "train.csv", ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
+                                           "eval_mean_cte_m", "wall_time_s"]) as log:
+        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=log)
+    path = ctx.out_dir / "policy.pt"
+    save_policy(path, actor, env.obs_spec, "bc", exp.model_dump(mode="json"),
+                target=params.target, dataset_meta=json.dumps(meta))
+    ctx.checkpoint = path
+    last = rows[-1]
+    print(f"bc: {last['samples']} samples, loss {last['loss']:.4f}, val {last['val_loss']:.4f}, "
+          f"lap rate {last.get('eval_lap_rate', float('nan')):.2f} in {last['wall_time_s']:.1f} s -> {path}")
+
+
+bc_stage.Params = BCParams
+bc_stage.produces = ("checkpoint",)

@@ -1,0 +1,77 @@
+"""Networks shared by BC and PPO: 4 x 256 tanh MLPs (paper §III-A), observation normalisation.
+
+The BC actor and the PPO actor are the same `Actor`, so a BC checkpoint initialises PPO directly.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def layer_init(layer: nn.Linear, std: float = math.sqrt(2.0), bias: float = 0.0) -> nn.Linear:
+    """Orthogonal weights, constant bias (CleanRL's initialisation)."""
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+def mlp(inp: int, out: int, hidden: int = 256, layers: int = 4, out_std: float = 1.0) -> nn.Sequential:
+    """`layers` hidden tanh layers of `hidden` units, then a linear output."""
+    mods: list[nn.Module] = []
+    size = inp
+    for _ in range(layers):
+        mods += [layer_init(nn.Linear(size, hidden)), nn.Tanh()]
+        size = hidden
+    mods.append(layer_init(nn.Linear(size, out), std=out_std))
+    return nn.Sequential(*mods)
+
+
+class ObsNorm(nn.Module):
+    """Fixed affine observation normalisation (mean, std) stored with the weights."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def set(self, mean: np.ndarray, std: np.ndarray, min_std: float = 1e-3) -> None:
+        self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.std.copy_(torch.as_tensor(np.maximum(std, min_std), dtype=torch.float32))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.mean) / self.std
+
+
+class Actor(nn.Module):
+    """Observation -> mean offsets (metres), plus a state-independent log-std for PPO."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layers: int = 4, log_std: float = -1.0,
+                 out_std: float = 0.01):
+        """`out_std` scales the output layer's initial weights: 0.01 starts PPO near zero offsets
+        (CleanRL); BC starts from 1.0, a policy whose offsets are random, as in the paper."""
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden, self.layers = obs_dim, act_dim, hidden, layers
+        self.norm = ObsNorm(obs_dim)
+        self.net = mlp(obs_dim, act_dim, hidden, layers, out_std=out_std)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(obs))
+
+    def arch(self) -> dict:
+        return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
+
+
+class Critic(nn.Module):
+    """Observation -> state value; normalises with the actor's statistics."""
+
+    def __init__(self, obs_dim: int, hidden: int = 256, layers: int = 4):
+        super().__init__()
+        self.norm = ObsNorm(obs_dim)
+        self.net = mlp(obs_dim, 1, hidden, layers, out_std=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(obs)).squeeze(-1)

@@ -1,0 +1,106 @@
+"""Policy checkpoints (`policy.pt`) and the agents that evaluate them (`bc`, `ppo`).
+
+A checkpoint holds the actor's weights (observation normalisation included), its architecture,
+the obs spec of the env it was trained on and the experiment config. Loading it on an env with
+another obs spec is an error that says which entries differ.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+
+from agents.networks import Actor
+from pwl.interfaces import Agent, StrictModel
+from pwl.registry import register
+from pwl.results import atomic_write_bytes
+
+FORMAT = "pwl-policy/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, not a pwl policy, or does not fit the env."""
+
+
+def save_policy(path: str | Path, actor: Actor, obs_spec: dict, algo: str, config: dict | None = None,
+                **extra: Any) -> None:
+    """Write `policy.pt` atomically (CPU tensors, loadable with weights_only=True)."""
+    state = {k: v.detach().cpu() for k, v in actor.state_dict().items()}
+    blob = {"format": FORMAT, "algo": algo, "arch": actor.arch(), "actor": state, "obs_spec": dict(obs_spec),
+            "config": config or {}, **extra}
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def check_obs_spec(saved: dict, current: dict, source: str = "checkpoint") -> None:
+    """Raise CheckpointError naming every entry where the two obs specs differ."""
+    keys = sorted(set(saved) | set(current))
+    diff = [f"{k}: trained {saved.get(k)!r}, env {current.get(k)!r}" for k in keys if saved.get(k) != current.get(k)]
+    if diff:
+        raise CheckpointError(f"{source} does not match this env's observation/action spec ({'; '.join(diff)})")
+
+
+def load_policy(path: str | Path, obs_spec: dict | None = None) -> tuple[Actor, dict]:
+    """Actor (eval mode, CPU) and the raw checkpoint dict; checks the obs spec if given."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (torch raises many kinds on a bad file)
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({e.__class__.__name__})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a pwl policy checkpoint (format {FORMAT})")
+    if obs_spec is not None:
+        check_obs_spec(blob["obs_spec"], obs_spec, str(path))
+    arch = blob["arch"]
+    actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
+    actor.load_state_dict(blob["actor"])
+    actor.eval()
+    return actor, blob
+
+
+class PolicyParams(StrictModel):
+    checkpoint: Optional[Path] = None
+
+
+class PolicyAgent(Agent):
+    """Offsets from a trained actor: its mean (deterministic) or a sample from N(mean, exp(log_std))."""
+
+    Params = PolicyParams
+
+    def __init__(self, obs_spec: dict, action_dim: int, seed: int = 0, **params: Any):
+        super().__init__(obs_spec, action_dim, **params)
+        if self.params.checkpoint is None:
+            raise CheckpointError(f"agent {self.name!r} needs agent.checkpoint (a policy.pt)")
+        self.actor, self.blob = load_policy(self.params.checkpoint, obs_spec)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    name = "policy"
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        mean = self.actor(x)[0]
+        if not deterministic:
+            std = self.actor.log_std.exp()
+            mean = mean + std * torch.randn(mean.shape, generator=self.generator)
+        return mean.numpy().astype(np.float64)
+
+
+@register("agent", "bc")
+class BCAgent(PolicyAgent):
+    """A Behavioral Cloning policy (stage `bc` writes it)."""
+
+    name = "bc"
+
+
+@register("agent", "ppo")
+class PPOAgent(PolicyAgent):
+    """A PPO policy (stage `ppo` writes it)."""
+
+    name = "ppo"
