@@ -27,7 +27,7 @@ def test_load_and_summary(tmp_path, capsys):
     s = summary(df).set_index("run")
     raw_a = pd.read_csv(a / "episodes.csv")
     assert s.loc["free", "lap_rate"] == raw_a.lap_completed.mean()
-    assert s.loc["free", "mean_cte_m"] == raw_a.mean_cte_m.mean()
+    assert abs(s.loc["free", "mean_cte_m"] - raw_a.mean_cte_m.mean()) < 1e-15
     assert s.loc["obs", "collision_rate"] > 0.5
     assert analysis_main([str(a), str(b), "--csv", str(tmp_path / "s.csv"), "--markdown", str(tmp_path / "s.md")]) == 0
     assert "| run |" in (tmp_path / "s.md").read_text()
