@@ -153,6 +153,40 @@ def _resolve_paths(data: dict, base: Path) -> None:
 
 def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Experiment:
     """Read, override, resolve and validate an experiment file (ConfigError on any problem)."""
+    exps = load_experiments(path, overrides)
+    if len(exps) != 1:
+        raise ConfigError(f"{path}: has a sweep of {len(exps)} variants; use load_experiments")
+    return exps[0]
+
+
+def load_experiments(path: str | Path, overrides: list[str] | None = None) -> list[Experiment]:
+    """Like `load_experiment`, expanding an optional top-level `sweep:` into one experiment per variant.
+
+    `sweep: {controller.name: [pure_pursuit, mpc]}` runs the file once per value (the Cartesian
+    product over several keys), each into `<output>/<value>[_<value>...]`, all validated first.
+    """
+    data, path = _read(path, overrides)
+    sweep = data.pop("sweep", None)
+    if sweep is None:
+        return [validate(data, source=str(path))]
+    if not isinstance(sweep, dict) or not sweep or not all(isinstance(v, list) and v for v in sweep.values()):
+        raise ConfigError(f"{path}: sweep must map dotted keys to non-empty lists of values")
+    import itertools
+
+    base_out = Path(data.get("output") or Path("results") / data["name"])
+    exps = []
+    for combo in itertools.product(*sweep.values()):
+        variant = copy.deepcopy(data)
+        for key, value in zip(sweep, combo):
+            apply_override(variant, f"{key}={yaml.safe_dump(value, default_flow_style=True).strip()}")
+        label = "_".join(str(v) for v in combo)
+        variant["output"] = str(base_out / label)
+        variant["name"] = f"{data['name']}-{label}"
+        exps.append(validate(variant, source=f"{path} (sweep {label})"))
+    return exps
+
+
+def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"experiment file not found: {path}")
@@ -171,7 +205,7 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     for assignment in overrides or []:
         apply_override(data, assignment)
     _resolve_paths(data, path.parent.resolve())
-    return validate(data, source=str(path))
+    return data, path
 
 
 def validate(data: dict, source: str = "config") -> Experiment:

@@ -12,7 +12,7 @@ from pathlib import Path
 import pwl
 from envs.track import TrackError
 from pwl import registry
-from pwl.config import ConfigError, Experiment, load_experiment
+from pwl.config import ConfigError, Experiment, load_experiments
 from pwl.results import write_yaml
 from pwl.stages import RunContext
 
@@ -52,12 +52,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="override a config value, e.g. --set eval.episodes=3 (repeatable)")
     args = parser.parse_args(argv)
     try:
-        exp = load_experiment(args.experiment, args.overrides)
-        ctx = prepare(exp)
+        runs = [(exp, prepare(exp)) for exp in load_experiments(args.experiment, args.overrides)]
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2
+    for exp, ctx in runs:
+        code = run_experiment(exp, ctx)
+        if code:
+            return code
+    return 0
 
+
+def run_experiment(exp: Experiment, ctx: RunContext) -> int:
+    """Run the stages of one validated experiment; 130 if interrupted."""
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     write_yaml(ctx.out_dir / "config.yaml", resolved_config(exp, ctx))
     start = time.perf_counter()

@@ -110,3 +110,17 @@ def test_offline_render_matches_live(tmp_path):
     assert [p.name for p in live] == [p.name for p in offline] and live
     for a, b in zip(live, offline):
         assert (cv2.imread(str(a)) == cv2.imread(str(b))).all()
+
+
+def test_sweep_runs_every_variant_and_validates_all_first(tmp_path, capsys):
+    d = {**base(tmp_path), "sweep": {"controller.name": ["pure_pursuit", "stanley"], "env.speed": [1.5, 2.0]},
+         "eval": {"episodes": 1, "video": False, "progress_bar": False}}
+    assert main([str(write(tmp_path, d))]) == 0
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["pure_pursuit_1.5", "pure_pursuit_2.0", "stanley_1.5",
+                                                     "stanley_2.0"]
+    cfg = yaml.safe_load((out / "stanley_1.5" / "config.yaml").read_text())
+    assert cfg["controller"]["name"] == "stanley" and cfg["env"]["speed"] == 1.5
+    bad = {**d, "output": str(tmp_path / "bad"), "sweep": {"controller.name": ["pure_pursuit", "nope"]}}
+    assert main([str(write(tmp_path, bad, "bad.yaml"))]) == 2
+    assert "sweep nope" in capsys.readouterr().err and not (tmp_path / "bad").exists()
