@@ -44,13 +44,11 @@ class Polyline:
         d = np.diff(xy, axis=0)
         seg_len = np.hypot(d[:, 0], d[:, 1])
         seg_heading = np.arctan2(d[:, 1], d[:, 0])
-        heading = np.empty(len(path))
-        heading[0], heading[-1] = seg_heading[0], seg_heading[-1]
-        heading[1:-1] = np.arctan2(*(xy[2:] - xy[:-2])[:, ::-1].T)
-        heading = np.unwrap(heading)
+        chord = np.vstack([d[:1], xy[2:] - xy[:-2], d[-1:]])  # central differences inside
+        heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
         kappa = np.zeros(len(path))
         if len(path) > 2:  # turning angle at a vertex over the mean length of its two segments
-            turn = np.angle(np.exp(1j * np.diff(seg_heading)))
+            turn = (np.diff(seg_heading) + math.pi) % (2.0 * math.pi) - math.pi
             kappa[1:-1] = turn / (0.5 * (seg_len[:-1] + seg_len[1:]))
             kappa[0], kappa[-1] = kappa[1], kappa[-2]
 

@@ -102,26 +102,31 @@ def closed_loop_lap(controller: Controller, waypoints: np.ndarray | None = None,
                 solved=np.array(solved))
 
 
-def bench_controllers(speed: float = 2.0) -> dict:
+def bench_controllers(speed: float = 2.0, repeats: int = 3) -> dict:
     """Per-controller cost and tracking on one skir lap at `speed` m/s.
 
     MPC: median/p95 of the control() calls that solved (reference + QP update + OSQP solve);
-    the others: median control() call. Also the lap's mean/max cross-track error.
+    the others: median control() call, all in microseconds. The laps are deterministic, so each
+    call's time is the minimum over `repeats` identical laps: a call preempted by the scheduler
+    (a 4 ms tick on shared cores) says nothing about the controller. Also the mean/max
+    cross-track error of the lap.
     """
     from pwl.registry import make
 
     out: dict = {}
     for name in ("pure_pursuit", "stanley", "lqr", "mpc"):
         controller = make("controller", name, speed=speed)
-        closed_loop_lap(controller)  # warm-up: caches, allocator, branch predictors
-        lap = closed_loop_lap(controller)
+        closed_loop_lap(controller)  # warm-up: gain caches, allocator
+        laps = [closed_loop_lap(controller) for _ in range(repeats)]
+        lap = laps[0]
+        call_us = np.min([run["control_us"] for run in laps], axis=0)
         if name == "mpc":
-            solve_us = lap["control_us"][lap["solved"]]
+            solve_us = call_us[lap["solved"]]
             out["mpc_solve_us_median"] = float(np.median(solve_us))
             out["mpc_solve_us_p95"] = float(np.percentile(solve_us, 95))
             out["mpc_fallbacks"] = int(controller.stats["mpc_fallbacks"])
         else:
-            out[f"{name}_step_us"] = float(np.median(lap["control_us"]))
+            out[f"{name}_step_us"] = float(np.median(call_us))
         out[f"{name}_cte_mean_m"] = lap["cte_mean"]
         out[f"{name}_cte_max_m"] = lap["cte_max"]
         out[f"{name}_lap_time_s"] = lap["lap_time"]

@@ -1,0 +1,59 @@
+"""Stanley controller: steer out the heading error plus atan of the front-axle cross-track error.
+
+delta = (theta_path - theta) - atan(gain * e_front / (softening + |v|)), e_front > 0 left of path.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import Field
+
+from controllers.pure_pursuit import Polyline, wrap
+from pwl.interfaces import Controller, StrictModel
+from pwl.registry import register
+
+
+class StanleyParams(StrictModel):
+    gain: float = Field(2.0, gt=0, description="cross-track gain k [1/s]")
+    softening: float = Field(1.0, gt=0, description="speed softening k_s [m/s]; keeps v=0 finite")
+    speed: float | None = Field(2.0, description="speed command [m/s]; None = the path's v")
+
+
+@register("controller", "stanley")
+class Stanley(Controller):
+    """Front-axle Stanley law (Hoffmann et al. 2007) on the kinematic bicycle."""
+
+    Params = StanleyParams
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._line: Polyline | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._line = None
+
+    def set_path(self, path: np.ndarray) -> None:
+        super().set_path(path)
+        self._line = Polyline(self.path) if len(self.path) else None
+
+    def control(self, state) -> tuple[float, float]:
+        x, y, v, th = (float(s) for s in state[:4])
+        line = self._line
+        if line is None:
+            return 0.0, 0.0
+        # The law is stated at the front axle: there the heading term alone already turns the
+        # car onto a curved path, without the rear-axle corner cutting.
+        fx = x + self.vehicle.wheelbase * math.cos(th)
+        fy = y + self.vehicle.wheelbase * math.sin(th)
+        i, t, _ = line.project(fx, fy)
+        e = line.lateral_error(i, fx, fy)
+        heading_error = wrap(line.interp(line.heading, i, t) - th)
+        p = self.params
+        steer = heading_error - math.atan(p.gain * e / (p.softening + abs(v)))
+        nx, ny = -line.dy[i] / line.seg_len[i], line.dx[i] / line.seg_len[i]  # left normal
+        self.debug["front_axle_target"] = np.array([fx - e * nx, fy - e * ny])
+        limit = self.vehicle.max_steer
+        speed = p.speed if p.speed is not None else line.interp(line.v, i, t)
+        return min(max(steer, -limit), limit), float(speed)
