@@ -11,7 +11,7 @@ import math
 import numpy as np
 from pydantic import Field, field_validator
 
-from controllers.pure_pursuit import Polyline, wrap
+from controllers.geometry import Polyline, wrap
 from pwl.interfaces import Controller, StrictModel
 from pwl.registry import register
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.pure_pursuit import Polyline, wrap
+from controllers.geometry import Polyline, wrap
 from pwl.interfaces import Controller, StrictModel
 from pwl.registry import register
 

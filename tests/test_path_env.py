@@ -82,7 +82,7 @@ def test_reward_terms_and_action_checks():
 def test_collision_terminates_with_penalty():
     env = PathPlanningEnv()
     env.reset(seed=0)
-    done, info = False, {}
+    info = {}
     for _ in range(200):  # hard left: into a wall
         _, r, term, trunc, info = env.step(np.ones(10))
         if term or trunc:

@@ -1,10 +1,9 @@
 """Track loading: ROS maps -> walls, raceline/centerline CSVs -> waypoints, heading conventions."""
-import warnings
 
 import numpy as np
 import pytest
 
-from envs.track import (Track, TrackError, detect_psi_convention, load_map, load_waypoints, read_raceline_csv,
+from envs.track import (Track, TrackError, load_map, load_waypoints, read_raceline_csv,
                         wall_polygons, write_raceline_csv)
 from pwl.planning import wrap_angle
 from helpers import write_map

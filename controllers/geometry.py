@@ -1,0 +1,104 @@
+"""Plain-float path geometry shared by the geometric controllers (Pure Pursuit, Stanley, LQR).
+
+They run every 0.01 s substep on ~10-point paths, where Python floats beat numpy's per-call
+overhead by ~10x; numpy is used once per path, in `Polyline.__init__`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wrap(a: float) -> float:
+    """Wrap an angle to (-pi, pi]."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+class Polyline:
+    """A path (n, 4) world [x, y, v, theta] as plain-float segment lists, ready for projections.
+
+    Heading and curvature come from the x/y geometry (not the theta column), so an offset path
+    whose theta column was not recomputed is still followed correctly. Vertex headings are the
+    direction of the neighbouring points (central differences) and are interpolated along the
+    segments, so they do not jump at the vertices of a coarse 10-point path.
+    """
+
+    def __init__(self, path: np.ndarray):
+        path = np.asarray(path, dtype=float).reshape(-1, 4)
+        if len(path) == 0:
+            raise ValueError("a path needs at least one point")
+        # Consecutive duplicates would make zero-length segments (undefined direction).
+        keep = np.ones(len(path), dtype=bool)
+        keep[1:] = np.hypot(*np.diff(path[:, :2], axis=0).T) > 1e-9
+        path = path[keep]
+        if len(path) == 1:  # a single point: a short segment along its heading
+            x, y, v, th = path[0]
+            path = np.array([path[0], [x + 0.1 * math.cos(th), y + 0.1 * math.sin(th), v, th]])
+        xy = path[:, :2]
+        d = np.diff(xy, axis=0)
+        seg_len = np.hypot(d[:, 0], d[:, 1])
+        seg_heading = np.arctan2(d[:, 1], d[:, 0])
+        chord = np.vstack([d[:1], xy[2:] - xy[:-2], d[-1:]])  # central differences inside
+        heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
+        kappa = np.zeros(len(path))
+        if len(path) > 2:  # turning angle at a vertex over the mean length of its two segments
+            turn = (np.diff(seg_heading) + math.pi) % (2.0 * math.pi) - math.pi
+            kappa[1:-1] = turn / (0.5 * (seg_len[:-1] + seg_len[1:]))
+            kappa[0], kappa[-1] = kappa[1], kappa[-2]
+
+        self.n_seg = len(path) - 1
+        self.x = path[:, 0].tolist()
+        self.y = path[:, 1].tolist()
+        self.v = path[:, 2].tolist()
+        self.dx = d[:, 0].tolist()
+        self.dy = d[:, 1].tolist()
+        self.len2 = (seg_len ** 2).tolist()
+        self.seg_len = seg_len.tolist()
+        self.heading = heading.tolist()
+        self.kappa = kappa.tolist()
+
+    def project(self, px: float, py: float) -> tuple[int, float, float]:
+        """Closest point of the polyline to (px, py): (segment index, parameter in [0, 1], dist^2)."""
+        best_i, best_t, best_d2 = 0, 0.0, math.inf
+        for i in range(self.n_seg):
+            ax, ay, dx, dy = self.x[i], self.y[i], self.dx[i], self.dy[i]
+            t = ((px - ax) * dx + (py - ay) * dy) / self.len2[i]
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            ex, ey = ax + t * dx - px, ay + t * dy - py
+            d2 = ex * ex + ey * ey
+            if d2 < best_d2:
+                best_i, best_t, best_d2 = i, t, d2
+        return best_i, best_t, best_d2
+
+    def lateral_error(self, i: int, px: float, py: float) -> float:
+        """Signed distance of (px, py) to the line of segment i (positive = left of the path).
+
+        The line, not the clamped segment, so a car before the start or past the end of the path
+        reads its lateral error and not its distance to the end point.
+        """
+        return (self.dx[i] * (py - self.y[i]) - self.dy[i] * (px - self.x[i])) / self.seg_len[i]
+
+    def interp(self, values: list[float], i: int, t: float) -> float:
+        return values[i] + t * (values[i + 1] - values[i])
+
+    def circle_exit(self, i: int, t: float, px: float, py: float, radius: float) -> tuple[float, float]:
+        """First point, walking forward from segment i at parameter t, at distance `radius` from
+        (px, py) (exact circle-segment intersection); the last vertex if the rest is inside.
+
+        The start point must be inside the circle, so the first crossing is where the path leaves
+        it: the larger root of |a + s d - p|^2 = r^2 on the first segment whose end is outside.
+        """
+        r2 = radius * radius
+        for j in range(i, self.n_seg):
+            ex, ey = self.x[j + 1] - px, self.y[j + 1] - py
+            if ex * ex + ey * ey >= r2:
+                fx, fy = self.x[j] - px, self.y[j] - py
+                dx, dy = self.dx[j], self.dy[j]
+                a = self.len2[j]
+                b = fx * dx + fy * dy  # half the linear coefficient
+                c = fx * fx + fy * fy - r2
+                s = (-b + math.sqrt(max(b * b - a * c, 0.0))) / a
+                s = min(max(s, t if j == i else 0.0), 1.0)
+                return self.x[j] + s * dx, self.y[j] + s * dy
+        return self.x[-1], self.y[-1]
