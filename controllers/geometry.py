@@ -5,6 +5,7 @@ overhead by ~10x; numpy is used once per path, in `Polyline.__init__`.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -35,28 +36,37 @@ class Polyline:
         if len(path) == 1:  # a single point: a short segment along its heading
             x, y, v, th = path[0]
             path = np.array([path[0], [x + 0.1 * math.cos(th), y + 0.1 * math.sin(th), v, th]])
-        xy = path[:, :2]
-        d = np.diff(xy, axis=0)
-        seg_len = np.hypot(d[:, 0], d[:, 1])
-        seg_heading = np.arctan2(d[:, 1], d[:, 0])
-        chord = np.vstack([d[:1], xy[2:] - xy[:-2], d[-1:]])  # central differences inside
-        heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
-        kappa = np.zeros(len(path))
-        if len(path) > 2:  # turning angle at a vertex over the mean length of its two segments
-            turn = (np.diff(seg_heading) + math.pi) % (2.0 * math.pi) - math.pi
-            kappa[1:-1] = turn / (0.5 * (seg_len[:-1] + seg_len[1:]))
-            kappa[0], kappa[-1] = kappa[1], kappa[-2]
-
+        d = np.diff(path[:, :2], axis=0)
+        len2 = d[:, 0] ** 2 + d[:, 1] ** 2
+        self._xy, self._d = path[:, :2], d
         self.n_seg = len(path) - 1
         self.x = path[:, 0].tolist()
         self.y = path[:, 1].tolist()
         self.v = path[:, 2].tolist()
         self.dx = d[:, 0].tolist()
         self.dy = d[:, 1].tolist()
-        self.len2 = (seg_len ** 2).tolist()
-        self.seg_len = seg_len.tolist()
-        self.heading = heading.tolist()
-        self.kappa = kappa.tolist()
+        self.len2 = len2.tolist()
+        self.seg_len = np.sqrt(len2).tolist()
+
+    # Heading and curvature are computed on first use: Pure Pursuit never needs them.
+    @functools.cached_property
+    def heading(self) -> list[float]:
+        """Vertex headings (unwrapped): central differences inside, the end segments at the ends."""
+        xy, d = self._xy, self._d
+        chord = np.vstack([d[:1], xy[2:] - xy[:-2], d[-1:]])
+        return np.unwrap(np.arctan2(chord[:, 1], chord[:, 0])).tolist()
+
+    @functools.cached_property
+    def kappa(self) -> list[float]:
+        """Vertex curvatures: turning angle at a vertex over the mean length of its two segments."""
+        d, seg_len = self._d, np.asarray(self.seg_len)
+        kappa = np.zeros(self.n_seg + 1)
+        if self.n_seg > 1:
+            seg_heading = np.arctan2(d[:, 1], d[:, 0])
+            turn = (np.diff(seg_heading) + math.pi) % (2.0 * math.pi) - math.pi
+            kappa[1:-1] = turn / (0.5 * (seg_len[:-1] + seg_len[1:]))
+            kappa[0], kappa[-1] = kappa[1], kappa[-2]
+        return kappa.tolist()
 
     def project(self, px: float, py: float) -> tuple[int, float, float]:
         """Closest point of the polyline to (px, py): (segment index, parameter in [0, 1], dist^2)."""
