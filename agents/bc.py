@@ -270,7 +270,7 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
         idx = order[pos:pos + params.batch_size]
         pos += len(idx)
         if params.lr_anneal:  # small residual offsets need a small final step size
-            opt.param_groups[0]["lr"] = params.lr * max(1.0 - seen / params.samples, 0.02)
+            opt.param_groups[0]["lr"] = params.lr * max(1.0 - seen / params.samples, 0.0)
         loss = loss_fn(actor(X[idx]), Y[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -37,8 +37,10 @@ class ObsNorm(nn.Module):
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
-    def set(self, mean: np.ndarray, std: np.ndarray, min_std: float = 1e-3) -> None:
+    def set(self, mean: np.ndarray, std: np.ndarray, min_std: float = 0.05) -> None:
         self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        # A floor on std: near-constant inputs (beams that always read max range) must not turn
+        # numerical noise into large normalised values.
         self.std.copy_(torch.as_tensor(np.maximum(std, min_std), dtype=torch.float32))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

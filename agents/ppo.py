@@ -17,8 +17,6 @@ The budget `total_steps` is counted in planning steps (one env step = 0.1 s of s
 """
 from __future__ import annotations
 
-import copy
-import csv
 import io
 import math
 import multiprocessing
@@ -270,23 +268,6 @@ def load_checkpoint(path: Path) -> dict:
     return blob
 
 
-def truncate_csv(path: Path, last_update: int) -> int:
-    """Keep the header and the rows with update <= last_update (rows written after the checkpoint go)."""
-    if not path.is_file():
-        return 0
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return 0
-    header, body = rows[0], rows[1:]
-    col = header.index("update")
-    keep = [r for r in body if r and int(r[col]) <= last_update]
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerows([header, *keep])
-    atomic_write_bytes(path, buf.getvalue().encode())
-    return len(keep)
-
-
 # ---------------------------------------------------------------------------------------------------- training
 
 
@@ -295,9 +276,13 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def train(exp, ctx, params: PPOParams | None = None,
+def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
           on_update: Callable[[int, ActorCritic], None] | None = None) -> Path:
-    """Run PPO for `exp`; returns the path of the final policy.pt. `on_update(update, agent)` is for tests."""
+    """Run PPO for `exp`; returns the path of the final policy.pt.
+
+    `env_fns` replaces the experiment's env (tests use a toy task; an env must have `obs_spec`);
+    `on_update(update, agent)` is called after every update's train.csv row.
+    """
     p = params or PPOParams(**exp.stage_params("ppo"))
     torch.set_num_threads(p.torch_threads)
     out = Path(ctx.out_dir)
@@ -305,8 +290,12 @@ def train(exp, ctx, params: PPOParams | None = None,
     ckpt_path, csv_path, policy_path = out / CHECKPOINT_NAME, out / "train.csv", out / "policy.pt"
 
     # ---- seeding: one seed -> env seeds, the action sampler and the minibatch shuffler
-    env_config = exp.env_config(getattr(ctx, "raceline", None))
-    envs = make_vector_env([partial(_build_env, env_config) for _ in range(p.num_envs)], p.vector)
+    if env_fns is None:
+        env_config = exp.env_config(getattr(ctx, "raceline", None))
+        env_fns = [partial(_build_env, env_config) for _ in range(p.num_envs)]
+    if len(env_fns) != p.num_envs:
+        raise ValueError(f"train.ppo.num_envs is {p.num_envs} but {len(env_fns)} env factories were given")
+    envs = make_vector_env(env_fns, p.vector)
     try:
         obs_spec = envs.get_attr("obs_spec")[0]
         obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
@@ -317,6 +306,13 @@ def train(exp, ctx, params: PPOParams | None = None,
         if p.resume and resume is None:
             print(f"ppo: resume requested but {ckpt_path} does not exist; starting fresh")
         init = exp.agent.init or ctx.checkpoint
+        if resume is None and init is not None and Path(init).resolve() == policy_path.resolve():
+            # the bc stage wrote results/<name>/policy.pt, which PPO overwrites: keep the BC policy beside it
+            kept = out / "bc_policy.pt"
+            atomic_write_bytes(kept, Path(init).read_bytes())
+            init = kept
+            if csv_path.is_file():  # and the bc stage's train.csv, which PPO's train.csv replaces
+                os.replace(csv_path, out / "bc_train.csv")
         if resume is None and init is not None:
             print(f"ppo: actor initialised from {init}")
         agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if (init and resume is None) else None, obs_spec)
@@ -324,17 +320,16 @@ def train(exp, ctx, params: PPOParams | None = None,
             agent = _agent_from_checkpoint(resume, p, obs_spec)
         optimizer = torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5)
 
-        batch_size = p.num_envs * p.num_steps
-        num_updates = math.ceil(p.total_steps / batch_size)
         update, global_step, wall_offset = 0, 0, 0.0
+        history: list[dict] = []  # the train.csv rows so far, saved in every checkpoint
         if resume is not None:
             optimizer.load_state_dict(resume["optimizer"])
             update, global_step, wall_offset = resume["update"], resume["global_step"], resume["wall_time_s"]
             sampler.set_state(resume["torch_rng"])
             shuffler.bit_generator.state = resume["np_rng"]
             _set_env_rng_states(envs, resume["env_rngs"])
-            kept = truncate_csv(csv_path, update)
-            print(f"ppo: resumed at update {update}/{num_updates}, step {global_step} ({kept} train.csv rows kept)")
+            history = list(resume["rows"])
+            print(f"ppo: resumed at update {update}, step {global_step}/{p.total_steps}")
             next_obs, _ = envs.reset()  # episodes in progress at the checkpoint cannot be restored: fresh ones
         else:
             next_obs, _ = envs.reset(seed=exp.seed)
@@ -346,7 +341,7 @@ def train(exp, ctx, params: PPOParams | None = None,
             return {"update": update, "global_step": global_step, "wall_time_s": wall_offset + time.perf_counter() - t0,
                     "torch_rng": sampler.get_state(), "np_rng": shuffler.bit_generator.state,
                     "env_rngs": _env_rng_states(envs), "obs_spec": obs_spec, "params": p.model_dump(mode="json"),
-                    "init": str(init) if init else None}
+                    "init": str(init) if init else None, "rows": list(history)}
 
         def write_checkpoint() -> None:
             save_checkpoint(ckpt_path, agent, optimizer, checkpoint_state())
@@ -364,15 +359,19 @@ def train(exp, ctx, params: PPOParams | None = None,
         valid = np.zeros((p.num_steps, p.num_envs), dtype=bool)
         autoreset = np.zeros(p.num_envs, dtype=bool)  # fresh reset: the next step is a real transition
         tracker = EpisodeTracker(p.num_envs)
-        log = CsvLog(csv_path, TRAIN_COLUMNS, append=resume is not None)
+        # On resume train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) and
+        # any file another stage wrote meanwhile are replaced, so no row is duplicated or missing.
+        log = CsvLog(csv_path, TRAIN_COLUMNS)
+        for row in history:
+            log.write(row)
         t0 = time.perf_counter()
         bar = tqdm(total=p.total_steps, initial=min(global_step, p.total_steps), desc=f"ppo {exp.name}",
                    unit="step", disable=not p.progress_bar, dynamic_ncols=True, smoothing=0.05)
         try:
             with Interrupts() as interrupts:
-                while update < num_updates:
+                while global_step < p.total_steps:
                     t_update = time.perf_counter()
-                    frac = 1.0 - update / num_updates
+                    frac = max(1.0 - global_step / p.total_steps, 0.0)
                     lr = p.learning_rate * frac if p.anneal_lr else p.learning_rate
                     for group in optimizer.param_groups:
                         group["lr"] = lr
@@ -434,29 +433,30 @@ def train(exp, ctx, params: PPOParams | None = None,
                         "episodes": len(episodes),
                         "lap_time_s": _mean(e.get("lap_time_s") for e in episodes),
                         "mean_abs_offset_m": _mean(e.get("mean_abs_offset_m") for e in episodes),
-                        "log_std": float(agent.actor.log_std.mean()),
+                        "log_std": agent.actor.log_std.mean().item(),
                         "explained_variance": math.nan if var_y == 0 else 1.0 - float(np.var(y - v)) / var_y,
                         "learning_rate": lr,
                     }
                     log.write(row)
+                    history.append(row)
                     bar.set_postfix(lap=f"{row['lap_rate']:.2f}", coll=f"{row['collision_rate']:.2f}",
                                     ret=f"{row['episodic_return']:.0f}", sps=f"{row['sps']:.0f}",
                                     warmup="y" if warmup else "n")
                     if on_update is not None:
                         on_update(update, agent)
-                    if update % p.checkpoint_every == 0 or update == num_updates:
+                    if update % p.checkpoint_every == 0 or global_step >= p.total_steps:
                         write_checkpoint()
                     if interrupts.requested:
                         raise Stop
         except Stop:
             write_checkpoint()
-            print(f"ppo: stopped at update {update}/{num_updates}; checkpoint {ckpt_path} "
+            print(f"ppo: stopped at update {update}, step {global_step}/{p.total_steps}; checkpoint {ckpt_path} "
                   f"(continue with --set train.ppo.resume=true)")
             raise KeyboardInterrupt from None
         finally:
             bar.close()
             log.close()
-        if update >= num_updates and not policy_path.is_file():
+        if not policy_path.is_file():
             write_checkpoint()  # resumed a finished run
         return policy_path
     finally:
@@ -532,9 +532,9 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
                 for q in agent.actor.parameters():
                     q.grad = None  # Adam skips them: the actor (and its moments) stay untouched
             optimizer.step()
-            pg_losses.append(float(pg_loss))
-            v_losses.append(float(v_loss))
-            entropies.append(float(entropy_loss))
+            pg_losses.append(pg_loss.item())
+            v_losses.append(v_loss.item())
+            entropies.append(entropy_loss.item())
         if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
             break
     return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
