@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from pwl.interfaces import Controller
+
 
 def wrap(a: float) -> float:
     """Wrap an angle to (-pi, pi]."""
@@ -112,3 +114,19 @@ class Polyline:
                 s = min(max(s, t if j == i else 0.0), 1.0)
                 return self.x[j] + s * dx, self.y[j] + s * dy
         return self.x[-1], self.y[-1]
+
+
+class PolylineController(Controller):
+    """Base of the geometric controllers: the path as a `Polyline`, rebuilt once per planning step."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._line: Polyline | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._line = None
+
+    def set_path(self, path: np.ndarray) -> None:
+        super().set_path(path)
+        self._line = Polyline(self.path) if len(self.path) else None

@@ -11,8 +11,8 @@ import math
 import numpy as np
 from pydantic import Field, field_validator
 
-from controllers.geometry import Polyline, wrap
-from pwl.interfaces import Controller, StrictModel
+from controllers.geometry import PolylineController, wrap
+from pwl.interfaces import StrictModel
 from pwl.registry import register
 
 
@@ -39,23 +39,16 @@ class LQRParams(StrictModel):
 
 
 @register("controller", "lqr")
-class LQR(Controller):
+class LQR(PolylineController):
     """delta = atan(L kappa) - K(v) [e, theta_e] at the rear axle (e > 0 left of the path)."""
 
     Params = LQRParams
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self._line: Polyline | None = None
-        self._gains: dict[int, tuple[float, float]] = {}  # speed bucket -> (k_e, k_theta)
-
-    def reset(self) -> None:
-        super().reset()
-        self._line = None  # the gain cache is no episode state: it only depends on the params
-
-    def set_path(self, path: np.ndarray) -> None:
-        super().set_path(path)
-        self._line = Polyline(self.path) if len(self.path) else None
+        # speed bucket -> (k_e, k_theta); not episode state (it depends only on the params),
+        # so reset() keeps it
+        self._gains: dict[int, tuple[float, float]] = {}
 
     def gains(self, speed: float) -> tuple[float, float]:
         """LQR gains for |speed| (rounded to its bucket, floored at min_gain_speed)."""

@@ -6,8 +6,8 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.geometry import Polyline
-from pwl.interfaces import Controller, StrictModel
+from controllers.geometry import PolylineController
+from pwl.interfaces import StrictModel
 from pwl.registry import register
 
 
@@ -17,22 +17,10 @@ class PurePursuitParams(StrictModel):
 
 
 @register("controller", "pure_pursuit")
-class PurePursuit(Controller):
+class PurePursuit(PolylineController):
     """Steering delta = atan(2 L_wb y_c / d^2) towards the lookahead point (car frame y_c)."""
 
     Params = PurePursuitParams
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._line: Polyline | None = None
-
-    def reset(self) -> None:
-        super().reset()
-        self._line = None
-
-    def set_path(self, path: np.ndarray) -> None:
-        super().set_path(path)
-        self._line = Polyline(self.path) if len(self.path) else None
 
     def control(self, state) -> tuple[float, float]:
         x, y, v, th = (float(s) for s in state[:4])

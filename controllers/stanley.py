@@ -9,8 +9,8 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.geometry import Polyline, wrap
-from pwl.interfaces import Controller, StrictModel
+from controllers.geometry import PolylineController, wrap
+from pwl.interfaces import StrictModel
 from pwl.registry import register
 
 
@@ -21,22 +21,10 @@ class StanleyParams(StrictModel):
 
 
 @register("controller", "stanley")
-class Stanley(Controller):
+class Stanley(PolylineController):
     """Front-axle Stanley law (Hoffmann et al. 2007) on the kinematic bicycle."""
 
     Params = StanleyParams
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._line: Polyline | None = None
-
-    def reset(self) -> None:
-        super().reset()
-        self._line = None
-
-    def set_path(self, path: np.ndarray) -> None:
-        super().set_path(path)
-        self._line = Polyline(self.path) if len(self.path) else None
 
     def control(self, state) -> tuple[float, float]:
         x, y, v, th = (float(s) for s in state[:4])
