@@ -72,6 +72,7 @@ class PolicyAgent(Agent):
     """Offsets from a trained actor: its mean (deterministic) or a sample from N(mean, exp(log_std))."""
 
     Params = PolicyParams
+    needs_checkpoint = True
 
     def __init__(self, obs_spec: dict, action_dim: int, seed: int = 0, **params: Any):
         super().__init__(obs_spec, action_dim, **params)

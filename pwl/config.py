@@ -90,7 +90,10 @@ class Experiment(StrictModel):
         for stage, params in self.train.items():
             if stage not in registry.names("stage"):
                 raise ValueError(f"train.{stage}: not a stage; allowed: {', '.join(registry.names('stage'))}")
-            registry.validate_params("stage", stage, params)
+            try:
+                registry.validate_params("stage", stage, params)
+            except registry.ParamsError as e:
+                raise registry.ParamsError(".".join(p for p in ("train", stage, e.key) if p), e.message) from None
         return self
 
     @property
@@ -232,6 +235,10 @@ def _check_files(exp: Experiment, source: str) -> None:
     if "checkpoint" not in produced:
         checks.append(("agent.checkpoint", exp.agent.checkpoint))
         checks.append(("agent.init", exp.agent.init))
+        needs = getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False)
+        if needs and exp.agent.checkpoint is None and "eval" in exp.stages:
+            raise ConfigError(f"{source}: agent.checkpoint: agent {exp.agent.name!r} needs a policy.pt "
+                              "(or a training stage before eval)")
     for key, p in checks:
         if p is not None and not Path(p).is_file():
             raise ConfigError(f"{source}: {key}: file not found: {p}")

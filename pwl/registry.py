@@ -53,6 +53,14 @@ def params_model(kind: str, name: str) -> type[pydantic.BaseModel] | None:
     return getattr(get(kind, name), "Params", None)
 
 
+class ParamsError(ValueError):
+    """A registered entry's parameters are invalid: `key` (dotted, may be empty) and `message`."""
+
+    def __init__(self, key: str, message: str):
+        self.key, self.message = key, message
+        super().__init__(f"{key}: {message}" if key else message)
+
+
 def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, Any]:
     """Validate `params` against the entry's `Params` model; returns them with defaults filled."""
     model = params_model(kind, name)
@@ -61,12 +69,17 @@ def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, A
     try:
         return model(**params).model_dump()
     except pydantic.ValidationError as e:
-        raise ValueError(f"{kind} {name!r}: {describe_validation_error(e, model)}") from None
+        key, message = _describe(e.errors()[0], model)
+        raise ParamsError(key, f"{message} ({kind} {name!r})") from None
 
 
 def describe_validation_error(e: pydantic.ValidationError, model: type[pydantic.BaseModel]) -> str:
-    """One line for the first error of `e`: the dotted key, the problem and the allowed keys."""
-    err = e.errors()[0]
+    """One line for the first error of `e`: the dotted key, the problem and the allowed values."""
+    key, message = _describe(e.errors()[0], model)
+    return f"{key}: {message}" if key else message
+
+
+def _describe(err: dict, model: type[pydantic.BaseModel]) -> tuple[str, str]:
     loc = ".".join(str(p) for p in err["loc"])
     if err["type"] == "extra_forbidden":
         parent = model
@@ -77,11 +90,14 @@ def describe_validation_error(e: pydantic.ValidationError, model: type[pydantic.
             if parent is None:
                 break
         allowed = ", ".join(parent.model_fields) if parent is not None else "?"
-        return f"unknown key {loc!r}; allowed: {allowed}"
+        return loc, f"unknown key; allowed: {allowed}"
+    inner = err.get("ctx", {}).get("error")
+    if isinstance(inner, ParamsError):  # raised by a nested registry validation: extend the key
+        return ".".join(p for p in (loc, inner.key) if p), inner.message
     msg = err["msg"].removeprefix("Value error, ")
-    if "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
+    if "input" in err and err["type"] not in ("missing", "value_error") and not isinstance(err["input"], dict):
         msg += f" (got {err['input']!r})"
-    return f"{loc}: {msg}" if loc else msg
+    return loc, msg
 
 
 def make(kind: str, name: str, **kwargs: Any) -> Any:

@@ -30,16 +30,23 @@ def base(tmp_path, **extra):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"env": {"bogus": 1}}, "unknown key 'env.bogus'; allowed: planner_hz"),
+    ({"env": {"bogus": 1}}, "env.bogus: unknown key; allowed: planner_hz"),
     ({"env": {"planner_hz": "fast"}}, "env.planner_hz"),
     ({"controller": {"name": "nope"}}, "unknown controller 'nope'; allowed: "),
-    ({"controller": {"lookahead": -1}}, "lookahead"),
+    ({"controller": {"lookahead": -1}}, "controller.lookahead: Input should be greater than 0"),
+    ({"controller": {"name": "mpc", "horizon": -1}}, "horizon"),
+    ({"controller": {"name": "mpc", "Q": [1, -1, 1, 1]}}, "Q"),
+    ({"controller": {"name": "lqr", "R": [0]}}, "R"),
+    ({"controller": {"name": "stanley", "bogus": 1}}, "controller.bogus: unknown key; allowed: gain"),
     ({"agent": {"name": "nope"}}, "unknown agent 'nope'"),
     ({"stages": ["nope"]}, "unknown stage 'nope'"),
     ({"track": {"map": "/does/not/exist.yaml"}}, "track.map: file not found"),
     ({"obstacles": {"layout": "9obs"}}, "allowed: none, random, 2obs"),
     ({"obstacles": {"layout": "random"}}, "count"),
-    ({"zzz": 1}, "unknown key 'zzz'"),
+    ({"zzz": 1}, "zzz: unknown key"),
+    ({"agent": {"name": "bc"}}, "agent.checkpoint: agent 'bc' needs a policy.pt"),
+    ({"stages": ["collect", "bc"], "train": {"bc": {"samples": -1}}}, "train.bc.samples: Input should be"),
+    ({"train": {"bc": {"bogus": 1}}}, "train.bc.bogus: unknown key"),
 ])
 def test_bad_configs_are_one_line_errors_and_write_nothing(tmp_path, capsys, change, message):
     path = write(tmp_path, base(tmp_path, **change))
