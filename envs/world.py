@@ -162,6 +162,7 @@ class World:
             if (ox - cx) ** 2 + (oy - cy) ** 2 > (near + 1.0) ** 2:
                 continue
             if car_verts is None:
+                self.car_shape.cache_bb()  # bring the shape's world vertices to the body's pose
                 car_verts = [self.car_body.local_to_world(v) for v in self.car_shape.get_vertices()]
             for v in car_verts:
                 best = min(best, shape.point_query(v).distance)

@@ -71,9 +71,7 @@ def test_obstacle_clearance_closed_form():
     w.set_obstacles(np.array([[2.0, 0.0]]))
     p = w.vehicle
     w.set_car_pose(0.0, 0.0, 0.0)
-    w.car_collides()
     front = p.length - p.rear_overhang
     assert w.obstacle_clearance() == pytest.approx(2.0 - 0.175 - front, abs=1e-9)
     w.set_car_pose(2.0, 1.0, 0.0)  # beside the box: gap between y = 0.175 and the car's side
-    w.car_collides()
     assert w.obstacle_clearance() == pytest.approx(1.0 - p.width / 2 - 0.175, abs=1e-9)
