@@ -142,35 +142,98 @@ def _offset_polygon(pts: np.ndarray, distance: float) -> np.ndarray:
 # --------------------------------------------------------------------------- waypoint files
 
 
-def _read_numeric(path: Path, delimiter: str, expected: tuple[str, ...]) -> np.ndarray:
+def read_table(path: str | Path) -> tuple[np.ndarray, list[str] | None]:
+    """Numbers (n, k) of a CSV with '#' comment lines, and its column names if a header gives them.
+
+    The delimiter (';', ',' or whitespace) is sniffed from the first data line; the names come
+    from the last comment line with exactly k non-numeric fields (e.g. `# s_m; x_m; y_m; ...`).
+    """
+    path = Path(path)
     if not path.is_file():
         raise TrackError(f"waypoint file not found: {path}")
+    lines = path.read_text(errors="replace").splitlines()
+    data_lines = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    if not data_lines:
+        raise TrackError(f"{path}: no data rows")
+    first = data_lines[0]
+    delimiter = ";" if ";" in first else ("," if "," in first else None)
     try:
         data = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2)
     except ValueError as e:
-        raise TrackError(f"{path}: cannot parse as {delimiter!r}-separated numbers ({e})") from None
-    if data.shape[1] < len(expected):
-        raise TrackError(
-            f"{path}: expected {len(expected)} columns ({', '.join(expected)}), got {data.shape[1]}"
-        )
+        raise TrackError(f"{path}: cannot parse as {delimiter or 'whitespace'}-separated numbers ({e})") from None
     if not np.all(np.isfinite(data)):
         raise TrackError(f"{path}: contains non-finite values")
+    names = None
+    for ln in lines:
+        if ln.lstrip().startswith("#"):
+            fields = [f.strip() for f in ln.lstrip()[1:].split(delimiter)]
+            if len(fields) == data.shape[1] and all(f and not _is_number(f) for f in fields):
+                names = fields
+    return data, names
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+def _columns(path: Path, data: np.ndarray, names: list[str] | None, expected: tuple[str, ...],
+             required: tuple[str, ...]) -> np.ndarray:
+    """Columns of `expected` (by header name if the file names the `required` ones, else by position)."""
+    if names is not None and all(n in names for n in required):
+        out = np.full((len(data), len(expected)), np.nan)
+        for j, n in enumerate(expected):
+            if n in names:
+                out[:, j] = data[:, names.index(n)]
+        return out
+    if data.shape[1] < len(expected):
+        raise TrackError(f"{path}: expected {len(expected)} columns ({', '.join(expected)}), got {data.shape[1]}")
+    return data[:, : len(expected)]
+
+
+def _check_rows(path: Path, data: np.ndarray) -> None:
     if len(data) < 4:
         raise TrackError(f"{path}: need at least 4 waypoints for a closed loop, got {len(data)}")
-    return data
 
 
 def read_raceline_csv(path: str | Path) -> np.ndarray:
-    """Raw rows (n, 7) `s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2`."""
-    return _read_numeric(Path(path), ";", RACELINE_COLUMNS)[:, :7]
+    """Rows (n, 7) `s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2` (by header names if given;
+    columns a named header lacks are NaN)."""
+    path = Path(path)
+    data, names = read_table(path)
+    out = _columns(path, data, names, RACELINE_COLUMNS, required=("x_m", "y_m"))
+    _check_rows(path, out)
+    return out
 
 
 def read_centerline_csv(path: str | Path) -> np.ndarray:
-    """Raw rows (n, 4) `x_m, y_m, w_tr_right_m, w_tr_left_m`."""
-    data = _read_numeric(Path(path), ",", CENTERLINE_COLUMNS)[:, :4]
-    if np.any(data[:, 2:4] <= 0):
+    """Rows (n, 4) `x_m, y_m, w_tr_right_m, w_tr_left_m` (by header names if given)."""
+    path = Path(path)
+    data, names = read_table(path)
+    out = _columns(path, data, names, CENTERLINE_COLUMNS, required=CENTERLINE_COLUMNS)
+    _check_rows(path, out)
+    if np.any(out[:, 2:4] <= 0):
         raise TrackError(f"{path}: track widths must be > 0")
-    return data
+    return out
+
+
+def waypoint_format(path: str | Path) -> str:
+    """"raceline" or "centerline": by header names, else by column count (7+ = raceline, 4 = centerline)."""
+    data, names = read_table(path)
+    if names is not None:
+        if "w_tr_right_m" in names and "w_tr_left_m" in names:
+            return "centerline"
+        if "x_m" in names and "y_m" in names:
+            return "raceline"
+    if data.shape[1] >= 7:
+        return "raceline"
+    if data.shape[1] == 4:
+        return "centerline"
+    raise TrackError(f"{path}: {data.shape[1]} columns is neither a raceline ({'; '.join(RACELINE_COLUMNS)}) "
+                     f"nor a centerline ({', '.join(CENTERLINE_COLUMNS)})")
 
 
 def write_raceline_csv(path: str | Path, waypoints: np.ndarray, accel: np.ndarray | None = None,
@@ -226,30 +289,32 @@ def detect_psi_convention(psi: np.ndarray, theta: np.ndarray, tol: float = 0.3) 
 def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.ndarray, dict]:
     """Waypoints (n, 5) `[x, y, v, theta, kappa]` from a raceline or centerline CSV, plus metadata.
 
-    The format is told by the delimiter of the first data line (';' = raceline). Heading always
+    The format is told by the header names, else by the column count. Heading always
     comes from the x/y geometry; `meta["psi_convention"]` reports what the file's psi followed
     (a warning is issued when it follows neither). Centerlines get `v = speed` (default 2 m/s),
     heading and curvature from a smoothing periodic spline, and `meta["widths"]` (n, 2) right/left.
     """
     path = Path(path)
-    if not path.is_file():
-        raise TrackError(f"waypoint file not found: {path}")
-    first = next((ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), "")
     meta: dict = {"path": str(path)}
-    if ";" in first:
+    if waypoint_format(path) == "raceline":
         raw = _drop_closing_duplicate(read_raceline_csv(path), slice(1, 3))
         xy = raw[:, 1:3]
         theta, kappa_geo = loop_heading_curvature(xy)
-        conv = detect_psi_convention(raw[:, 3], theta)
+        conv = "none" if np.isnan(raw[:, 3]).any() else detect_psi_convention(raw[:, 3], theta)
         if conv == "unknown":
             warnings.warn(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
                           "using the heading of the x/y geometry", stacklevel=2)
         meta.update(format="raceline", psi_convention=conv)
         kappa = raw[:, 4]
-        if np.dot(kappa, kappa_geo) < 0:  # sign convention opposite to the geometry
+        if np.isnan(kappa).any():
+            kappa = kappa_geo
+        elif np.dot(kappa, kappa_geo) < 0:  # sign convention opposite to the geometry
             kappa = -kappa
             meta["kappa_flipped"] = True
-        v = raw[:, 5] if speed is None else np.full(len(raw), float(speed))
+        if speed is not None:
+            v = np.full(len(raw), float(speed))
+        else:
+            v = np.where(np.isnan(raw[:, 5]), 2.0, raw[:, 5])
         wp = np.column_stack([xy, v, theta, kappa])
     else:
         raw = _drop_closing_duplicate(read_centerline_csv(path), slice(0, 2))

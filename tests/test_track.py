@@ -106,8 +106,8 @@ def test_centerline_loader(skir):
 
 def test_malformed_waypoint_files(tmp_path):
     p = tmp_path / "short.csv"
-    p.write_text("# s_m; x_m; y_m\n0; 1; 2\n1; 2; 3\n")
-    with pytest.raises(TrackError, match="expected 7 columns"):
+    p.write_text("0; 1; 2\n1; 2; 3\n2; 3; 4\n3; 4; 5\n")
+    with pytest.raises(TrackError, match="neither a raceline"):
         load_waypoints(p)
     p.write_text("1,2,3,4\n")
     with pytest.raises(TrackError, match="at least 4"):
@@ -133,3 +133,32 @@ def test_skir_track_loads(skir):
     assert t.name == "skir" and 30 < t.length < 32
     # simplified contours: a few hundred segments at most
     assert 3 <= sum(len(w) for w in t.walls) < 500
+
+
+def test_columns_by_header_name_and_other_delimiters(skir, tmp_path):
+    """A comma-separated raceline with reordered and extra columns loads by its header names."""
+    raw = read_raceline_csv(skir / "skir_raceline.csv")
+    names = ["x_m", "y_m", "vx_mps", "s_m", "psi_rad", "kappa_radpm", "ax_mps2", "extra"]
+    cols = [1, 2, 5, 0, 3, 4, 6]
+    table = np.column_stack([raw[:, cols], np.zeros(len(raw))])
+    p = tmp_path / "named.csv"
+    np.savetxt(p, table, delimiter=",", fmt="%.7f", header=",".join(names))
+    a, _ = load_waypoints(skir / "skir_raceline.csv")
+    b, meta = load_waypoints(p)
+    assert meta["format"] == "raceline" and meta["psi_convention"] == "north"
+    np.testing.assert_allclose(a, b)
+    # x/y only (named): heading, curvature from geometry, default speed
+    q = tmp_path / "xy.csv"
+    np.savetxt(q, raw[:, 1:3], delimiter=",", fmt="%.7f", header="x_m,y_m")
+    c, meta_c = load_waypoints(q)
+    assert meta_c["psi_convention"] == "none"
+    np.testing.assert_allclose(c[:, 3], a[:, 3], atol=1e-9)
+    np.testing.assert_allclose(c[:, 2], 2.0)
+    # whitespace-separated, no header, 7 columns
+    r = tmp_path / "ws.txt"
+    np.savetxt(r, raw, fmt="%.7f")
+    np.testing.assert_allclose(load_waypoints(r)[0], a)
+    bad = tmp_path / "five.csv"
+    np.savetxt(bad, raw[:, :5], delimiter=",")
+    with pytest.raises(TrackError, match="neither a raceline"):
+        load_waypoints(bad)
