@@ -134,6 +134,13 @@ def build_agent(exp, env: PathPlanningEnv, checkpoint: Path | None = None) -> Ag
                          **params)
 
 
+def _clear_previous(out_dir: Path) -> None:
+    """Remove the per-episode outputs of an earlier eval in the same folder (no stale episodes)."""
+    for pattern in ("steps/*.csv", "steps/*.json", "episode_*.mp4", "frames/*.png"):
+        for p in out_dir.glob(pattern):
+            p.unlink()
+
+
 def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dict[str, Any]]:
     """Run `exp.eval.episodes` episodes, writing episodes.csv (+ steps, video, frames)."""
     ev = exp.eval
@@ -141,6 +148,7 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
     record = ev.save_steps or (ev.video and ev.video_episodes > 0)
     env.record_frames = record
     renderer = Renderer(env.track, env.world.lidar, ppm=ev.ppm) if ev.video and ev.video_episodes > 0 else None
+    _clear_previous(out_dir)
     rows = []
     layout = exp.obstacles.layout if exp.obstacles.layout != "random" else f"random{exp.obstacles.count}"
     with CsvLog(out_dir / "episodes.csv") as log:
