@@ -33,12 +33,12 @@ def resolved_config(exp: Experiment, ctx: RunContext) -> dict:
 def prepare(exp: Experiment) -> RunContext:
     """Everything that can fail on bad input, done before any stage runs (nothing written)."""
     ctx = RunContext(out_dir=exp.output_dir)
-    if exp.track.raceline == "optimize":
-        from pwl.raceline import load_or_optimize
-
-        ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
-                                        map_path=exp.track.map)
     try:
+        if exp.track.raceline == "optimize":
+            from pwl.raceline import load_or_optimize
+
+            ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
+                                            map_path=exp.track.map)
         ctx.make_env(exp).close()  # builds the track, obstacles and controller once
     except (TrackError, ValueError) as e:
         raise ConfigError(str(e).splitlines()[0]) from None

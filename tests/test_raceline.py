@@ -1,0 +1,548 @@
+"""Minimum-curvature raceline (pwl.raceline): geometry, QP, speed profile, tracks, CLI.
+
+Every property is checked with code that does not share the optimiser's machinery: curvature
+integrals from scipy's periodic B-splines, bounds by projecting onto the raw centerline
+polyline and by the map's distance transform, closed forms for circles and speed limits.
+
+This file also holds the generator of the synthetic held-out track in assets/tracks/heldout/:
+`python tests/test_raceline.py --write-heldout` rewrites it (deterministically).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.interpolate import CubicSpline, splev, splprep
+from scipy.ndimage import gaussian_filter1d, map_coordinates
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from envs.track import (TrackError, load_map, load_waypoints, read_centerline_csv,  # noqa: E402
+                        read_raceline_csv)
+from pwl import raceline as rl  # noqa: E402
+
+SKIR = ROOT / "assets" / "tracks" / "skir"
+HELDOUT = ROOT / "assets" / "tracks" / "heldout"
+
+
+# --------------------------------------------------------------------------- held-out track
+
+
+# The layout, driven counter-clockwise from the start/finish straight: ("s", length) straights
+# (None = solved for so that the loop closes) and ("a", radius, degrees) arcs, + = left.
+HELDOUT_LAYOUT = [("s", None), ("a", 2.8, 180), ("s", 2.0), ("a", 3.5, -80), ("s", None),
+                  ("a", 3.0, 150), ("s", 2.5), ("a", 3.2, -100), ("a", 2.8, 120), ("s", 3.0),
+                  ("a", 4.0, 40), ("a", 3.0, -60), ("a", 3.5, 110)]
+
+
+def make_heldout_track(spacing: float = 0.1) -> np.ndarray:
+    """The held-out track's centerline `[x, y, w_right, w_left]` every `spacing` m (~82 m).
+
+    Straights and arcs (HELDOUT_LAYOUT, radii 2.8-4.5 m: a hairpin, S-bends, a kink and two
+    straights), the two free straights solved so that the loop closes, curvature smoothed over
+    1 m (no curvature jumps), the remaining closure gap (< 1 m) spread linearly over the lap.
+    Widths vary slowly and differently on each side, 2.0-2.4 m in total, so that a swapped
+    right/left convention shows. Start at (0, 0) halfway down the 18 m start/finish straight.
+    """
+    # Closure on the exact arcs: fixed displacement + free lengths * their directions = 0.
+    theta, fixed, units = 0.0, np.zeros(2), []
+    for seg in HELDOUT_LAYOUT:
+        if seg[0] == "s":
+            u = np.array([np.cos(theta), np.sin(theta)])
+            if seg[1] is None:
+                units.append(u)
+            else:
+                fixed += seg[1] * u
+        else:
+            radius, turn = seg[1], np.radians(seg[2])
+            end = theta + turn
+            chord = np.array([np.sin(end) - np.sin(theta), np.cos(theta) - np.cos(end)])
+            fixed += np.sign(turn) * radius * chord
+            theta = end
+    free = list(np.linalg.solve(np.array(units).T, -fixed))
+    start_straight = free[0]
+    # Curvature profile on a fine grid, smoothed, integrated to heading and position.
+    ds = 0.005
+    kappa = []
+    for seg in HELDOUT_LAYOUT:
+        if seg[0] == "s":
+            length = seg[1] if seg[1] is not None else free.pop(0)
+            kappa.append(np.zeros(int(round(length / ds))))
+        else:
+            radius, turn = seg[1], np.radians(seg[2])
+            kappa.append(np.full(int(round(radius * abs(turn) / ds)), np.sign(turn) / radius))
+    kappa = np.concatenate(kappa)
+    kappa *= 2.0 * np.pi / (kappa.sum() * ds)                     # exactly one turn
+    kappa = gaussian_filter1d(kappa, 1.0 / ds, mode="wrap")
+    heading = np.concatenate([[0.0], np.cumsum(kappa)[:-1] * ds])
+    steps = np.column_stack([np.cos(heading), np.sin(heading)]) * ds
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(steps, axis=0)[:-1]])
+    length = len(xy) * ds
+    s = np.arange(len(xy)) * ds
+    gap = xy[-1] + ds * np.array([np.cos(heading[-1]), np.sin(heading[-1])])
+    xy -= np.outer(s / length, gap)
+    w_left = 1.10 + 0.12 * np.sin(2 * np.pi * 2 * s / length + 0.4)
+    w_right = 1.10 + 0.10 * np.cos(2 * np.pi * 3 * s / length + 1.0)
+    # Start halfway down the start/finish straight, at the origin.
+    track = np.roll(np.column_stack([xy, w_right, w_left]), -int(round(0.5 * start_straight / ds)),
+                    axis=0)
+    track[:, :2] -= track[0, :2]
+    return track[::int(round(spacing / ds))]
+
+
+def draw_track_map(centerline: np.ndarray, resolution: float = 0.05, pad: float = 1.5):
+    """ROS map image (row 0 at the top; 254 free, 0 wall) and origin of a centerline track.
+
+    A pixel is free when its centre's offset from the nearest centerline point lies within the
+    widths + res/2, so the walls begin between w and w + res from the centerline. (Valid for
+    smooth tracks whose parts are further apart than their widths, like this one.)
+    """
+    closed = np.vstack([centerline, centerline[:1]])
+    curve = CubicSpline(np.arange(len(closed)), closed, bc_type="periodic")
+    t = np.linspace(0, len(centerline), 20 * len(centerline), endpoint=False)
+    p, d, w = curve(t)[:, :2], curve(t, 1)[:, :2], curve(t)[:, 2:]
+    normal = np.column_stack([-d[:, 1], d[:, 0]]) / np.linalg.norm(d, axis=1, keepdims=True)
+    reach = w.max() + pad
+    origin = np.floor((p.min(axis=0) - reach) / resolution) * resolution
+    cols, rows = np.ceil((p.max(axis=0) - origin + reach) / resolution).astype(int)
+    cc, rr = np.meshgrid(np.arange(cols), np.arange(rows))          # rr: rows from the bottom
+    centres = origin + (np.column_stack([cc.ravel(), rr.ravel()]) + 0.5) * resolution
+    _, j = cKDTree(p).query(centres)
+    offset = np.einsum("ij,ij->i", centres - p[j], normal[j])
+    free = (offset <= w[j, 1] + 0.5 * resolution) & (-offset <= w[j, 0] + 0.5 * resolution)
+    img = np.where(free.reshape(rows, cols), 254, 0).astype(np.uint8)[::-1]  # row 0 at the top
+    return img, (float(origin[0]), float(origin[1]))
+
+
+def write_heldout_assets(directory: Path = HELDOUT) -> None:
+    """(Re)write the held-out track's centerline, map and optimised raceline."""
+    directory.mkdir(parents=True, exist_ok=True)
+    centerline = make_heldout_track()
+    np.savetxt(directory / "heldout_centerline.csv", centerline, fmt="%.4f", delimiter=",",
+               header="x_m,y_m,w_tr_right_m,w_tr_left_m", comments="#")
+    img, origin = draw_track_map(centerline)
+    cv2.imwrite(str(directory / "heldout_map.png"), img)
+    (directory / "heldout_map.yaml").write_text(
+        "image: heldout_map.png\nmode: trinary\nresolution: 0.05\n"
+        f"origin: [{origin[0]:.2f}, {origin[1]:.2f}, 0.0]\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n")
+    result = rl.optimize_raceline(read_centerline_csv(directory / "heldout_centerline.csv"))
+    rl.write_raceline(directory / "heldout_raceline.csv", result, "heldout_centerline.csv")
+
+
+# --------------------------------------------------------------------------- independent checks
+
+
+def curvature_integral(xy: np.ndarray) -> float:
+    """Integral of kappa^2 ds of the closed curve through `xy`: scipy periodic B-spline, dense."""
+    closed = np.vstack([xy, xy[:1]])
+    tck, _ = splprep(closed.T, s=0, per=True, quiet=2)
+    u = np.linspace(0.0, 1.0, 40 * len(xy) + 1)
+    (dx, dy), (ddx, ddy) = splev(u, tck, der=1), splev(u, tck, der=2)
+    speed = np.hypot(dx, dy)
+    f = ((dx * ddy - dy * ddx) / speed ** 3) ** 2 * speed
+    return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(u)))
+
+
+def centerline_clearance(xy: np.ndarray, centerline: np.ndarray) -> np.ndarray:
+    """Distance to the nearer edge: nearest point on the raw centerline polyline, the signed
+    offset from that segment, the widths interpolated along it."""
+    a = centerline[:, :2]
+    d = np.roll(a, -1, axis=0) - a
+    rel = xy[:, None, :] - a[None]
+    t = np.clip(np.einsum("ijk,jk->ij", rel, d) / np.sum(d * d, axis=1), 0.0, 1.0)
+    dist = np.linalg.norm(rel - t[..., None] * d[None], axis=-1)
+    j = np.argmin(dist, axis=1)
+    i = np.arange(len(xy))
+    side = np.sign(d[j, 0] * rel[i, j, 1] - d[j, 1] * rel[i, j, 0])
+    offset, tt = side * dist[i, j], t[i, j]
+    widths = centerline[:, 2:4]
+    w = (1 - tt)[:, None] * widths[j] + tt[:, None] * np.roll(widths, -1, axis=0)[j]
+    return np.minimum(w[:, 1] - offset, w[:, 0] + offset)
+
+
+def map_clearance(xy: np.ndarray, occ) -> np.ndarray:
+    """Distance to the nearest wall pixel's edge (distance transform, bilinear)."""
+    dt = cv2.distanceTransform((~occ.occupied).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    px = occ.world_to_pixel(xy) - 0.5
+    return map_coordinates(dt, [px[:, 1], px[:, 0]], order=1) * occ.resolution - 0.5 * occ.resolution
+
+
+def assert_closed_and_c2(path: Path) -> np.ndarray:
+    """The CSV repeats its first row last, and curvature runs on smoothly across the seam."""
+    rows = read_raceline_csv(path)
+    np.testing.assert_allclose(rows[-1, 1:], rows[0, 1:], atol=1e-6)
+    kappa = rows[:-1, 4]
+    step = np.abs(np.diff(np.append(kappa, kappa[0])))
+    seam = step[-1]
+    assert seam <= 3 * np.median(step) + 0.02, (seam, np.median(step))
+    assert np.max(step) < 0.1  # no kinks anywhere at 0.2 m spacing
+    return rows
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def skir_centerline():
+    return read_centerline_csv(SKIR / "skir_centerline.csv")
+
+
+@pytest.fixture(scope="module")
+def skir_map():
+    return load_map(SKIR / "skir_map.yaml")
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    wp, meta = load_waypoints(SKIR / "skir_raceline.csv")
+    return wp
+
+
+@pytest.fixture(scope="module")
+def skir_default(tmp_path_factory, skir_centerline):
+    result = rl.optimize_raceline(skir_centerline)
+    path = tmp_path_factory.mktemp("skir") / "skir_raceline.csv"
+    rl.write_raceline(path, result, "skir_centerline.csv")
+    return result, path
+
+
+def circle(radius: float, width: float, n: int = 400) -> np.ndarray:
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([radius * np.cos(t), radius * np.sin(t), np.full((n, 2), width)])
+
+
+def rounded_rectangle(lx: float, ly: float, radius: float, width: float,
+                      step: float = 0.05) -> np.ndarray:
+    """CCW loop: straights of lx and ly joined by quarter circles of `radius`, half-width `width`."""
+    pts = []
+    centres = [(lx / 2, ly / 2), (-lx / 2, ly / 2), (-lx / 2, -ly / 2), (lx / 2, -ly / 2)]
+    for k, (cx, cy) in enumerate(centres):
+        a0 = k * np.pi / 2
+        a = a0 + np.arange(0.0, np.pi / 2, step / radius)
+        pts.append(np.column_stack([cx + radius * np.cos(a), cy + radius * np.sin(a)]))
+        corner_end = np.array([cx - radius * np.sin(a0), cy + radius * np.cos(a0)])  # at a0 + 90°
+        direction = np.array([np.cos(a0 + np.pi), np.sin(a0 + np.pi)])
+        pts.append(corner_end + np.outer(np.arange(0.0, lx if k % 2 == 0 else ly, step), direction))
+    xy = np.vstack(pts)
+    return np.column_stack([xy, np.full((len(xy), 2), width)])
+
+
+# --------------------------------------------------------------------------- building blocks
+
+
+def test_closed_spline_matches_scipy():
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0, 2 * np.pi, 40))
+    pts = np.column_stack([(3 + np.cos(3 * t)) * np.cos(t), (3 + np.cos(3 * t)) * np.sin(t)])
+    g = rl.node_geometry(pts)
+    knots = np.concatenate([[0.0], np.cumsum(g.h)])
+    ref = CubicSpline(knots, np.vstack([pts, pts[:1]]), bc_type="periodic")
+    np.testing.assert_allclose(g.M, ref(knots[:-1], 2), atol=1e-9)
+    np.testing.assert_allclose(g.D, ref(knots[:-1], 1), atol=1e-9)
+
+
+def test_gauss_newton_jacobian_matches_finite_differences(skir_centerline):
+    corridor = rl.build_corridor(skir_centerline, 0.205)
+    ref = rl.make_reference(corridor, 0.2, 1.0)
+    n = len(ref.pts)
+    alpha = 0.3 * np.sin(np.arange(n) / 7.0)
+    g = rl.node_geometry(ref.line(alpha))
+    Phi, A, J_a, J_m = rl.residual_jacobians(g, ref.normals)
+    dM = [-np.linalg.solve(A.toarray(), Phi[c].toarray()) for c in (0, 1)]  # M as alpha moves
+    J = J_a.toarray() + J_m[0] @ dM[0] + J_m[1] @ dM[1]
+
+    def rho(a):
+        geo = rl.node_geometry(ref.line(a))
+        return np.sqrt(geo.ds) * geo.kappa
+
+    direction = np.random.default_rng(1).normal(size=n)
+    fd = (rho(alpha + 1e-6 * direction) - rho(alpha - 1e-6 * direction)) / 2e-6
+    assert np.max(np.abs(fd - J @ direction)) < 1e-5 * np.max(np.abs(fd))
+
+
+def test_interior_point_matches_osqp():
+    corridor = rl.build_corridor(circle(4.0, 1.0, 300) * [1, 0.7, 1, 1], 0.2)  # an ellipse
+    ref = rl.make_reference(corridor, 0.3, 1.0)
+    qp, _, x0 = rl.linearised_qp(ref.pts, ref.normals, np.zeros(len(ref.pts)), ref.lo, ref.hi, 1e-4)
+    a_ipm, a_osqp = rl.solve_ipm(qp, x0), rl.solve_osqp(qp, x0)
+    at_bound = np.isclose(a_ipm, ref.lo, atol=1e-6) | np.isclose(a_ipm, ref.hi, atol=1e-6)
+    assert at_bound.any()  # the bounds bite
+    np.testing.assert_allclose(a_ipm, a_osqp, atol=2e-4)
+
+
+def test_speed_profile_closed_forms():
+    # Constant curvature: v = min(v_max, sqrt(a_lat / kappa)) everywhere, no acceleration.
+    v, a, lap = rl.speed_profile(np.full(300, 0.5), 0.1, v_max=8.0, a_lat_max=6.0)
+    np.testing.assert_allclose(v, np.sqrt(12.0))
+    np.testing.assert_allclose(a, 0.0, atol=1e-9)
+    assert lap == pytest.approx(30.0 / np.sqrt(12.0))
+    # A long straight between two tight bends: accelerate at a_long, brake at a_brake, v_max.
+    kappa = np.zeros(1000)
+    kappa[:10] = kappa[500:510] = 2.0
+    v, a, _ = rl.speed_profile(kappa, 0.1, v_max=8.0, a_lat_max=6.0, a_long_max=4.0, a_brake_max=6.0)
+    assert v.max() == pytest.approx(8.0)
+    assert a.max() <= 4.0 + 1e-9 and a.min() >= -6.0 - 1e-9
+    assert a.max() > 3.9 and a.min() < -5.9               # the limits are used
+    assert np.all(v <= np.sqrt(6.0 / np.maximum(kappa, 1e-9)) + 1e-9)
+    # Closed: the acceleration out of the last point reaches the first one.
+    assert v[0] ** 2 == pytest.approx(v[-1] ** 2 + 2 * a[-1] * 0.1)
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+def test_circle_stays_a_circle():
+    # Minimising integral kappa^2 ds = 2 pi / r pushes the line to the largest circle that fits:
+    # concentric, on the outer bound, kappa = 1 / (R + w - c).
+    R, w = 5.0, 1.0
+    result = rl.optimize_raceline(circle(R, w))
+    c = result.options.clearance
+    r = np.hypot(*result.waypoints[:, :2].T)
+    assert np.ptp(r) < 2e-3 and r.mean() == pytest.approx(R + w - c, abs=3e-3)
+    np.testing.assert_allclose(result.waypoints[:, 4], 1.0 / (R + w - c), rtol=1e-2)
+    # With no room to move the line is the circle itself: kappa = 1 / R.
+    tight = rl.optimize_raceline(circle(R, c + 1e-3))
+    np.testing.assert_allclose(np.hypot(*tight.waypoints[:, :2].T), R, atol=2e-3)
+    np.testing.assert_allclose(tight.waypoints[:, 4], 1.0 / R, rtol=1e-2)
+    assert np.ptp(tight.alpha) < 2e-3
+
+
+def test_rounded_rectangle_cuts_corners_and_uses_the_straights():
+    lx, ly, radius, w = 20.0, 10.0, 1.5, 1.0
+    track = rounded_rectangle(lx, ly, radius, w)
+    result = rl.optimize_raceline(track)
+    c = result.options.clearance
+    room = w - c
+    xy = result.waypoints[:, :2]
+    assert centerline_clearance(xy, track).min() >= c - 2e-3
+    # At each corner's apex (on its bisector) the line hugs the inside (left: CCW) ...
+    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+        centre, bisector = np.array([sx * lx / 2, sy * ly / 2]), np.array([sx, sy]) / np.sqrt(2)
+        rel = xy - centre
+        along = rel @ bisector
+        across = np.abs(rel @ np.array([-bisector[1], bisector[0]]))
+        apex = np.argmin(np.where(along > 0, across, np.inf))
+        assert radius - np.linalg.norm(rel[apex]) > 0.9 * room
+    # ... and in the middle of each straight it runs along the outer edge: the whole width is used.
+    bottom = np.argmin(np.abs(xy[:, 0]) + 100 * (xy[:, 1] > 0))
+    right = np.argmin(np.abs(xy[:, 1]) + 100 * (xy[:, 0] < 0))
+    assert xy[bottom, 1] < -(ly / 2 + radius) - 0.9 * room
+    assert xy[right, 0] > lx / 2 + radius + 0.9 * room
+    assert result.max_abs_kappa < 0.5 / radius
+    assert curvature_integral(xy) < 0.3 * curvature_integral(track[::2, :2])
+
+
+def test_track_too_narrow_is_an_error():
+    with pytest.raises(TrackError, match="too narrow"):
+        rl.optimize_raceline(circle(5.0, 0.15))
+    narrow = circle(5.0, 1.0)
+    narrow[100:120, 2:] = 0.17  # a pinch point, 0.34 m wide for a 0.31 m car + 2 x 0.05 m
+    with pytest.raises(TrackError, match="too narrow"):
+        rl.optimize_raceline(narrow)
+
+
+# --------------------------------------------------------------------------- skir
+
+
+def test_skir_centerline_is_ccw_with_walls_beyond_the_widths(skir_centerline, skir_map):
+    # Driving in row order the loop turns counter-clockwise, so the inner wall (the thin bar)
+    # is on the left; both widths end short of the walls (by ~0.3 m: they are conservative).
+    # skir's widths are nearly symmetric; the held-out test below tells right from left.
+    c = skir_centerline
+    xy = c[:, :2]
+    area = 0.5 * np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
+    assert area > 0
+    clear = map_clearance(xy, skir_map)
+    assert np.all(clear >= np.minimum(c[:, 2], c[:, 3]) - 0.06)
+
+
+def test_skir_beats_the_shipped_raceline(skir_centerline, skir_map, shipped, tmp_path):
+    # The shipped line keeps no margin: it touches (and passes 2 cm beyond) the width bounds.
+    # With the car's half-width as clearance (0.155 m more room kept than the shipped line),
+    # ours is smoother.
+    assert centerline_clearance(shipped[:, :2], skir_centerline).min() < 0.0
+    result = rl.optimize_raceline(skir_centerline, width_car=0.31, margin=0.0)
+    path = tmp_path / "skir.csv"
+    rl.write_raceline(path, result)
+    rows = assert_closed_and_c2(path)
+    xy = rows[:-1, 1:3]
+    ours, theirs = curvature_integral(xy), curvature_integral(shipped[:, :2])
+    print(f"\nskir integral kappa^2 ds: centerline {curvature_integral(skir_centerline[:, :2]):.1f}, "
+          f"shipped {theirs:.3f}, ours (margin 0) {ours:.3f}")
+    assert ours <= theirs
+    assert centerline_clearance(xy, skir_centerline).min() >= 0.155 - 0.01
+    assert map_clearance(xy, skir_map).min() >= 0.155
+
+
+def test_skir_default_options_keep_the_clearance(skir_default, skir_centerline, skir_map, shipped):
+    result, path = skir_default
+    rows = assert_closed_and_c2(path)
+    xy = rows[:-1, 1:3]
+    c = 0.31 / 2 + 0.05
+    # Pixel-derived centerline: its polyline zig-zags by a pixel, hence the 1 cm tolerance.
+    assert centerline_clearance(xy, skir_centerline).min() >= c - 0.01
+    assert map_clearance(xy, skir_map).min() >= c
+    assert result.min_edge_distance >= c - 1e-3
+    print(f"\nskir default (clearance {c:.3f} m): integral kappa^2 ds {curvature_integral(xy):.3f} "
+          f"(shipped {curvature_integral(shipped[:, :2]):.3f}), lap {result.lap_time:.2f} s, "
+          f"runtime {result.runtime:.2f} s")
+    wp, meta = load_waypoints(path)
+    assert meta["psi_convention"] == "north"
+    np.testing.assert_allclose(wp[:, :2], result.waypoints[:, :2], atol=1e-6)
+
+
+def test_skir_centerline_from_map(skir_map, shipped):
+    centerline = rl.centerline_from_map(skir_map)
+    xy = centerline[:, :2]
+    area = 0.5 * np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
+    assert area > 0  # counter-clockwise by default
+    # Widths are the distances to the walls on each side: the nearer one is the clearance.
+    np.testing.assert_allclose(np.minimum(centerline[:, 2], centerline[:, 3]),
+                               map_clearance(xy, skir_map), atol=0.05)
+    assert np.median(np.abs(centerline[:, 2] - centerline[:, 3])) < 0.02  # it is the middle
+    result = rl.optimize_raceline(centerline)
+    line = result.waypoints[:, :2]
+    assert map_clearance(line, skir_map).min() >= result.options.clearance - 0.01
+    assert curvature_integral(line) <= curvature_integral(shipped[:, :2])
+    cw = rl.centerline_from_map(skir_map, direction="cw")
+    assert 0.5 * np.sum(cw[:, 0] * np.roll(cw[:, 1], -1) - np.roll(cw[:, 0], -1) * cw[:, 1]) < 0
+
+
+# --------------------------------------------------------------------------- held-out track
+
+
+def test_heldout_assets_are_reproducible():
+    np.testing.assert_allclose(read_centerline_csv(HELDOUT / "heldout_centerline.csv"),
+                               make_heldout_track(), atol=1e-4)
+    img, origin = draw_track_map(make_heldout_track())
+    assert np.array_equal(cv2.imread(str(HELDOUT / "heldout_map.png"), cv2.IMREAD_UNCHANGED), img)
+    occ = load_map(HELDOUT / "heldout_map.yaml")
+    assert occ.origin[:2] == pytest.approx(origin) and occ.resolution == 0.05
+
+
+def test_heldout_map_walls_match_the_widths():
+    c = read_centerline_csv(HELDOUT / "heldout_centerline.csv")
+    occ = load_map(HELDOUT / "heldout_map.yaml")
+    th = np.arctan2(*np.gradient(np.vstack([c[-1:], c, c[:1]])[:, :2], axis=0)[1:-1].T[::-1])
+    normal = np.column_stack([-np.sin(th), np.cos(th)])
+
+    def occupied(xy):
+        px = np.floor(occ.world_to_pixel(xy)).astype(int)
+        return occ.occupied[px[:, 1], px[:, 0]]
+
+    for side, w in ((1.0, c[:, 3]), (-1.0, c[:, 2])):
+        assert not occupied(c[:, :2] + side * (w - 0.02)[:, None] * normal).any()
+        assert occupied(c[:, :2] + side * (w + 0.08)[:, None] * normal).all()
+    assert 60 < np.sum(np.hypot(*np.diff(c[:, :2], axis=0).T)) < 100
+    assert 2.0 - 1e-3 <= (c[:, 2] + c[:, 3]).min() and (c[:, 2] + c[:, 3]).max() <= 2.5
+
+
+def test_heldout_raceline():
+    c = read_centerline_csv(HELDOUT / "heldout_centerline.csv")
+    occ = load_map(HELDOUT / "heldout_map.yaml")
+    path = HELDOUT / "heldout_raceline.csv"
+    rows = assert_closed_and_c2(path)
+    wp, meta = load_waypoints(path)
+    assert meta["psi_convention"] == "north"
+    xy = wp[:, :2]
+    clearance = 0.31 / 2 + 0.05
+    assert centerline_clearance(xy, c).min() >= clearance - 2e-3
+    assert map_clearance(xy, occ).min() >= clearance
+    ours, centre = curvature_integral(xy), curvature_integral(c[:, :2])
+    print(f"\nheld-out integral kappa^2 ds: centerline {centre:.3f}, raceline {ours:.3f}")
+    assert ours <= 0.6 * centre
+    # The start is on the long straight, heading along it, the car's footprint clear of walls.
+    assert map_clearance(c[:1, :2], occ)[0] > 0.95
+    assert np.all(np.abs(wp[:10, 4]) < 0.05) and np.cos(wp[0, 3]) > 0.95
+    heading = np.array([np.cos(wp[0, 3]), np.sin(wp[0, 3])])
+    side = np.array([-heading[1], heading[0]])
+    footprint = [wp[0, :2] + a * heading + b * side for a in np.linspace(-0.13, 0.45, 8)
+                 for b in np.linspace(-0.155, 0.155, 5)]  # 0.58 m x 0.31 m, rear axle at the waypoint
+    assert map_clearance(np.array(footprint), occ).min() > 0.04
+    # The shipped file is what the optimiser makes of the centerline today.
+    fresh = rl.optimize_raceline(c)
+    np.testing.assert_allclose(fresh.waypoints[:, :2], rows[:-1, 1:3], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- runtime, cache, CLI
+
+
+def test_runtime_300m_track():
+    t0 = time.perf_counter()
+    bench = rl.bench_raceline()
+    wall = time.perf_counter() - t0
+    print(f"\n300 m synthetic track: {bench['raceline_300m_nodes']} nodes at 0.2 m, "
+          f"{bench['raceline_300m_s']:.2f} s ({bench['raceline_300m_qps']} QPs), "
+          f"integral kappa^2 ds x {bench['raceline_300m_cost_ratio']:.2f}")
+    assert bench["raceline_300m_nodes"] == 1500
+    assert wall < 15.0  # the target is 5 s on one idle core; this machine is shared
+
+
+def test_load_or_optimize_caches(tmp_path):
+    src = tmp_path / "loop.csv"
+    np.savetxt(src, circle(4.0, 0.8, 200), delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
+    cache = tmp_path / "cache"
+    first = rl.load_or_optimize(src, cache)
+    stamp = first.stat().st_mtime_ns
+    assert rl.load_or_optimize(src, cache) == first and first.stat().st_mtime_ns == stamp
+    assert rl.load_or_optimize(src, cache, margin=0.1) != first
+    wp, meta = load_waypoints(first)
+    assert meta["psi_convention"] == "north" and len(wp) > 50
+    assert first.with_suffix(".json").is_file()
+    # With a map: checked against its walls; from the map alone when there is no centerline.
+    held = rl.load_or_optimize(HELDOUT / "heldout_centerline.csv", cache,
+                               map_path=HELDOUT / "heldout_map.yaml")
+    assert json.loads(held.with_suffix(".json").read_text())["min_wall_distance_m"] >= 0.2
+    from_map = rl.load_or_optimize(None, cache, map_path=SKIR / "skir_map.yaml")
+    assert from_map.name.startswith("skir_map_raceline_") and len(load_waypoints(from_map)[0]) > 100
+    with pytest.raises(TrackError, match="wall"):  # widths wider than the free space
+        rl.load_or_optimize(src, cache, map_path=SKIR / "skir_map.yaml")
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "pwl.raceline", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli(tmp_path):
+    out, png = tmp_path / "rl.csv", tmp_path / "rl.png"
+    done = run_cli(SKIR / "skir_centerline.csv", "-o", out, "--map", SKIR / "skir_map.yaml",
+                   "--plot", png)
+    assert done.returncode == 0, done.stderr
+    for word in ("length", "kappa^2", "max |kappa|", "min dist to edge", "lap time", "runtime"):
+        assert word in done.stdout
+    assert load_waypoints(out)[1]["psi_convention"] == "north" and png.stat().st_size > 10000
+    # From the map alone.
+    done = run_cli("-o", tmp_path / "from_map.csv", "--map", SKIR / "skir_map.yaml", "--v-max", "5")
+    assert done.returncode == 0, done.stderr
+    assert load_waypoints(tmp_path / "from_map.csv")[0][:, 2].max() <= 5.0 + 1e-6
+
+
+@pytest.mark.parametrize("case", ["missing", "columns", "narrow"])
+def test_cli_errors_are_one_line(tmp_path, case):
+    src = tmp_path / "bad.csv"
+    if case == "columns":
+        np.savetxt(src, np.ones((10, 3)), delimiter=",")
+    elif case == "narrow":
+        np.savetxt(src, circle(4.0, 0.1, 100), delimiter=",")
+    done = run_cli(src, "-o", tmp_path / "out.csv")
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out.csv").exists()
+
+
+if __name__ == "__main__":
+    if "--write-heldout" in sys.argv:
+        write_heldout_assets()
+        print(f"wrote {HELDOUT}")
+    else:
+        print(__doc__)
