@@ -205,10 +205,23 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
         raise ConfigError(f"{path}: the top level must be a mapping of sections")
     data = copy.deepcopy(data)
     data.setdefault("name", path.stem)
-    for assignment in overrides or []:
-        apply_override(data, assignment)
     _resolve_paths(data, path.parent.resolve())
+    # --set values were typed in a shell: their paths are relative to the working directory.
+    given: dict = {}
+    for assignment in overrides or []:
+        apply_override(given, assignment)
+    _resolve_paths(given, Path.cwd())
+    _merge(data, given)
     return data, path
+
+
+def _merge(into: dict, new: dict) -> None:
+    """Deep-merge `new` into `into` (sections merged, values replaced)."""
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
 
 
 def validate(data: dict, source: str = "config") -> Experiment:

@@ -131,3 +131,10 @@ def test_sweep_runs_every_variant_and_validates_all_first(tmp_path, capsys):
     bad = {**d, "output": str(tmp_path / "bad"), "sweep": {"controller.name": ["pure_pursuit", "nope"]}}
     assert main([str(write(tmp_path, bad, "bad.yaml"))]) == 2
     assert "sweep nope" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_set_paths_are_relative_to_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    exp = load_experiment(QUICK, ["output=here/out", "eval.episodes=2"])
+    assert exp.output == (tmp_path / "here" / "out").resolve()
+    assert exp.eval.episodes == 2 and exp.eval.video is True  # the rest of the section is kept
