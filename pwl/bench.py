@@ -45,9 +45,8 @@ def bench_env(seconds: float = 3.0) -> dict:
             env.reset()
     sps = n / (time.perf_counter() - t0)
     m = env.model
-    pose = (m.x, m.y, m.theta)
     split = {
-        "lidar_us": _time_us(lambda: env.world.lidar.scan(*pose), 200),
+        "lidar_us": _lidar_us(env.world, env),
         "substeps_us": env.substeps * (
             _time_us(lambda: env.controller.control(m.state), 2000)
             + _time_us(lambda: (m.step(0.0, m.v), env.world.set_car_pose(m.x, m.y, m.theta),
@@ -60,15 +59,16 @@ def bench_env(seconds: float = 3.0) -> dict:
             "step_split_us": split, "step_us": 1e6 / sps}
 
 
+def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
+    """µs per scan, averaged over poses spread along the raceline (ray lengths vary a lot)."""
+    pts = env.ref.sample(np.linspace(0.0, env.ref.length, poses, endpoint=False))
+    scan = world.lidar.scan
+    return _time_us(lambda: [scan(x, y, th) for x, y, _, th in pts], 3) / poses
+
+
 def bench_lidar() -> dict:
     env = PathPlanningEnv()
-    env.reset(seed=0)
-    m = env.model
-    out = {}
-    for beams in (108, 1080):
-        world = World(env.track.walls, lidar_beams=beams)
-        out[f"lidar_{beams}_us"] = _time_us(lambda: world.lidar.scan(m.x, m.y, m.theta), 100)
-    return out
+    return {f"lidar_{beams}_us": _lidar_us(World(env.track.walls, lidar_beams=beams), env) for beams in (108, 1080)}
 
 
 def run(quick: bool = False) -> dict:
@@ -104,9 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(value, dict):
             print(f"{key}:")
             for k, v in value.items():
-                print(f"  {k:<28} {v:10.1f}")
+                print(f"  {k:<28} {v:10.4g}")
         elif isinstance(value, float):
-            print(f"{key:<30} {value:10.1f}")
+            print(f"{key:<30} {value:10.4g}")
         else:
             print(f"{key:<30} {value}")
     return 0
