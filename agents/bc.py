@@ -254,7 +254,7 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
         if n_val:
             with torch.no_grad():
                 val = float(loss_fn(actor(X[val_idx]), Y[val_idx]))
-        row = {"samples": seen, "loss": running / max(count, 1), "val_loss": val,
+        row = {"samples": seen, "loss": running / count if count else float("nan"), "val_loss": val,
                **(closed_loop_eval(env, actor, params.eval_episodes, eval_seed) if env is not None else {}),
                "wall_time_s": time.perf_counter() - t0}
         rows.append(row)
@@ -262,6 +262,7 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
             log.write(row)
         bar.set_postfix(loss=f"{row['loss']:.4f}", val=f"{val:.4f}", laps=row.get("eval_lap_rate", ""))
 
+    report()  # the untrained policy: where the learning curve starts
     order = train_idx[torch.randperm(len(train_idx), generator=generator)]
     pos = 0
     while seen < params.samples:

@@ -27,25 +27,29 @@ from pwl.interfaces import VehicleParams  # noqa: E402
 X_DEFAULTS = ("samples", "global_step")
 
 
-def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str = "eval_return",
+def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list[str] = "eval_return",
                 title: str | None = None) -> Path:
-    """One line per run of `y` against `x` (default: samples for BC, global_step for PPO)."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    """One panel per column of `y`, one line per run, against `x` (default: samples for BC,
+    global_step for PPO)."""
+    ys = [y] if isinstance(y, str) else list(y)
+    fig, axes = plt.subplots(1, len(ys), figsize=(6 * len(ys), 4), squeeze=False)
     for run in runs:
         csv = Path(run) / "train.csv"
         if not csv.is_file():
             raise FileNotFoundError(f"{run} has no train.csv")
         df = pd.read_csv(csv)
         xcol = x or next((c for c in X_DEFAULTS if c in df.columns), df.columns[0])
-        if y not in df.columns:
-            raise KeyError(f"{csv}: no column {y!r}; columns: {', '.join(df.columns)}")
-        d = df[[xcol, y]].dropna()
-        ax.plot(d[xcol], d[y], marker="o", ms=3, label=Path(run).name)
-        ax.set_xlabel(xcol)
-    ax.set_ylabel(y)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title(title or f"{y} during training")
+        for ax, col in zip(axes[0], ys):
+            if col not in df.columns:
+                raise KeyError(f"{csv}: no column {col!r}; columns: {', '.join(df.columns)}")
+            d = df[[xcol, col]].dropna()
+            ax.plot(d[xcol], d[col], marker="o", ms=3, label=Path(run).name)
+            ax.set_xlabel(xcol)
+            ax.set_ylabel(col)
+    for ax in axes[0]:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title or "training curves")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
@@ -112,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("runs", nargs="+", type=Path)
     c.add_argument("-o", "--out", type=Path, default=Path("results/curves.png"))
     c.add_argument("--x", default=None)
-    c.add_argument("--y", default="eval_return")
+    c.add_argument("--y", nargs="+", default=["eval_return"], help="one panel per column")
     c.add_argument("--title", default=None)
     s = sub.add_parser("snapshots", help="path snapshots from steps CSVs")
     s.add_argument("run", type=Path)
