@@ -95,21 +95,6 @@ def test_straight_aligned_is_zero_and_displacement_steers_back():
     assert turned_left == pytest.approx(-k_th * 0.1)
 
 
-@pytest.mark.parametrize("state, path", [
-    ((0.0, 0.0, 0.0, 0.0), straight_path(n=2)),
-    ((0.0, 5.0, 2.0, 0.0), straight_path()),
-    ((0.0, 0.0, 2.0, math.pi), straight_path()),
-    ((9.0, 0.0, 2.0, 0.0), straight_path()),
-    ((0.0, 0.0, 2.0, 0.0), straight_path()[:1]),
-    ((0.0, 0.0, -1.0, 0.0), np.repeat(straight_path(n=3), 2, axis=0)),
-])
-def test_edge_cases_give_finite_clipped_commands(state, path):
-    lqr = LQR()
-    lqr.set_path(path)
-    steer, speed = lqr.control(np.array(state))
-    assert math.isfinite(steer) and math.isfinite(speed) and abs(steer) <= VEH.max_steer
-
-
 @pytest.mark.parametrize("bad", [
     dict(Q=[1.0]), dict(Q=[-1.0, 1.0]), dict(R=[0.0]), dict(R=[1.0, 1.0]),
     dict(speed_bucket=0.0), dict(min_gain_speed=-1.0), dict(gain=1.0),

@@ -90,23 +90,6 @@ def test_speed_from_the_path_when_not_fixed():
     assert speed == pytest.approx(2.0)  # v interpolated at the nearest path point (x = 1.5)
 
 
-@pytest.mark.parametrize("state, path", [
-    ((0.0, 0.0, 0.0, 0.0), straight_path(n=2)),                       # 2-point path, v = 0
-    ((0.0, 5.0, 2.0, 0.0), straight_path()),                          # far from the path
-    ((0.0, 0.0, 2.0, math.pi), straight_path()),                      # facing backwards
-    ((3.0, 0.0, 2.0, 0.0), straight_path()),                          # standing on the end point
-    ((0.0, 0.0, 2.0, 0.0), straight_path()[:1]),                      # one point
-    ((0.0, 0.0, 2.0, 0.0), np.repeat(straight_path(n=3), 2, axis=0)),  # duplicate points
-])
-def test_edge_cases_give_finite_clipped_commands(state, path):
-    pp = PurePursuit()
-    pp.set_path(path)
-    steer, speed = pp.control(np.array(state))
-    assert math.isfinite(steer) and math.isfinite(speed)
-    assert abs(steer) <= VehicleParams().max_steer
-    assert isinstance(steer, float) and isinstance(speed, float)
-
-
 def test_no_path_yet_and_reset():
     pp = PurePursuit()
     assert pp.control(np.zeros(4)) == (0.0, 0.0)

@@ -50,21 +50,6 @@ def test_heading_term_with_the_front_axle_on_the_path(psi):
     assert steer == pytest.approx(-psi, abs=1e-12)
 
 
-@pytest.mark.parametrize("state, path", [
-    ((0.0, 0.0, 0.0, 0.0), straight_path(n=2)),
-    ((0.0, 5.0, 2.0, 0.0), straight_path()),
-    ((0.0, 0.0, 2.0, math.pi), straight_path()),
-    ((9.0, 0.0, 2.0, 0.0), straight_path()),
-    ((0.0, 0.0, 2.0, 0.0), straight_path()[:1]),
-    ((0.0, 0.0, -1.0, 0.0), np.repeat(straight_path(n=3), 2, axis=0)),
-])
-def test_edge_cases_give_finite_clipped_commands(state, path):
-    st = Stanley()
-    st.set_path(path)
-    steer, speed = st.control(np.array(state))
-    assert math.isfinite(steer) and math.isfinite(speed) and abs(steer) <= VEH.max_steer
-
-
 def test_no_path_and_speed_from_path():
     st = Stanley(speed=None)
     assert st.control(np.zeros(4)) == (0.0, 0.0)

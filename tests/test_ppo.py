@@ -1,0 +1,336 @@
+"""PPO (agents/ppo.py): GAE by hand, truncation vs termination, learning on a toy task, resume, BC init."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+from functools import partial
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import agents.ppo as ppo
+from agents.networks import Actor
+from agents.policy import CheckpointError, load_policy, save_policy
+from pwl.config import validate
+from pwl.stages import RunContext
+
+torch.set_num_threads(1)
+
+TOY_SPEC = {"observation": ["toy"], "obs_dim": 2, "horizon": 1}
+
+
+class ReachEnv(gym.Env):
+    """Move a point towards a goal: obs [p, g], p += 0.2 a, reward -|p - g|, time limit 20 steps."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, time_limit: int = 20):
+        self.observation_space = gym.spaces.Box(-3.0, 3.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.obs_spec = dict(TOY_SPEC)
+        self.time_limit = time_limit
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.p, self.g = self.np_random.uniform(-1.0, 1.0, 2)
+        self.t = 0
+        return np.array([self.p, self.g], np.float32), {}
+
+    def step(self, action):
+        self.p = float(np.clip(self.p + 0.2 * float(np.clip(action[0], -1, 1)), -2.0, 2.0))
+        self.t += 1
+        reward = -abs(self.p - self.g)
+        truncated = self.t >= self.time_limit
+        info = {"episode_stats": {"lap_completed": True, "collided": False}} if truncated else {}
+        return np.array([self.p, self.g], np.float32), reward, False, truncated, info
+
+
+def toy_fns(n: int) -> list:
+    return [partial(ReachEnv) for _ in range(n)]
+
+
+def toy_exp(tmp_path: Path, init: Path | None = None, **ppo_params):
+    params = dict(total_steps=4096, num_envs=4, num_steps=128, num_minibatches=4, update_epochs=4,
+                  hidden=64, layers=2, log_std_init=-0.5, obs_norm_steps=0, progress_bar=False,
+                  checkpoint_every=2)
+    params.update(ppo_params)
+    agent = {"name": "ppo"} if init is None else {"name": "ppo", "init": str(init)}
+    return validate({"name": "toy", "seed": 3, "stages": ["ppo"], "agent": agent, "train": {"ppo": params},
+                     "output": str(tmp_path)})
+
+
+def rows(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@torch.no_grad()
+def mean_return(actor: Actor, episodes: int = 40, seed: int = 999) -> float:
+    env, total = ReachEnv(), 0.0
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done = False
+        while not done:
+            a = actor(torch.as_tensor(obs)[None])[0].numpy()
+            obs, r, term, trunc, _ = env.step(a)
+            total += r
+            done = term or trunc
+    return total / episodes
+
+
+# ------------------------------------------------------------------------------------------------ GAE
+
+
+def test_gae_matches_hand_computed_example():
+    gamma, lam = 0.9, 0.8
+    r = np.array([[1.0], [2.0], [3.0]])
+    v = np.array([[0.5], [1.0], [1.5]])
+    no = np.zeros((3, 1), bool)
+    adv, ret = ppo.compute_gae(r, v, np.array([2.0]), no, no, ~no, gamma, lam)
+    # delta_2 = 3 + .9*2 - 1.5 = 3.3; delta_1 = 2 + .9*1.5 - 1 = 2.35; delta_0 = 1 + .9*1 - .5 = 1.4
+    expected = np.array([1.4 + 0.72 * (2.35 + 0.72 * 3.3), 2.35 + 0.72 * 3.3, 3.3])
+    np.testing.assert_allclose(adv[:, 0], expected, rtol=1e-12)
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_truncation_bootstraps_final_value_termination_does_not():
+    """Episode ends at t=1; t=2 is the NEXT_STEP reset step whose obs is s_final (value 1.5)."""
+    gamma, lam = 0.9, 0.8
+    r = np.array([[1.0], [2.0], [0.0]])
+    v = np.array([[0.5], [1.0], [1.5]])
+    ended = np.array([[False], [True], [False]])
+    valid = np.array([[True], [True], [False]])
+    no = np.zeros((3, 1), bool)
+    adv_term, _ = ppo.compute_gae(r, v, np.array([7.0]), ended, no, valid, gamma, lam)
+    adv_trunc, _ = ppo.compute_gae(r, v, np.array([7.0]), no, ended, valid, gamma, lam)
+    np.testing.assert_allclose(adv_term[:, 0], [1.4 + 0.72 * 1.0, 2.0 - 1.0, 0.0])  # V(terminal) = 0
+    np.testing.assert_allclose(adv_trunc[:, 0], [1.4 + 0.72 * 2.35, 2.0 + 0.9 * 1.5 - 1.0, 0.0])  # V(s_final)
+    # nothing of the next episode (next_value 7) leaks across the boundary
+    assert adv_trunc[1, 0] - adv_term[1, 0] == pytest.approx(0.9 * 1.5)
+
+
+def test_truncation_at_rollout_end_uses_next_value():
+    r, v = np.array([[1.0]]), np.array([[0.5]])
+    ended, no = np.array([[True]]), np.array([[False]])
+    adv_trunc, _ = ppo.compute_gae(r, v, np.array([2.0]), no, ended, ~no, 0.9, 0.8)
+    adv_term, _ = ppo.compute_gae(r, v, np.array([2.0]), ended, no, ~no, 0.9, 0.8)
+    assert adv_trunc[0, 0] == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
+    assert adv_term[0, 0] == pytest.approx(1.0 - 0.5)
+
+
+def test_completed_lap_is_bootstrapped_like_a_time_limit_collision_is_terminal():
+    term = np.array([True, True, False, False])
+    trunc = np.array([False, False, True, False])
+    infos = {"lap_completed": np.array([True, False, False, False]), "_lap_completed": np.ones(4, bool)}
+    valid = np.ones(4, bool)
+    te, tr = ppo.episode_ends(term, trunc, infos, valid)
+    assert te.tolist() == [False, True, False, False]  # the collision
+    assert tr.tolist() == [True, False, True, False]  # the lap and the time limit
+    te, tr = ppo.episode_ends(term, trunc, infos, valid, bootstrap_on_lap=False)
+    assert te.tolist() == [True, True, False, False] and tr.tolist() == [False, False, True, False]
+    te, tr = ppo.episode_ends(term, trunc, infos, np.array([True, False, True, True]))
+    assert te.tolist() == [False, False, False, False]
+
+
+# ------------------------------------------------------------------------------------------------ learning
+
+
+def test_ppo_improves_return_on_toy_task(tmp_path):
+    exp = toy_exp(tmp_path, total_steps=24_576, num_envs=8, learning_rate=1e-3)
+    captured = {}
+    ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=toy_fns(8),
+              on_update=lambda u, agent: captured.setdefault("first", mean_return(agent.actor)) if u == 1 else None)
+    actor, blob = load_policy(tmp_path / "policy.pt", TOY_SPEC)
+    assert blob["algo"] == "ppo"
+    before, after = captured["first"], mean_return(actor)
+    # a still actor scores about -13 (20 steps x mean |p - g|); moving to the goal about -2
+    assert after > before + 5.0, (before, after)
+    assert after > -5.0, after
+    log = rows(tmp_path / "train.csv")
+    assert list(log[0])[:12] == ppo.TRAIN_COLUMNS[:12]
+    # every logged episode is exactly the 20-step time limit: NEXT_STEP reset steps are not transitions
+    lengths = {float(r["episodic_length"]) for r in log if r["episodic_length"]}
+    assert lengths == {20.0}
+    assert float(log[-1]["global_step"]) >= 24_576
+    assert float(log[-1]["episodic_return"]) > float(log[0]["episodic_return"]) + 5.0
+
+
+# ------------------------------------------------------------------------------------------------ resume
+
+
+def test_interrupted_then_resumed_run_is_contiguous(tmp_path):
+    exp = toy_exp(tmp_path, total_steps=6 * 480)  # 512 steps per rollout, 488 of them transitions
+    at_stop = {}
+
+    def ctrl_c_at_3(update, agent):
+        if update == 3:
+            at_stop.update({k: v.clone() for k, v in agent.actor.state_dict().items()})
+            os.kill(os.getpid(), signal.SIGINT)  # the real Ctrl-C path: handler, then checkpoint
+
+    with pytest.raises(KeyboardInterrupt):
+        ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=toy_fns(4), on_update=ctrl_c_at_3)
+    assert [int(r["update"]) for r in rows(tmp_path / "train.csv")] == [1, 2, 3]
+    blob = ppo.load_checkpoint(tmp_path / ppo.CHECKPOINT_NAME)
+    assert blob["update"] == 3 and blob["global_step"] == int(rows(tmp_path / "train.csv")[-1]["global_step"])
+    for k, v in at_stop.items():
+        assert torch.equal(blob["actor"][k], v), k
+    actor, _ = load_policy(tmp_path / "policy.pt", TOY_SPEC)
+    for k, v in at_stop.items():
+        assert torch.equal(actor.state_dict()[k], v), k
+
+    # crash (no checkpoint) after update 5: rows 4, 5 are written but the checkpoint is at 4
+    def crash_at_5(update, agent):
+        if update == 5:
+            raise RuntimeError("crash")
+
+    resumed = toy_exp(tmp_path, total_steps=6 * 480, resume=True)
+    resumed_first = {}
+
+    def check_first(update, agent):
+        resumed_first.setdefault(update, True)
+        crash_at_5(update, agent)
+
+    with pytest.raises(RuntimeError):
+        ppo.train(resumed, RunContext(out_dir=tmp_path), env_fns=toy_fns(4), on_update=check_first)
+    assert min(resumed_first) == 4  # continued after the checkpoint, not from scratch
+    assert [int(r["update"]) for r in rows(tmp_path / "train.csv")] == [1, 2, 3, 4, 5]
+    assert ppo.load_checkpoint(tmp_path / ppo.CHECKPOINT_NAME)["update"] == 4
+
+    ppo.train(resumed, RunContext(out_dir=tmp_path), env_fns=toy_fns(4))
+    log = rows(tmp_path / "train.csv")
+    assert [int(r["update"]) for r in log] == [1, 2, 3, 4, 5, 6]  # row 5 of the crash replaced, none missing
+    steps = np.diff([0] + [int(r["global_step"]) for r in log])
+    # each update adds its rollout's real transitions (512 minus the NEXT_STEP reset steps)
+    assert np.all((steps > 512 * 19 / 21 - 8) & (steps <= 512)), steps
+    assert ppo.load_checkpoint(tmp_path / ppo.CHECKPOINT_NAME)["update"] == 6
+
+
+# ------------------------------------------------------------------------------------------------ BC init
+
+
+def bc_like_policy(path: Path, spec: dict = TOY_SPEC) -> Actor:
+    """A stand-in for a BC policy: non-trivial outputs and observation statistics."""
+    g = torch.Generator().manual_seed(0)
+    actor = Actor(2, 1, hidden=64, layers=2)
+    with torch.no_grad():
+        for q in actor.net.parameters():
+            q.copy_(torch.randn(q.shape, generator=g) * 0.3)
+    actor.norm.set(np.array([0.1, -0.2]), np.array([0.6, 0.5]))
+    save_policy(path, actor, spec, "bc")
+    return actor.eval()
+
+
+def test_bc_initialised_agent_acts_like_bc(tmp_path):
+    bc = bc_like_policy(tmp_path / "bc.pt")
+    obs = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (32, 2)), dtype=torch.float32)
+    params = ppo.PPOParams(log_std_init=-2.0)
+    agent, _ = ppo.build_agent(2, 1, params, tmp_path / "bc.pt", TOY_SPEC)
+    with torch.no_grad():
+        assert torch.equal(agent.actor(obs), bc(obs))
+        assert torch.allclose(agent.actor.log_std, torch.tensor([-2.0]))
+        assert torch.equal(agent.critic.norm.mean, bc.norm.mean) and torch.equal(agent.critic.norm.std, bc.norm.std)
+        # a std floor above BC's stds reparametrises the first layer: same actions, wider normalisation
+        floored, _ = ppo.build_agent(2, 1, ppo.PPOParams(obs_std_floor=1.0), tmp_path / "bc.pt", TOY_SPEC)
+        assert torch.equal(floored.actor.norm.std, torch.ones(2))
+        torch.testing.assert_close(floored.actor(obs), bc(obs), rtol=1e-5, atol=1e-6)
+        # so does refitting mean and std (`refit_obs_norm`)
+        ppo.renormalise(floored.actor, torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.25]))
+        assert torch.equal(floored.actor.norm.mean, torch.tensor([0.5, -1.0]))
+        torch.testing.assert_close(floored.actor(obs), bc(obs), rtol=1e-5, atol=1e-5)
+
+    # with a critic warm-up, the first update moves only the critic: the first actions are BC's
+    out = tmp_path / "run"
+    exp = toy_exp(out, init=tmp_path / "bc.pt", total_steps=400, critic_warmup=1)  # one update
+    seen = {}
+    ppo.train(exp, RunContext(out_dir=out), env_fns=toy_fns(4),
+              on_update=lambda u, a: seen.setdefault(u, a.actor(obs).detach().clone()))
+    assert torch.equal(seen[1], bc(obs))
+    trained, blob = load_policy(out / "policy.pt", TOY_SPEC)
+    assert blob["init"] == str(tmp_path / "bc.pt")
+    with torch.no_grad():
+        assert torch.equal(trained(obs), bc(obs))
+
+
+def test_bc_init_from_earlier_stage_checkpoint(tmp_path):
+    """`ctx.checkpoint` (the bc stage's policy.pt in the same folder) is used and kept as bc_policy.pt."""
+    bc = bc_like_policy(tmp_path / "policy.pt")
+    (tmp_path / "train.csv").write_text("samples,loss\n1000,0.5\n")  # what the bc stage logged
+    exp = toy_exp(tmp_path, total_steps=512, critic_warmup=1)
+    ctx = RunContext(out_dir=tmp_path, checkpoint=tmp_path / "policy.pt")
+    ppo.train(exp, ctx, env_fns=toy_fns(4))
+    kept, _ = load_policy(tmp_path / "bc_policy.pt", TOY_SPEC)
+    obs = torch.zeros((4, 2))
+    with torch.no_grad():
+        assert torch.equal(kept(obs), bc(obs))
+    assert load_policy(tmp_path / "policy.pt", TOY_SPEC)[1]["algo"] == "ppo"
+    assert (tmp_path / "bc_train.csv").read_text().startswith("samples,loss")
+    assert list(rows(tmp_path / "train.csv")[0])[:1] == ["global_step"]
+
+
+def test_async_vector_env_runs_and_logs(tmp_path):
+    exp = toy_exp(tmp_path, total_steps=256, num_envs=2, num_steps=128, vector="async")
+    ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=toy_fns(2))
+    log = rows(tmp_path / "train.csv")
+    assert len(log) == 2 and {float(r["episodic_length"]) for r in log} == {20.0}
+
+
+def test_obs_spec_mismatch_is_a_clear_error(tmp_path):
+    bc_like_policy(tmp_path / "bc.pt", {**TOY_SPEC, "horizon": 5})
+    exp = toy_exp(tmp_path / "run", init=tmp_path / "bc.pt")
+    with pytest.raises(CheckpointError, match="horizon: trained 5, env 1"):
+        ppo.train(exp, RunContext(out_dir=tmp_path / "run"), env_fns=toy_fns(4))
+
+
+# ------------------------------------------------------------------------------------------------ stage
+
+
+def test_ppo_stage_on_the_real_env_then_eval(tmp_path):
+    """`stages: [ppo, eval]` through the runner: the eval stage loads the PPO policy."""
+    from pwl.run import main
+
+    exp = tmp_path / "tiny.yaml"
+    skir = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir"
+    exp.write_text(f"""
+name: tiny
+seed: 1
+stages: [ppo, eval]
+track: {{map: {skir / 'skir_map.yaml'}, raceline: {skir / 'skir_raceline.csv'}}}
+obstacles: {{layout: 2obs}}
+env: {{predict_time: 2.0, reward: {{offset_l1: 1.0}}}}
+agent: {{name: ppo}}
+train:
+  ppo: {{total_steps: 256, num_envs: 2, num_steps: 64, update_epochs: 1, num_minibatches: 2, hidden: 32,
+         layers: 1, obs_norm_steps: 64, progress_bar: false}}
+eval: {{episodes: 1, video: false, progress_bar: false}}
+output: {tmp_path / 'out'}
+""")
+    assert main([str(exp)]) == 0
+    log = rows(tmp_path / "out" / "train.csv")
+    assert len(log) == 2 and int(log[-1]["global_step"]) > 64 + 200
+    assert (tmp_path / "out" / "episodes.csv").is_file()
+    assert load_policy(tmp_path / "out" / "policy.pt")[1]["algo"] == "ppo"
+
+
+class CtrlCEnv(ReachEnv):
+    """Presses Ctrl-C in the middle of the third rollout (step 300 of this env; 128 per rollout)."""
+
+    def step(self, action):
+        self.count = getattr(self, "count", 0) + 1
+        if self.count == 300:
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().step(action)
+
+
+def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path):
+    exp = toy_exp(tmp_path, total_steps=10_000)
+    with pytest.raises(KeyboardInterrupt):
+        ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=[CtrlCEnv] + toy_fns(3))
+    log = rows(tmp_path / "train.csv")
+    blob = ppo.load_checkpoint(tmp_path / ppo.CHECKPOINT_NAME)
+    assert len(log) == 2 and blob["update"] == 2
+    assert blob["global_step"] == int(log[-1]["global_step"])  # the partial rollout's steps are not counted
+    assert [r["update"] for r in blob["rows"]] == [1, 2]
