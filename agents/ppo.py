@@ -10,6 +10,9 @@ the clipped surrogate and clipped value loss. pwl adds what the paper's setting 
 - gymnasium 1.x vector envs auto-reset on the step *after* an episode ends (NEXT_STEP mode): that
   reset step is not a transition and is dropped from the batch, and the observation it starts from
   is the episode's final observation, so a time-limit truncation bootstraps with V(s_final);
+- a completed lap is bootstrapped like a time limit too (`bootstrap_on_lap`): the car could drive
+  on, and where the lap ends depends on the random start, which the observation does not contain,
+  so a value that drops to 0 there is one the critic cannot predict (Pardo et al. 2018);
 - checkpoints every N updates and on Ctrl-C (model, optimiser, RNG states, counters), and
   `train.ppo.resume: true` continues a run, appending to train.csv without gaps or duplicates.
 
@@ -52,7 +55,7 @@ CHECKPOINT_NAME = "ppo_checkpoint.pt"
 class PPOParams(StrictModel):
     """`train.ppo` of an experiment (CleanRL names where CleanRL has the knob)."""
 
-    total_steps: int = pydantic.Field(400_000, ge=1)  # planning steps (paper: 10M sim steps = 1M)
+    total_steps: int = pydantic.Field(500_000, ge=1)  # planning steps (paper: 10M sim steps = 1M)
     num_envs: int = pydantic.Field(8, ge=1)  # parallel envs in the vector env
     num_steps: int = pydantic.Field(256, ge=1)  # steps per env per rollout
     num_minibatches: int = pydantic.Field(4, ge=1)
@@ -71,7 +74,10 @@ class PPOParams(StrictModel):
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
     reward_scale: float = pydantic.Field(0.01, gt=0)  # rewards x this for the losses (returns logged raw)
+    bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit, see `collect`
     obs_norm_steps: int = pydantic.Field(4096, ge=0)  # from scratch: steps whose obs set the ObsNorm
+    obs_std_floor: float = pydantic.Field(0.1, ge=0)  # ObsNorm std floor (obs are metres), see floor_obs_norm
+    refit_obs_norm: bool = False  # BC init: refit ObsNorm on obs_norm_steps steps (actor function kept)
     hidden: int = pydantic.Field(256, ge=1)  # from scratch only (a BC actor keeps its architecture)
     layers: int = pydantic.Field(4, ge=1)
     vector: Literal["sync", "async"] = "sync"  # async pays off only when an env step >> 100 us of IPC
@@ -139,9 +145,36 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
         actor = Actor(obs_dim, act_dim, params.hidden, params.layers)
     with torch.no_grad():
         actor.log_std.fill_(params.log_std_init)
+    floor_obs_norm(actor, params.obs_std_floor)
     critic = Critic(obs_dim, actor.hidden, actor.layers)
     critic.norm.load_state_dict(actor.norm.state_dict())
     return ActorCritic(actor, critic), blob
+
+
+@torch.no_grad()
+def renormalise(actor: Actor, mean: torch.Tensor, std: torch.Tensor) -> None:
+    """Set the actor's ObsNorm to (mean, std) and change its first layer so it computes the same function.
+
+    W (x - m) / s + b = W' (x - m') / s' + b'  with  W' = W s'/s,  b' = b + W (m' - m) / s.
+    """
+    m, s = actor.norm.mean.clone(), actor.norm.std.clone()
+    mean, std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
+    first = actor.net[0]
+    first.bias.add_(first.weight @ ((mean - m) / s))
+    first.weight.mul_((std / s).unsqueeze(0))
+    actor.norm.mean.copy_(mean)
+    actor.norm.std.copy_(std)
+
+
+def floor_obs_norm(actor: Actor, floor: float) -> None:
+    """Raise ObsNorm stds below `floor` to it, keeping the actor's function (`renormalise`).
+
+    BC demonstrations keep the car within millimetres of the raceline, so entries such as the first
+    horizon point have a std of ~1e-3 m: a 0.3 m nudge then reads as hundreds of sigmas for the
+    fresh critic, which shares these statistics.
+    """
+    if floor > 0:
+        renormalise(actor, actor.norm.mean, actor.norm.std.clamp(min=floor))
 
 
 # ---------------------------------------------------------------------------------------------------- GAE
@@ -174,6 +207,15 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: np.ndarray,
 
 
 # ---------------------------------------------------------------------------------------------------- rollout
+
+
+def episode_ends(term: np.ndarray, trunc: np.ndarray, infos: dict, valid: np.ndarray,
+                 bootstrap_on_lap: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(terminated, truncated) for GAE: only real transitions; a completed lap counts as a truncation."""
+    lap = term & np.asarray(infos.get("lap_completed", np.zeros_like(term)), dtype=bool)
+    if not bootstrap_on_lap:
+        lap = np.zeros_like(term)
+    return term & ~lap & valid, (trunc | lap) & valid
 
 
 class EpisodeTracker:
@@ -333,8 +375,9 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
             next_obs, _ = envs.reset()  # episodes in progress at the checkpoint cannot be restored: fresh ones
         else:
             next_obs, _ = envs.reset(seed=exp.seed)
-            if init is None and p.obs_norm_steps > 0:
-                global_step += _fit_obs_norm(envs, agent, next_obs, p.obs_norm_steps, sampler)
+            if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:
+                global_step += _fit_obs_norm(envs, agent, next_obs, p.obs_norm_steps, sampler, p.obs_std_floor,
+                                             keep_function=init is not None)
                 next_obs, _ = envs.reset()
 
         def checkpoint_state() -> dict:
@@ -365,6 +408,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
         for row in history:
             log.write(row)
         t0 = time.perf_counter()
+        committed_step = global_step  # global_step at the last update
         bar = tqdm(total=p.total_steps, initial=min(global_step, p.total_steps), desc=f"ppo {exp.name}",
                    unit="step", disable=not p.progress_bar, dynamic_ncols=True, smoothing=0.05)
         try:
@@ -389,7 +433,8 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                         actions[step], logprobs[step], values[step] = action, logprob, value.numpy()
                         next_obs, reward, term, trunc, infos = envs.step(action.numpy().astype(np.float32))
                         rewards[step] = np.where(valid[step], reward, 0.0) * p.reward_scale
-                        terminated[step], truncated[step] = term & valid[step], trunc & valid[step]
+                        terminated[step], truncated[step] = episode_ends(term, trunc, infos, valid[step],
+                                                                         p.bootstrap_on_lap)
                         tracker.step(reward, valid[step], term | trunc, infos)
                         global_step += int(valid[step].sum())
                         autoreset = term | trunc
@@ -439,6 +484,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                     }
                     log.write(row)
                     history.append(row)
+                    committed_step = global_step
                     bar.set_postfix(lap=f"{row['lap_rate']:.2f}", coll=f"{row['collision_rate']:.2f}",
                                     ret=f"{row['episodic_return']:.0f}", sps=f"{row['sps']:.0f}",
                                     warmup="y" if warmup else "n")
@@ -449,6 +495,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                     if interrupts.requested:
                         raise Stop
         except Stop:
+            global_step = committed_step  # a partial rollout is discarded, and so are its steps
             write_checkpoint()
             print(f"ppo: stopped at update {update}, step {global_step}/{p.total_steps}; checkpoint {ckpt_path} "
                   f"(continue with --set train.ppo.resume=true)")
@@ -475,8 +522,12 @@ def _agent_from_checkpoint(blob: dict, p: PPOParams, obs_spec: dict) -> ActorCri
     return ActorCritic(actor, critic)
 
 
-def _fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sampler: torch.Generator) -> int:
-    """From scratch: fix ObsNorm (actor and critic) to the statistics of `steps` steps of the initial policy."""
+def _fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sampler: torch.Generator,
+                  floor: float = 0.0, keep_function: bool = False) -> int:
+    """Fix ObsNorm (actor and critic) to the statistics of `steps` steps of the initial policy.
+
+    From scratch the fresh actor simply gets the statistics; a BC actor is `renormalise`d (same actions).
+    """
     seen, count, nxt = [first_obs], 0, first_obs
     while count < steps:
         with torch.no_grad():
@@ -485,7 +536,11 @@ def _fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, s
         seen.append(nxt)
         count += len(nxt)
     data = np.concatenate(seen)
-    agent.actor.norm.set(data.mean(0), data.std(0))
+    mean, std = data.mean(0), np.maximum(data.std(0), max(floor, 1e-3))
+    if keep_function:
+        renormalise(agent.actor, mean, std)
+    else:
+        agent.actor.norm.set(mean, std)
     agent.critic.norm.load_state_dict(agent.actor.norm.state_dict())
     return count
 
