@@ -26,9 +26,10 @@ import multiprocessing
 import os
 import signal
 import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional
+from typing import Any, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -74,7 +75,7 @@ class PPOParams(StrictModel):
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
     reward_scale: float = pydantic.Field(0.01, gt=0)  # rewards x this for the losses (returns logged raw)
-    bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit, see `collect`
+    bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit, see `episode_ends`
     obs_norm_steps: int = pydantic.Field(4096, ge=0)  # from scratch: steps whose obs set the ObsNorm
     obs_std_floor: float = pydantic.Field(0.1, ge=0)  # ObsNorm std floor (obs are metres), see floor_obs_norm
     refit_obs_norm: bool = False  # BC init: refit ObsNorm on obs_norm_steps steps (actor function kept)
@@ -103,7 +104,7 @@ def _build_env(env_config) -> gym.Env:
 
 
 def make_vector_env(env_fns: list[Callable[[], gym.Env]], vector: str = "sync") -> gym.vector.VectorEnv:
-    """Sync or async vector env in gymnasium's default NEXT_STEP autoreset mode (handled by `collect`)."""
+    """Sync or async vector env in gymnasium's default NEXT_STEP autoreset mode (handled by `train`)."""
     if vector == "async":
         return gym.vector.AsyncVectorEnv(env_fns, context="spawn")
     return gym.vector.SyncVectorEnv(env_fns)
@@ -371,6 +372,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
             shuffler.bit_generator.state = resume["np_rng"]
             _set_env_rng_states(envs, resume["env_rngs"])
             history = list(resume["rows"])
+            init = resume["init"]  # what the run was bootstrapped from (not a bc stage re-run now)
             print(f"ppo: resumed at update {update}, step {global_step}/{p.total_steps}")
             next_obs, _ = envs.reset()  # episodes in progress at the checkpoint cannot be restored: fresh ones
         else:

@@ -54,9 +54,9 @@ def toy_fns(n: int) -> list:
 
 
 def toy_exp(tmp_path: Path, init: Path | None = None, **ppo_params):
-    params = dict(total_steps=4096, num_envs=4, num_steps=128, num_minibatches=4, update_epochs=4,
-                  hidden=64, layers=2, log_std_init=-0.5, obs_norm_steps=0, progress_bar=False,
-                  checkpoint_every=2)
+    params = {"total_steps": 4096, "num_envs": 4, "num_steps": 128, "num_minibatches": 4, "update_epochs": 4,
+              "hidden": 64, "layers": 2, "log_std_init": -0.5, "obs_norm_steps": 0, "progress_bar": False,
+              "checkpoint_every": 2}
     params.update(ppo_params)
     agent = {"name": "ppo"} if init is None else {"name": "ppo", "init": str(init)}
     return validate({"name": "toy", "seed": 3, "stages": ["ppo"], "agent": agent, "train": {"ppo": params},
