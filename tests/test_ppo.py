@@ -334,3 +334,18 @@ def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path):
     assert len(log) == 2 and blob["update"] == 2
     assert blob["global_step"] == int(log[-1]["global_step"])  # the partial rollout's steps are not counted
     assert [r["update"] for r in blob["rows"]] == [1, 2]
+
+
+def test_shipped_nudge_experiments_validate_in_a_fresh_interpreter():
+    """`python -m pwl.run nudge_*.yaml` must know stage `ppo` without anyone importing agents.ppo first."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    files = sorted((root / "assets" / "experiments").glob("nudge_*.yaml"))
+    assert len(files) == 5
+    code = ("import sys; from pwl.config import load_experiment\n"
+            "for f in sys.argv[1:]: load_experiment(f)")
+    proc = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True,
+                          cwd=root, timeout=120)
+    assert proc.returncode == 0, proc.stderr.strip().splitlines()[-1]
