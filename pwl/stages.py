@@ -51,3 +51,4 @@ eval_stage.Params = EvalStageParams
 
 # Stages defined next to their algorithms register themselves on import.
 from agents import bc as _bc  # noqa: E402,F401
+from agents import ppo as _ppo  # noqa: E402,F401
