@@ -1,6 +1,7 @@
 """Test helpers: small synthetic ROS maps and racelines written to tmp folders."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -38,3 +39,10 @@ def write_circle_track(folder: Path, radius: float = 4.0, width: float = 2.0, re
     csv = folder / "ring_raceline.csv"
     np.savetxt(csv, rows, delimiter="; ", fmt="%.7f", header="s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2")
     return yaml_path, csv
+
+
+def straight_path(heading=0.0, length=4.0, n=10, v=2.0, x0=-1.0, y0=0.0):
+    """A straight controller path (n, 4) [x, y, v, theta] from (x0, y0) along `heading`."""
+    s = np.linspace(0.0, length, n)
+    return np.column_stack([x0 + s * math.cos(heading), y0 + s * math.sin(heading),
+                            np.full(n, v), np.full(n, heading)])

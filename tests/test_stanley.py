@@ -6,18 +6,13 @@ import pydantic
 import pytest
 
 from controllers.stanley import Stanley
+from helpers import straight_path
 from pwl.bench_controllers import closed_loop_lap
 from pwl.interfaces import VehicleParams
 from pwl.registry import make
 
 VEH = VehicleParams()
 L_WB = VEH.wheelbase
-
-
-def straight_path(heading=0.0, length=4.0, n=10, v=2.0, x0=-1.0, y0=0.0):
-    s = np.linspace(0.0, length, n)
-    return np.column_stack([x0 + s * math.cos(heading), y0 + s * math.sin(heading),
-                            np.full(n, v), np.full(n, heading)])
 
 
 @pytest.mark.parametrize("heading", [0.0, 0.8, -2.0, math.pi])
