@@ -24,10 +24,9 @@ from tqdm import tqdm
 
 from agents.networks import Actor
 from agents.policy import CheckpointError, check_obs_spec, save_policy
-from pwl.interfaces import Controller, StrictModel
-from pwl.planning import lateral_offsets
-from pwl.registry import register
-from pwl.results import CsvLog, atomic_write_bytes
+from pwl.core.interfaces import Controller, StrictModel
+from pwl.core.planning import lateral_offsets
+from pwl.core.results import CsvLog, atomic_write_bytes
 
 DATASET_FORMAT = "pwl-demos/1"
 
@@ -169,22 +168,6 @@ def load_dataset(path: Path, expect: dict | None = None) -> tuple[dict[str, np.n
     return data, meta
 
 
-@register("stage", "collect")
-def collect_stage(exp, ctx) -> None:
-    params = CollectParams(**exp.stage_params("collect"))
-    env = ctx.make_env(exp)
-    t0 = time.perf_counter()
-    data = collect(exp, env, params, seed=exp.seed)
-    path = ctx.out_dir / "demos.npz"
-    save_dataset(path, data, {**dataset_meta(exp, env), "steer_noise": params.steer_noise,
-                              "noise_fraction": params.noise_fraction})
-    ctx.dataset = path
-    print(f"collect: {len(data['obs'])} samples from {int(data['episodes'])} episodes in "
-          f"{time.perf_counter() - t0:.1f} s -> {path}")
-
-
-collect_stage.Params = CollectParams
-collect_stage.produces = ("dataset",)
 
 
 # --------------------------------------------------------------------------- training
@@ -290,34 +273,3 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
     return rows
 
 
-@register("stage", "bc")
-def bc_stage(exp, ctx) -> None:
-    params = BCParams(**exp.stage_params("bc"))
-    env = ctx.make_env(exp)
-    dataset = params.dataset or ctx.dataset
-    if dataset is None:
-        raise CheckpointError("stage bc needs demonstrations: run `collect` first or set train.bc.dataset")
-    data, meta = load_dataset(dataset, expect=dataset_meta(exp, env))
-    obs = data["obs"]
-    if params.target == "zero":
-        labels = np.zeros((len(obs), env.action_space.shape[0]), dtype=np.float32)
-    else:
-        keep = data["expert_path_valid"]
-        obs, labels = obs[keep], data["expert_path"][keep]
-    torch.manual_seed(exp.seed)
-    generator = torch.Generator().manual_seed(exp.seed)
-    actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
-    with CsvLog(ctx.out_dir / "train.csv", ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
-                                           "eval_mean_cte_m", "wall_time_s"]) as log:
-        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=log)
-    path = ctx.out_dir / "policy.pt"
-    save_policy(path, actor, env.obs_spec, "bc", exp.model_dump(mode="json"),
-                target=params.target, dataset_meta=json.dumps(meta))
-    ctx.checkpoint = path
-    last = rows[-1]
-    print(f"bc: {last['samples']} samples, loss {last['loss']:.4f}, val {last['val_loss']:.4f}, "
-          f"lap rate {last.get('eval_lap_rate', float('nan')):.2f} in {last['wall_time_s']:.1f} s -> {path}")
-
-
-bc_stage.Params = BCParams
-bc_stage.produces = ("checkpoint",)

@@ -14,9 +14,9 @@ import numpy as np
 import torch
 
 from agents.networks import Actor
-from pwl.interfaces import Agent, StrictModel
-from pwl.registry import register
-from pwl.results import atomic_write_bytes
+from pwl.core.interfaces import Agent, StrictModel
+from pwl.core.registry import register
+from pwl.core.results import atomic_write_bytes
 
 FORMAT = "pwl-policy/1"
 

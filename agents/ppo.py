@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import io
 import math
-import multiprocessing
 import os
 import signal
 import time
 from collections.abc import Callable
-from functools import partial
 from pathlib import Path
 from typing import Any, Literal, Optional
 
@@ -40,9 +38,8 @@ from tqdm import tqdm
 
 from agents.networks import Actor, Critic
 from agents.policy import CheckpointError, load_policy, save_policy
-from pwl.interfaces import StrictModel
-from pwl.registry import register
-from pwl.results import CsvLog, atomic_write_bytes
+from pwl.core.interfaces import StrictModel
+from pwl.core.results import CsvLog, atomic_write_bytes
 
 TRAIN_COLUMNS = ["global_step", "episodic_return", "episodic_length", "lap_rate", "collision_rate", "policy_loss",
                  "value_loss", "entropy", "approx_kl", "clipfrac", "sps", "wall_time_s",
@@ -89,18 +86,6 @@ class PPOParams(StrictModel):
 
 
 # ---------------------------------------------------------------------------------------------------- env
-
-
-def _build_env(env_config) -> gym.Env:
-    """One env (runs inside the worker for AsyncVectorEnv): 1 torch/BLAS thread, Ctrl-C left to the parent."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    torch.set_num_threads(1)
-    if multiprocessing.parent_process() is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer checkpoints and closes us
-    from envs.path_env import PathPlanningEnv
-
-    return PathPlanningEnv(env_config)
 
 
 def make_vector_env(env_fns: list[Callable[[], gym.Env]], vector: str = "sync") -> gym.vector.VectorEnv:
@@ -334,8 +319,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
 
     # ---- seeding: one seed -> env seeds, the action sampler and the minibatch shuffler
     if env_fns is None:
-        env_config = exp.env_config(getattr(ctx, "raceline", None))
-        env_fns = [partial(_build_env, env_config) for _ in range(p.num_envs)]
+        raise ValueError("ppo.train needs env_fns (the app's ppo stage builds them from the experiment)")
     if len(env_fns) != p.num_envs:
         raise ValueError(f"train.ppo.num_envs is {p.num_envs} but {len(env_fns)} env factories were given")
     envs = make_vector_env(env_fns, p.vector)
@@ -601,13 +585,3 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
 # ---------------------------------------------------------------------------------------------------- stage
 
 
-@register("stage", "ppo")
-def ppo_stage(exp, ctx) -> None:
-    """Train PPO (from `agent.init`, or the checkpoint of an earlier stage such as `bc`); eval sees policy.pt."""
-    params = PPOParams(**exp.stage_params("ppo"))
-    ctx.checkpoint = train(exp, ctx, params)
-    print(f"ppo: policy -> {ctx.checkpoint}")
-
-
-ppo_stage.Params = PPOParams
-ppo_stage.produces = ("checkpoint",)

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pwl.interfaces import Agent
-from pwl.registry import register
+from pwl.core.interfaces import Agent
+from pwl.core.registry import register
 
 
 @register("agent", "zero")

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from pwl.interfaces import Controller
+from pwl.core.interfaces import Controller
 
 
 def wrap(a: float) -> float:

@@ -12,8 +12,8 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from controllers.geometry import PolylineController, wrap
-from pwl.interfaces import StrictModel
-from pwl.registry import register
+from pwl.core.interfaces import StrictModel
+from pwl.core.registry import register
 
 
 class LQRParams(StrictModel):

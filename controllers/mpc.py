@@ -12,8 +12,8 @@ import osqp
 import scipy.sparse as sp
 from pydantic import Field, field_validator, model_validator
 
-from pwl.interfaces import Controller, StrictModel
-from pwl.registry import register
+from pwl.core.interfaces import Controller, StrictModel
+from pwl.core.registry import register
 
 NX, NU = 4, 2  # z = [x, y, v, theta], u = [a, delta]
 X, Y, V, TH = range(NX)

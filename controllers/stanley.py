@@ -10,8 +10,8 @@ import numpy as np
 from pydantic import Field
 
 from controllers.geometry import PolylineController, wrap
-from pwl.interfaces import StrictModel
-from pwl.registry import register
+from pwl.core.interfaces import StrictModel
+from pwl.core.registry import register
 
 
 class StanleyParams(StrictModel):

@@ -1,6 +1,7 @@
-"""Simulation: tracks, pymunk world, vehicle model, lidar and the gymnasium env.
+"""Simulation: pymunk world, vehicle model, lidar, obstacles and the gymnasium env.
 
-Importing `envs` (or `pwl`) registers `pwl/PathPlanning-v0`.
+Importing `envs` registers `pwl/PathPlanning-v0` with gymnasium (the env module itself, and
+pymunk, load on `gym.make`).
 """
 import gymnasium as _gym
 

@@ -10,11 +10,9 @@ from typing import Any, Literal, Optional
 
 import pydantic
 
-from pwl import registry
-from pwl.interfaces import StrictModel
-
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-SKIR = ASSETS / "tracks" / "skir"
+from pwl.core import registry
+from pwl.core.interfaces import StrictModel
+from pwl.core.paths import ASSETS, SKIR  # noqa: F401  (ASSETS re-exported)
 
 ObservationPart = Literal["lidar", "horizon_path", "pose"]
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from envs.track import TrackError
-from pwl.planning import ReferencePath, left_normals
+from pwl.core.track import TrackError
+from pwl.core.planning import ReferencePath, left_normals
 
 
 def load_layouts(path: str | Path) -> tuple[dict[str, np.ndarray], tuple[float, float]]:

@@ -16,12 +16,12 @@ import numpy as np
 
 from envs.config import PathEnvConfig
 from envs.obstacles import load_layouts, random_layout, start_is_clear
-from envs.track import Track, TrackError
+from pwl.core.track import Track, TrackError
 from envs.vehicle import BicycleModel
 from envs.world import World
-from pwl import registry
-from pwl.interfaces import VehicleParams
-from pwl.planning import ReferencePath, modified_path, world_to_car
+from pwl.core import registry
+from pwl.core.interfaces import VehicleParams
+from pwl.core.planning import ReferencePath, modified_path, world_to_car
 
 
 class PathPlanningEnv(gym.Env):

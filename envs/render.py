@@ -11,9 +11,9 @@ import math
 import cv2
 import numpy as np
 
-from envs.track import Track
+from pwl.core.track import Track
 from envs.world import Lidar, box_corners
-from pwl.interfaces import VehicleParams
+from pwl.core.interfaces import VehicleParams
 
 # BGR
 WALL = (60, 60, 60)

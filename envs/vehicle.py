@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from pwl.interfaces import VehicleParams
+from pwl.core.interfaces import VehicleParams
 
 
 class BicycleModel:

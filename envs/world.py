@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pymunk
 
-from pwl.interfaces import VehicleParams
+from pwl.core.interfaces import VehicleParams
 
 try:  # the C library behind pymunk's queries (see Lidar.scan); the public API is the fallback
     from pymunk._chipmunk import ffi as _ffi, lib as _cp

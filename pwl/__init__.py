@@ -1,14 +1,23 @@
 """pwl: planning with learning for an F1TENTH-scale car (paper: Zhou et al., BC + PPO path planning).
 
-Importing `pwl` registers the gymnasium env `pwl/PathPlanning-v0`.
+The package is layered (docs/design.md):
+
+- `pwl.core`: the foundation every other part imports (interfaces, registry, planning geometry,
+  track and map I/O, results I/O); it imports nothing else of this repository.
+- `envs`, `agents`, `controllers`, `pwl.raceline`: the simulator, the learners, the trackers and the
+  raceline optimiser, built on `pwl.core` and independent of each other.
+- `pwl.app`: the application (experiment config, runner, stages, evaluation, command-line tools).
+
+`import pwl` is cheap (no gymnasium, torch or pymunk). The gymnasium id `pwl/PathPlanning-v0` is
+registered by `import envs`; `import pwl` registers it too when gymnasium is already imported.
 """
-import os as _os
+import sys as _sys
 
-# Tiny matrices on 2 shared cores: BLAS/OpenMP thread pools make them 10-100x slower (DESIGN.md §7).
-# Parallelism comes from processes; a user who wants threads sets these before importing pwl.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    _os.environ.setdefault(_var, "1")
+from pwl.core import threads as _threads
 
-__version__ = "0.1.0"
+_threads.limit_threads()
 
-import envs as _envs  # noqa: E402,F401  (registers the gymnasium env)
+__version__ = "0.2.0"
+
+if "gymnasium" in _sys.modules:  # `import gymnasium as gym; import pwl; gym.make("pwl/PathPlanning-v0")`
+    import envs as _envs  # noqa: F401  (registers the id; light: the env module loads on make)

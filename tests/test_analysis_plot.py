@@ -4,9 +4,9 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from pwl.analysis import load, main as analysis_main, summary
-from pwl.plot import main as plot_main
-from pwl.run import main as run_main
+from pwl.app.analysis import load, main as analysis_main, summary
+from pwl.app.plot import main as plot_main
+from pwl.app.run import main as run_main
 
 ROOT = Path(__file__).resolve().parent.parent
 

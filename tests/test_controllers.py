@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from pwl import registry
-from pwl.interfaces import VehicleParams
+from pwl.core import registry
+from pwl.core.interfaces import VehicleParams
 
 VEH = VehicleParams()
 

@@ -10,8 +10,8 @@ import scipy.linalg
 
 from controllers.lqr import LQR
 from helpers import straight_path
-from pwl.bench_controllers import closed_loop_lap
-from pwl.interfaces import VehicleParams
+from pwl.app.bench_controllers import closed_loop_lap
+from pwl.core.interfaces import VehicleParams
 
 VEH = VehicleParams()
 L_WB = VEH.wheelbase

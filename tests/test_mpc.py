@@ -10,11 +10,11 @@ import scipy.optimize
 
 from controllers.mpc import KinematicMPC
 from controllers.pure_pursuit import PurePursuit
-from envs.track import load_waypoints
+from pwl.core.track import load_waypoints
 from envs.vehicle import BicycleModel
-from pwl.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
-from pwl.interfaces import VehicleParams
-from pwl.registry import make
+from pwl.app.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
+from pwl.core.interfaces import VehicleParams
+from pwl.core.registry import make
 
 VEH = VehicleParams()
 L_WB = VEH.wheelbase

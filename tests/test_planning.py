@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pwl.planning import (ReferencePath, car_to_world, lateral_offsets, left_normals, modified_path, world_to_car,
+from pwl.core.planning import (ReferencePath, car_to_world, lateral_offsets, left_normals, modified_path, world_to_car,
                           wrap_angle)
 
 

@@ -15,8 +15,8 @@ import torch
 import agents.ppo as ppo
 from agents.networks import Actor
 from agents.policy import CheckpointError, load_policy, save_policy
-from pwl.config import validate
-from pwl.stages import RunContext
+from pwl.app.config import validate
+from pwl.app.stages import RunContext
 
 torch.set_num_threads(1)
 
@@ -290,7 +290,7 @@ def test_obs_spec_mismatch_is_a_clear_error(tmp_path):
 
 def test_ppo_stage_on_the_real_env_then_eval(tmp_path):
     """`stages: [ppo, eval]` through the runner: the eval stage loads the PPO policy."""
-    from pwl.run import main
+    from pwl.app.run import main
 
     exp = tmp_path / "tiny.yaml"
     skir = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir"
@@ -344,7 +344,7 @@ def test_shipped_nudge_experiments_validate_in_a_fresh_interpreter():
     root = Path(__file__).resolve().parent.parent
     files = sorted((root / "assets" / "experiments").glob("nudge_*.yaml"))
     assert len(files) == 5
-    code = ("import sys; from pwl.config import load_experiment\n"
+    code = ("import sys; from pwl.app.config import load_experiment\n"
             "for f in sys.argv[1:]: load_experiment(f)")
     proc = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True,
                           cwd=root, timeout=120)

@@ -6,10 +6,10 @@ import pydantic
 import pytest
 
 from controllers.pure_pursuit import PurePursuit
-from envs.track import load_waypoints
-from pwl.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
-from pwl.interfaces import VehicleParams
-from pwl.registry import make
+from pwl.core.track import load_waypoints
+from pwl.app.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
+from pwl.core.interfaces import VehicleParams
+from pwl.core.registry import make
 
 L_WB = VehicleParams().wheelbase
 

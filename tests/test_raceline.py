@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from envs.track import (TrackError, load_map, load_waypoints, read_centerline_csv,  # noqa: E402
+from pwl.core.track import (TrackError, load_map, load_waypoints, read_centerline_csv,  # noqa: E402
                         read_raceline_csv)
 from pwl import raceline as rl  # noqa: E402
 

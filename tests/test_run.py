@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 import yaml
 
-from pwl.config import ConfigError, apply_override, load_experiment
-from pwl.run import main
+from pwl.app.config import ConfigError, apply_override, load_experiment
+from pwl.app.run import main
 
 ROOT = Path(__file__).resolve().parent.parent
 QUICK = ROOT / "assets" / "experiments" / "quickstart.yaml"
@@ -59,7 +59,7 @@ def test_bad_configs_are_one_line_errors_and_write_nothing(tmp_path, capsys, cha
 
 def test_cli_exit_code_and_no_traceback(tmp_path):
     path = write(tmp_path, base(tmp_path, env={"lidar_beams": 0}))
-    proc = subprocess.run([sys.executable, "-m", "pwl.run", str(path)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "pwl.app.run", str(path)], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "env.lidar_beams" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -104,7 +104,7 @@ def test_eval_writes_results_and_is_deterministic(tmp_path):
 def test_offline_render_matches_live(tmp_path):
     import cv2
 
-    from pwl.render import main as render_main
+    from pwl.app.render import main as render_main
 
     path = write(tmp_path, {**base(tmp_path), "obstacles": {"layout": "2obs"},
                             "eval": {"episodes": 1, "video": True, "save_steps": True, "frames": 2,

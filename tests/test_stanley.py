@@ -7,9 +7,9 @@ import pytest
 
 from controllers.stanley import Stanley
 from helpers import straight_path
-from pwl.bench_controllers import closed_loop_lap
-from pwl.interfaces import VehicleParams
-from pwl.registry import make
+from pwl.app.bench_controllers import closed_loop_lap
+from pwl.core.interfaces import VehicleParams
+from pwl.core.registry import make
 
 VEH = VehicleParams()
 L_WB = VEH.wheelbase

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from envs.track import (Track, TrackError, load_map, load_waypoints, read_raceline_csv,
+from pwl.core.track import (Track, TrackError, load_map, load_waypoints, read_raceline_csv,
                         wall_polygons, write_raceline_csv)
-from pwl.planning import wrap_angle
+from pwl.core.planning import wrap_angle
 from helpers import write_map
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from envs.vehicle import BicycleModel
-from pwl.interfaces import VehicleParams
+from pwl.core.interfaces import VehicleParams
 
 
 def test_constant_steering_drives_circle_of_radius_L_over_tan_delta():

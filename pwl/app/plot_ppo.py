@@ -107,8 +107,8 @@ def snapshot(experiment: str | Path, policy: str | Path, out: str | Path, seed: 
     import agents.ppo  # noqa: F401  (registers stage ppo, which the experiment lists)
     from agents.policy import load_policy
     from envs.render import Renderer
-    from pwl.config import load_experiment
-    from pwl.stages import RunContext
+    from pwl.app.config import load_experiment
+    from pwl.app.stages import RunContext
 
     exp = load_experiment(experiment)
     env = RunContext(out_dir=Path(out).parent).make_env(exp)

@@ -17,9 +17,9 @@ from tqdm import tqdm
 
 from envs.path_env import PathPlanningEnv
 from envs.render import Renderer
-from pwl import registry
-from pwl.interfaces import Agent
-from pwl.results import CsvLog
+from pwl.core import registry
+from pwl.core.interfaces import Agent
+from pwl.core.results import CsvLog
 
 EPISODE_COLUMNS = ["episode", "seed", "track", "controller", "agent", "obstacles", "lap_completed", "collided",
                    "lap_time_s", "progress", "mean_cte_m", "max_cte_m", "mean_abs_offset_m", "min_clearance_m",

@@ -102,7 +102,7 @@ from scipy.interpolate import CubicSpline
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from envs.track import OccupancyMap, TrackError, load_map, read_centerline_csv, write_raceline_csv
+from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv, write_raceline_csv
 
 # Bump when the algorithm changes so that cached racelines are recomputed.
 ALGORITHM_VERSION = "mincurv-2"

@@ -107,6 +107,6 @@ def make(kind: str, name: str, **kwargs: Any) -> Any:
 
 def _load_builtin(kind: str) -> None:
     """Import the package that registers the built-in entries of `kind` (idempotent)."""
-    module = {"controller": "controllers", "agent": "agents", "stage": "pwl.stages"}.get(kind)
+    module = {"controller": "controllers", "agent": "agents", "stage": "pwl.app.stages"}.get(kind)
     if module is not None:
         __import__(module)

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.track import load_waypoints
+from pwl.core.track import load_waypoints
 from envs.vehicle import BicycleModel
-from pwl.interfaces import Controller, VehicleParams
+from pwl.core.interfaces import Controller, VehicleParams
 
-SKIR_RACELINE = Path(__file__).resolve().parents[1] / "assets" / "tracks" / "skir" / "skir_raceline.csv"
+from pwl.core.paths import SKIR_RACELINE  # noqa: F401  (re-exported for the tests)
 
 
 class LoopReference:
@@ -111,7 +111,7 @@ def bench_controllers(speed: float = 2.0, repeats: int = 3) -> dict:
     (a 4 ms tick on shared cores) says nothing about the controller. Also the mean/max
     cross-track error of the lap.
     """
-    from pwl.registry import make
+    from pwl.core.registry import make
 
     out: dict = {}
     for name in ("pure_pursuit", "stanley", "lqr", "mpc"):

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import yaml
 
-from pwl.planning import wrap_angle
+from pwl.core.planning import wrap_angle
 
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")

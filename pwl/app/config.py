@@ -15,8 +15,8 @@ import pydantic
 import yaml
 
 from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvConfig, TrackConfig
-from pwl import registry
-from pwl.interfaces import StrictModel
+from pwl.core import registry
+from pwl.core.interfaces import StrictModel
 
 
 class ConfigError(ValueError):

@@ -1,0 +1,116 @@
+"""`python -m pwl.bench [--json] [--quick]`: simulator, controller and optimiser speed on this machine.
+
+Prints env planning steps/s (default config, one process), lidar µs per scan at 108 and 1080
+beams, the cost split of one planning step, MPC solve and controller step times, and the
+raceline optimiser's runtime. Single-threaded, like an env worker.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+import pwl  # noqa: F401  (thread env vars before numpy does heavy work)
+from envs.path_env import PathPlanningEnv
+from envs.world import World
+
+
+def _time_us(fn, repeat: int) -> float:
+    """Median µs per call over 5 batches of `repeat` calls."""
+    fn()
+    batches = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        batches.append((time.perf_counter() - t) / repeat * 1e6)
+    return statistics.median(batches)
+
+
+def bench_env(seconds: float = 3.0) -> dict:
+    """Planning steps/s of the default env with zero offsets (resets included, as in training)."""
+    env = PathPlanningEnv()
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        _, _, term, trunc, _ = env.step(action)
+        n += 1
+        if term or trunc:
+            env.reset()
+    sps = n / (time.perf_counter() - t0)
+    m = env.model
+    split = {
+        "lidar_us": _lidar_us(env.world, env),
+        "substeps_us": env.substeps * (
+            _time_us(lambda: env.controller.control(m.state), 2000)
+            + _time_us(lambda: (m.step(0.0, m.v), env.world.set_car_pose(m.x, m.y, m.theta),
+                                env.world.car_collides()), 2000)),
+        "set_path_us": _time_us(lambda: env.controller.set_path(env.horizon_path), 2000),
+        "planning_us": _time_us(lambda: (env.ref.project((m.x, m.y), hint=env._idx),
+                                         env.ref.horizon(env._s, 2.0, env.horizon_points, 2.0)), 2000),
+    }
+    return {"env_steps_per_s": sps, "sim_seconds_per_wall_second": sps / env.cfg.env.planner_hz,
+            "step_split_us": split, "step_us": 1e6 / sps}
+
+
+def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
+    """µs per scan, averaged over poses spread along the raceline (ray lengths vary a lot)."""
+    pts = env.ref.sample(np.linspace(0.0, env.ref.length, poses, endpoint=False))
+    scan = world.lidar.scan
+    return _time_us(lambda: [scan(x, y, th) for x, y, _, th in pts], 3) / poses
+
+
+def bench_lidar() -> dict:
+    env = PathPlanningEnv()
+    return {f"lidar_{beams}_us": _lidar_us(World(env.track.walls, lidar_beams=beams), env) for beams in (108, 1080)}
+
+
+def run(quick: bool = False) -> dict:
+    results = {"machine": f"{platform.processor() or platform.machine()}, {platform.system()}, "
+                          f"Python {platform.python_version()}"}
+    results.update(bench_env(1.0 if quick else 3.0))
+    results.update(bench_lidar())
+    try:
+        from pwl.app.bench_controllers import bench_controllers
+
+        results.update(bench_controllers())
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from pwl.raceline import bench_raceline
+
+        results.update(bench_raceline())
+    except ImportError:  # pragma: no cover
+        pass
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pwl.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quick", action="store_true", help="shorter timing windows")
+    args = parser.parse_args(argv)
+    res = run(args.quick)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    for key, value in res.items():
+        if isinstance(value, dict):
+            print(f"{key}:")
+            for k, v in value.items():
+                print(f"  {k:<28} {v:10.4g}")
+        elif isinstance(value, float):
+            print(f"{key:<30} {value:10.4g}")
+        else:
+            print(f"{key:<30} {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

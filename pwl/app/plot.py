@@ -1,0 +1,140 @@
+"""Figures with matplotlib: learning curves from train.csv (paper Fig. 6, 8 bottom) and path
+snapshots from steps CSVs (paper Fig. 5, 8 top: horizon path yellow, modified red, lookahead cyan).
+
+    python -m pwl.plot curves results/bc_pp_1m results/bc_mpc_1m -o fig6.png [--x samples --y eval_return]
+    python -m pwl.plot snapshots results/bc_pp_1m -o fig5.png [--steps 40 80 120]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import yaml  # noqa: E402
+
+from pwl.core.track import Track  # noqa: E402
+from envs.world import box_corners  # noqa: E402
+from pwl.app.evaluate import unflatten_row  # noqa: E402
+from pwl.core.interfaces import VehicleParams  # noqa: E402
+
+X_DEFAULTS = ("samples", "global_step")
+
+
+def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list[str] = "eval_return",
+                title: str | None = None) -> Path:
+    """One panel per column of `y`, one line per run, against `x` (default: samples for BC,
+    global_step for PPO)."""
+    ys = [y] if isinstance(y, str) else list(y)
+    fig, axes = plt.subplots(1, len(ys), figsize=(6 * len(ys), 4), squeeze=False)
+    for run in runs:
+        csv = Path(run) / "train.csv"
+        if not csv.is_file():
+            raise FileNotFoundError(f"{run} has no train.csv")
+        df = pd.read_csv(csv)
+        xcol = x or next((c for c in X_DEFAULTS if c in df.columns), df.columns[0])
+        for ax, col in zip(axes[0], ys):
+            if col not in df.columns:
+                raise KeyError(f"{csv}: no column {col!r}; columns: {', '.join(df.columns)}")
+            d = df[[xcol, col]].dropna()
+            ax.plot(d[xcol], d[col], marker="o", ms=3, label=Path(run).name)
+            ax.set_xlabel(xcol)
+            ax.set_ylabel(col)
+    for ax in axes[0]:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title or "training curves")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def _run_track(run: Path) -> tuple[Track, dict]:
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    tc = cfg["track"]
+    track = Track.load(map=tc.get("map"), raceline=tc.get("raceline_file") or tc.get("raceline"),
+                       centerline=tc.get("centerline"), name=tc.get("name"))
+    return track, cfg
+
+
+def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode: int = 0,
+                   window: float = 3.0) -> Path:
+    """Zoomed views of a few planning steps of one episode (needs eval.save_steps: true)."""
+    csv = run / "steps" / f"{episode:03d}.csv"
+    if not csv.is_file():
+        raise FileNotFoundError(f"{csv} not found: run the experiment with eval.save_steps: true")
+    track, cfg = _run_track(run)
+    rows = pd.read_csv(csv).to_dict("records")
+    meta_path = csv.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    obstacles = np.array(meta.get("obstacles", []), dtype=float).reshape(-1, 2)
+    half = np.array(meta.get("obstacle_size", (0.35, 0.35))) / 2
+    if steps is None:
+        steps = list(np.linspace(0, len(rows) - 1, 5).round().astype(int)[1:-1])
+    v = VehicleParams()
+    fig, axes = plt.subplots(1, len(steps), figsize=(4 * len(steps), 4), squeeze=False)
+    for ax, k in zip(axes[0], steps):
+        f = unflatten_row(rows[min(k, len(rows) - 1)])
+        for wall in track.walls:
+            closed = np.vstack([wall, wall[:1]])
+            ax.plot(closed[:, 0], closed[:, 1], color="0.3", lw=1.5)
+        ax.plot(track.waypoints[:, 0], track.waypoints[:, 1], ".", color="0.7", ms=3, label="waypoints")
+        for c in obstacles:
+            ax.add_patch(plt.Rectangle(c - half, *(2 * half), color="firebrick"))
+        ax.plot(*f["horizon_path"].T, "-o", color="gold", ms=4, label="horizon path")
+        ax.plot(*f["modified_path"].T, "-^", color="red", ms=4, label="modified path")
+        if "lookahead_point" in f:
+            ax.plot(*f["lookahead_point"], "^", color="cyan", ms=10, mec="k", label="lookahead point")
+        if "predicted_path" in f:
+            ax.plot(*f["predicted_path"].T, "-", color="m", lw=1, label="MPC prediction")
+        car = box_corners(f["x"], f["y"], f["theta"], v.length - v.rear_overhang, v.rear_overhang, v.width / 2)
+        ax.fill(car[:, 0], car[:, 1], color="navy", alpha=0.8)
+        ax.set_xlim(f["x"] - window, f["x"] + window)
+        ax.set_ylim(f["y"] - window, f["y"] + window)
+        ax.set_aspect("equal")
+        ax.set_title(f"{run.name}: t = {float(f['t']):.1f} s")
+    axes[0][0].legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pwl.plot", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("curves", help="learning curves from train.csv")
+    c.add_argument("runs", nargs="+", type=Path)
+    c.add_argument("-o", "--out", type=Path, default=Path("results/curves.png"))
+    c.add_argument("--x", default=None)
+    c.add_argument("--y", nargs="+", default=["eval_return"], help="one panel per column")
+    c.add_argument("--title", default=None)
+    s = sub.add_parser("snapshots", help="path snapshots from steps CSVs")
+    s.add_argument("run", type=Path)
+    s.add_argument("-o", "--out", type=Path, default=None)
+    s.add_argument("--steps", type=int, nargs="*", default=None)
+    s.add_argument("--episode", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        if args.cmd == "curves":
+            path = plot_curves(args.runs, args.out, args.x, args.y, args.title)
+        else:
+            path = plot_snapshots(args.run, args.out or args.run / "snapshots.png", args.steps, args.episode)
+    except (FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

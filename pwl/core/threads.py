@@ -1,0 +1,16 @@
+"""Thread settings, in one place (docs/design.md, "Threads").
+
+On 2 shared cores BLAS/OpenMP thread pools make tiny matrix calls 10-100x slower and torch
+per-step inference 7-9x slower; parallelism comes from processes. `limit_threads()` runs when
+`pwl` is imported (before numpy does heavy work) and in every worker process; processes that use
+torch also call `torch.set_num_threads` (agents/ppo.py, pwl/app/stages.py).
+"""
+import os
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_threads() -> None:
+    """One BLAS/OpenMP thread unless the user set the variables."""
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, "1")

@@ -1,0 +1,3 @@
+from pwl.raceline.optimizer import main
+
+raise SystemExit(main())
