@@ -11,7 +11,7 @@ from typing import Any, Literal, Optional
 import pydantic
 
 from pwl.core import registry
-from pwl.core.interfaces import StrictModel
+from pwl.core.interfaces import StrictModel, VehicleParams
 from pwl.core.paths import ASSETS, SKIR  # noqa: F401  (ASSETS re-exported)
 
 ObservationPart = Literal["lidar", "horizon_path", "pose"]
@@ -60,6 +60,27 @@ class RewardConfig(StrictModel):
     progress: float = 0.0  # per metre of raceline progress (off in the paper)
 
 
+class VehicleConfig(StrictModel):
+    """The car (pwl.core.interfaces.VehicleParams): used by the model, the controllers, the collision
+    footprint, the raceline's clearance and the track checks."""
+
+    lf: float = pydantic.Field(VehicleParams.lf, gt=0)
+    lr: float = pydantic.Field(VehicleParams.lr, gt=0)
+    width: float = pydantic.Field(VehicleParams.width, gt=0)
+    length: float = pydantic.Field(VehicleParams.length, gt=0)
+    max_steer: float = pydantic.Field(VehicleParams.max_steer, gt=0, lt=1.5)
+    max_steer_rate: float = pydantic.Field(VehicleParams.max_steer_rate, gt=0)
+    max_accel: float = pydantic.Field(VehicleParams.max_accel, gt=0)
+    v_min: float = pydantic.Field(VehicleParams.v_min, le=0)
+    v_max: float = pydantic.Field(VehicleParams.v_max, gt=0)
+
+    @pydantic.model_validator(mode="after")
+    def _fits(self):
+        if self.length < self.lf + self.lr:
+            raise ValueError(f"vehicle.length {self.length} is shorter than the wheelbase lf + lr")
+        return self
+
+
 class EnvConfig(StrictModel):
     """Planning loop, sensors, action bounds and episode limits."""
 
@@ -79,6 +100,7 @@ class EnvConfig(StrictModel):
     random_start: bool = True
     observation: list[ObservationPart] = ["lidar", "horizon_path", "pose"]
     reward: RewardConfig = RewardConfig()
+    vehicle: VehicleConfig = VehicleConfig()
 
     @pydantic.model_validator(mode="after")
     def _substeps(self):

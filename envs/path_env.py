@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.config import PathEnvConfig
+from envs.observations import Observation
 from envs.obstacles import load_layouts, random_layout, start_is_clear
 from pwl.core.track import Track, TrackError
 from envs.vehicle import BicycleModel
@@ -41,7 +42,7 @@ class PathPlanningEnv(gym.Env):
         self.track = track or Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline,
                                          name=tc.name)
         self.ref = ReferencePath(self.track.waypoints)
-        self.vehicle = VehicleParams()
+        self.vehicle = VehicleParams(**cfg.vehicle.model_dump())
         self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
                            cfg.lidar_range, cfg.lidar_offset)
         self.model = BicycleModel(self.vehicle, cfg.dt)
@@ -53,7 +54,9 @@ class PathPlanningEnv(gym.Env):
 
         self._layouts, self._obstacle_size = self._load_obstacles()
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
-        self.observation_space = self._make_observation_space()
+        self._scan: np.ndarray | None = None
+        self.observe = Observation(self, list(cfg.observation))
+        self.observation_space = gym.spaces.Box(self.observe.low, self.observe.high, dtype=np.float32)
         self._renderer = None
         # Keep a drawable snapshot of each planning step (rendering, steps CSVs); off for training.
         self.record_frames = render_mode is not None
@@ -80,34 +83,16 @@ class PathPlanningEnv(gym.Env):
                              f"allowed: none, random, {', '.join(layouts)}")
         return layouts, size
 
-    def _make_observation_space(self) -> gym.spaces.Box:
-        cfg = self.cfg.env
-        reach = (cfg.speed or float(self.track.waypoints[:, 2].max())) * cfg.predict_time + 10.0
-        if self.track.occupancy is not None:
-            xmin, ymin, xmax, ymax = self.track.occupancy.extent
-        else:
-            (xmin, ymin), (xmax, ymax) = self.track.waypoints[:, :2].min(0) - 10, self.track.waypoints[:, :2].max(0) + 10
-        lows, highs = [], []
-        for part in cfg.observation:
-            if part == "lidar":
-                lows.append(np.zeros(cfg.lidar_beams))
-                highs.append(np.full(cfg.lidar_beams, cfg.lidar_range))
-            elif part == "horizon_path":
-                lows.append(np.full(2 * cfg.horizon, -reach))
-                highs.append(np.full(2 * cfg.horizon, reach))
-            elif part == "pose":
-                lows.append(np.array([xmin - 5.0, ymin - 5.0]))
-                highs.append(np.array([xmax + 5.0, ymax + 5.0]))
-        return gym.spaces.Box(np.concatenate(lows).astype(np.float32), np.concatenate(highs).astype(np.float32),
-                              dtype=np.float32)
 
     @property
     def obs_spec(self) -> dict[str, Any]:
-        """What a policy trained on this env must match: components and their sizes."""
+        """Every setting that changes what a policy sees or what its action means (checked on load)."""
         cfg = self.cfg.env
-        return {"observation": list(cfg.observation), "lidar_beams": cfg.lidar_beams, "horizon": cfg.horizon,
-                "predict_time": cfg.predict_time, "max_offset": cfg.max_offset,
-                "obs_dim": int(self.observation_space.shape[0])}
+        return {"observation": list(cfg.observation), "obs_dim": int(self.observation_space.shape[0]),
+                "lidar_beams": cfg.lidar_beams, "lidar_fov_deg": cfg.lidar_fov_deg, "lidar_range": cfg.lidar_range,
+                "lidar_offset": cfg.lidar_offset, "horizon": cfg.horizon, "predict_time": cfg.predict_time,
+                "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
+                "vehicle": cfg.vehicle.model_dump()}
 
     # ------------------------------------------------------------------ gym API
 
@@ -234,23 +219,25 @@ class PathPlanningEnv(gym.Env):
 
     # ------------------------------------------------------------------ observation
 
+    @property
+    def reference_speed_max(self) -> float:
+        """The fastest speed the horizon path is cut for (env.speed, or the raceline's top vx)."""
+        return self.cfg.env.speed or float(self.track.waypoints[:, 2].max())
+
     def _observe(self) -> np.ndarray:
+        """Cut the horizon path at the current pose, then the observation (lidar cast at most once)."""
         cfg = self.cfg.env
-        m = self.model
         speed = cfg.speed if cfg.speed is not None else float(self.ref.sample(np.array([self._s]))[0, 2])
         self._horizon = self.ref.horizon(self._s, speed * cfg.predict_time, cfg.horizon, speed)
-        pose = (m.x, m.y, m.theta)
-        parts = []
         self._scan = None
-        for part in cfg.observation:
-            if part == "lidar":
-                self._scan = self.world.lidar.scan(*pose)
-                parts.append(self._scan)
-            elif part == "horizon_path":
-                parts.append(world_to_car(self._horizon, pose).ravel())
-            elif part == "pose":
-                parts.append(np.array([m.x, m.y]))
-        return np.concatenate(parts).astype(np.float32)
+        return self.observe()
+
+    def scan(self) -> np.ndarray:
+        """The lidar ranges at the current planning step (cast once per step, on first use)."""
+        if self._scan is None:
+            m = self.model
+            self._scan = self.world.lidar.scan(m.x, m.y, m.theta)
+        return self._scan
 
     @property
     def local_horizon_path(self) -> np.ndarray:
@@ -268,7 +255,7 @@ class PathPlanningEnv(gym.Env):
     def _snapshot(self, offsets: np.ndarray, modified: np.ndarray) -> dict[str, Any]:
         """The planning step as decided: pose, horizon path, offsets, modified path, controller aims."""
         m = self.model
-        scan = self._scan if self._scan is not None else self.world.lidar.scan(m.x, m.y, m.theta)
+        scan = self.scan()
         frame = {
             "t": self._time, "x": m.x, "y": m.y, "theta": m.theta, "v": m.v, "steer": m.steer,
             "offsets": np.array(offsets, dtype=float),

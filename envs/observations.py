@@ -1,0 +1,100 @@
+"""Observation components, each defined once: its size, its bounds and its value (HighwayEnv-style).
+
+`env.observation: [lidar, horizon_path, pose]` names components in order; the env's observation
+space and every observation are the concatenation of theirs. A new component is a subclass
+registered in `COMPONENTS`. Policies that should generalise to layouts and tracks they never saw
+use `[lidar, horizon_path]` (what the car senses, where it is asked to go; docs/design.md).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from pwl.core.planning import world_to_car
+
+if TYPE_CHECKING:  # pragma: no cover
+    from envs.path_env import PathPlanningEnv
+
+
+class Component:
+    """One part of the observation vector."""
+
+    name: ClassVar[str]
+
+    def __init__(self, env: "PathPlanningEnv"):
+        self.env = env
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high), each of the component's size."""
+        raise NotImplementedError
+
+    def value(self) -> np.ndarray:
+        """The component at the env's current state (after the horizon path was cut)."""
+        raise NotImplementedError
+
+
+class Lidar(Component):
+    """Ranges of the lidar beams [m], beam i at -fov/2 + i * fov/(n-1) from the car's heading."""
+
+    name = "lidar"
+
+    def bounds(self):
+        cfg = self.env.cfg.env
+        return np.zeros(cfg.lidar_beams), np.full(cfg.lidar_beams, cfg.lidar_range)
+
+    def value(self):
+        return self.env.scan()
+
+
+class HorizonPath(Component):
+    """The horizon path t_h in the car frame, (x, y) x H, flattened point by point."""
+
+    name = "horizon_path"
+
+    def bounds(self):
+        env, cfg = self.env, self.env.cfg.env
+        reach = env.reference_speed_max * cfg.predict_time + 10.0
+        return np.full(2 * cfg.horizon, -reach), np.full(2 * cfg.horizon, reach)
+
+    def value(self):
+        m = self.env.model
+        return world_to_car(self.env.horizon_path, (m.x, m.y, m.theta)).ravel()
+
+
+class Pose(Component):
+    """The rear axle's world position (x, y): lets a policy memorise a fixed layout, nothing more."""
+
+    name = "pose"
+
+    def bounds(self):
+        env = self.env
+        if env.track.occupancy is not None:
+            xmin, ymin, xmax, ymax = env.track.occupancy.extent
+        else:
+            (xmin, ymin), (xmax, ymax) = env.track.waypoints[:, :2].min(0) - 10, env.track.waypoints[:, :2].max(0) + 10
+        return np.array([xmin - 5.0, ymin - 5.0]), np.array([xmax + 5.0, ymax + 5.0])
+
+    def value(self):
+        return np.array([self.env.model.x, self.env.model.y])
+
+
+COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose)}
+
+
+class Observation:
+    """The configured components in order: the Box space and the concatenated values."""
+
+    def __init__(self, env: "PathPlanningEnv", names: list[str]):
+        self.components = [COMPONENTS[n](env) for n in names]
+        lows, highs = zip(*(c.bounds() for c in self.components))
+        self.low = np.concatenate(lows).astype(np.float32)
+        self.high = np.concatenate(highs).astype(np.float32)
+        self.slices: dict[str, slice] = {}
+        start = 0
+        for c, low in zip(self.components, lows):
+            self.slices[c.name] = slice(start, start + len(low))
+            start += len(low)
+
+    def __call__(self) -> np.ndarray:
+        return np.concatenate([c.value() for c in self.components]).astype(np.float32)
