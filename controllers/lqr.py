@@ -11,7 +11,8 @@ import math
 import numpy as np
 from pydantic import Field, field_validator
 
-from controllers.geometry import PolylineController, wrap
+from controllers.base import PolylineController
+from pwl.core.geometry import wrap
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
 

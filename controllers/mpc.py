@@ -12,6 +12,7 @@ import osqp
 import scipy.sparse as sp
 from pydantic import Field, field_validator, model_validator
 
+from pwl.core.geometry import drop_repeated_points, path_heading
 from pwl.core.interfaces import Controller, StrictModel
 from pwl.core.registry import register
 
@@ -278,17 +279,9 @@ class KinematicMPC(Controller):
         """Per-path tables for `reference`: vertices [x, y, v, heading] by arc length, with a
         straight tail so a horizon longer than the remaining path extrapolates instead of
         stopping. Heading is geometric (central differences), not the path's theta column."""
-        keep = np.ones(len(path), dtype=bool)
-        keep[1:] = np.hypot(*np.diff(path[:, :2], axis=0).T) > 1e-9
-        path = path[keep]
-        if len(path) == 1:  # a single point: a short segment along its heading
-            path = np.vstack([path, path])
-            path[1, :2] += 0.1 * np.array([math.cos(path[0, 3]), math.sin(path[0, 3])])
+        path = drop_repeated_points(path)
         xy = path[:, :2]
-        chord = np.empty_like(xy)
-        chord[0], chord[-1] = xy[1] - xy[0], xy[-1] - xy[-2]
-        chord[1:-1] = xy[2:] - xy[:-2]
-        heading = np.arctan2(chord[:, 1], chord[:, 0])
+        heading = path_heading(xy)
         heading[1:] = heading[0] + np.cumsum((np.diff(heading) + math.pi) % (2.0 * math.pi) - math.pi)
         tail = xy[-1] + 100.0 * np.array([math.cos(heading[-1]), math.sin(heading[-1])])
         table = np.empty((len(path) + 1, NX))

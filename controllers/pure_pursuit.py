@@ -6,7 +6,7 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.geometry import PolylineController
+from controllers.base import PolylineController
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
 

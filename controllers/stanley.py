@@ -9,7 +9,8 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.geometry import PolylineController, wrap
+from controllers.base import PolylineController
+from pwl.core.geometry import wrap
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
 

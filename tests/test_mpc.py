@@ -12,7 +12,8 @@ from controllers.mpc import KinematicMPC
 from controllers.pure_pursuit import PurePursuit
 from pwl.core.track import load_waypoints
 from envs.vehicle import BicycleModel
-from pwl.app.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
+from pwl.app.bench_controllers import SKIR_RACELINE, closed_loop_lap
+from pwl.core.planning import ReferencePath, path_heading
 from pwl.core.interfaces import VehicleParams
 from pwl.core.registry import make
 
@@ -194,12 +195,13 @@ def test_constraints_hold_on_every_plan():
     limits = dict(max_steer=0.3, max_steer_rate=1.5, max_jerk=10.0, max_accel=3.0, v_max=2.0, v_min=0.0)
     mpc = KinematicMPC(**limits)
     wp = load_waypoints(SKIR_RACELINE)[0]
-    loop, rng = LoopReference(wp), np.random.default_rng(0)
+    loop, rng = ReferencePath(wp), np.random.default_rng(0)
     car = BicycleModel(VEH)
     car.reset(wp[0, 0] - 0.5 * math.sin(wp[0, 3]), wp[0, 1] + 0.5 * math.cos(wp[0, 3]), wp[0, 3])
 
     def noisy_path(c):  # a policy-like lateral offset bump on the horizon path
-        path = loop.horizon(loop.arc_length(c.x, c.y), 2.0, 10)
+        path = loop.horizon(loop.project((c.x, c.y))[0], 2.0, 10)
+        path[:, 3] = path_heading(path[:, :2])  # offsets along the normals of the path's own geometry
         o = rng.uniform(-0.4, 0.4) * np.sin(np.linspace(0.0, math.pi, 10))
         path[:, 0] -= o * np.sin(path[:, 3])
         path[:, 1] += o * np.cos(path[:, 3])

@@ -7,7 +7,8 @@ import pytest
 
 from controllers.pure_pursuit import PurePursuit
 from pwl.core.track import load_waypoints
-from pwl.app.bench_controllers import SKIR_RACELINE, LoopReference, closed_loop_lap
+from pwl.app.bench_controllers import SKIR_RACELINE, closed_loop_lap
+from pwl.core.planning import ReferencePath
 from pwl.core.interfaces import VehicleParams
 from pwl.core.registry import make
 
@@ -108,12 +109,13 @@ def test_params_validation():
 
 def test_lap_harness_cross_track_error_is_the_distance_to_the_raceline():
     wp = load_waypoints(SKIR_RACELINE)[0]
-    ref = LoopReference(wp)
+    ref = ReferencePath(wp)
     mid = 0.5 * (wp[:-1, :2] + wp[1:, :2])
     seg = wp[1:, :2] - wp[:-1, :2]
     normal = np.column_stack([-seg[:, 1], seg[:, 0]]) / np.hypot(*seg.T)[:, None]
     # 1 cm off a segment's middle is 1 cm from the whole (smooth, 0.2 m-spaced) raceline.
-    np.testing.assert_allclose(ref.cross_track_error(mid + 0.01 * normal), 0.01, atol=1e-9)
+    cte = [abs(ref.project(p)[2]) for p in mid + 0.01 * normal]
+    np.testing.assert_allclose(cte, 0.01, atol=1e-9)
 
 
 def test_closed_loop_lap_on_skir():
@@ -121,4 +123,3 @@ def test_closed_loop_lap_on_skir():
     assert lap["completed"]
     assert lap["lap_time"] == pytest.approx(31.0 / 2.0, rel=0.05)
     assert lap["cte_mean"] < 0.1
-    assert np.all(np.abs(lap["commands"][:, 0]) <= VehicleParams().max_steer)

@@ -1,8 +1,8 @@
 """Controller benchmarks (MPC solve time, per-step cost) and the closed-loop lap they run on.
 
 `closed_loop_lap` drives the kinematic bicycle around a closed raceline with a controller,
-cutting a 10-point horizon path ahead of the car every planning step (a stand-in for the planning
-module, so controllers are tested on their own); the controller tests use it too.
+cutting a 10-point horizon path ahead of the car every planning step with the planning module's
+`ReferencePath` (no env, no lidar: the controllers on their own); the controller tests use it too.
 `python -m pwl.bench_controllers` prints the figures.
 """
 from __future__ import annotations
@@ -12,53 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pwl.core.track import load_waypoints
 from envs.vehicle import BicycleModel
 from pwl.core.interfaces import Controller, VehicleParams
-
-from pwl.core.paths import SKIR_RACELINE  # noqa: F401  (re-exported for the tests)
-
-
-class LoopReference:
-    """A closed raceline: projection to arc length, horizon cutting and cross-track error."""
-
-    def __init__(self, waypoints: np.ndarray):
-        wp = np.asarray(waypoints, dtype=float)
-        self.xy = wp[:, :2]
-        self.v = wp[:, 2]
-        closed = np.vstack([self.xy, self.xy[:1]])
-        self.seg = np.diff(closed, axis=0)
-        self.len2 = np.einsum("ij,ij->i", self.seg, self.seg)
-        self.s = np.concatenate([[0.0], np.cumsum(np.sqrt(self.len2))])
-        self.length = float(self.s[-1])
-
-    def _closest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For points (T, 2): index of the nearest segment, its parameter and the distance."""
-        d = xy[:, None, :] - self.xy[None, :, :]                     # (T, n, 2)
-        t = np.clip(np.einsum("tij,ij->ti", d, self.seg) / self.len2, 0.0, 1.0)
-        off = d - t[..., None] * self.seg
-        dist2 = np.einsum("tij,tij->ti", off, off)
-        i = np.argmin(dist2, axis=1)
-        rows = np.arange(len(xy))
-        return i, t[rows, i], np.sqrt(dist2[rows, i])
-
-    def arc_length(self, x: float, y: float) -> float:
-        i, t, _ = self._closest(np.array([[x, y]]))
-        return float(self.s[i[0]] + t[0] * np.sqrt(self.len2[i[0]]))
-
-    def cross_track_error(self, xy: np.ndarray) -> np.ndarray:
-        """Distance of each point (T, 2) to the raceline polyline (exact, not to its vertices)."""
-        return self._closest(np.asarray(xy, dtype=float).reshape(-1, 2))[2]
-
-    def horizon(self, s0: float, length: float, n: int, speed: float | None = None) -> np.ndarray:
-        """(n, 4) [x, y, v, theta] evenly spaced over `length` metres of raceline from s0."""
-        s = s0 + np.linspace(0.0, length, n)
-        x = np.interp(s, self.s, np.append(self.xy[:, 0], self.xy[0, 0]), period=self.length)
-        y = np.interp(s, self.s, np.append(self.xy[:, 1], self.xy[0, 1]), period=self.length)
-        v = (np.interp(s, self.s, np.append(self.v, self.v[0]), period=self.length)
-             if speed is None else np.full(n, float(speed)))
-        theta = np.arctan2(np.gradient(y), np.gradient(x))
-        return np.column_stack([x, y, v, theta])
+from pwl.core.paths import SKIR_RACELINE
+from pwl.core.planning import ReferencePath
+from pwl.core.track import load_waypoints
 
 
 def closed_loop_lap(controller: Controller, waypoints: np.ndarray | None = None, *,
@@ -71,17 +29,17 @@ def closed_loop_lap(controller: Controller, waypoints: np.ndarray | None = None,
     control() times and the cross-track error (distance of the rear axle to the raceline)."""
     if waypoints is None:
         waypoints = load_waypoints(SKIR_RACELINE)[0]
-    ref = LoopReference(waypoints)
+    ref = ReferencePath(waypoints)
     x0, y0, _, th0 = waypoints[start_index, :4]
     car = BicycleModel(vehicle, dt)
     car.reset(x0 - lateral_offset * np.sin(th0), y0 + lateral_offset * np.cos(th0), th0, v=v0)
     controller.reset()
-    s_prev = ref.arc_length(car.x, car.y)
+    s_prev, hint, _ = ref.project((car.x, car.y))
     progress, poses, commands, call_ns, solved = 0.0, [], [], [], []
     for k in range(int(round(max_time / dt))):
         if k % substeps == 0:
-            s_car = ref.arc_length(car.x, car.y)
-            progress += (s_car - s_prev + 0.5 * ref.length) % ref.length - 0.5 * ref.length
+            s_car, hint, _ = ref.project((car.x, car.y), hint)
+            progress += ref.advance(s_prev, s_car)
             s_prev = s_car
             if progress >= ref.length:
                 break
@@ -95,7 +53,7 @@ def closed_loop_lap(controller: Controller, waypoints: np.ndarray | None = None,
         car.step(steer, speed)
         poses.append(car.state)
     poses = np.array(poses)
-    cte = ref.cross_track_error(poses[:, :2])
+    cte = np.array([abs(ref.project(p[:2])[2]) for p in poses])  # global search: exact, no hint
     return dict(completed=progress >= ref.length, lap_time=len(poses) * dt, poses=poses,
                 commands=np.array(commands), cte=cte, cte_mean=float(cte.mean()),
                 cte_max=float(cte.max()), control_us=np.array(call_ns) / 1e3,

@@ -14,10 +14,7 @@ import math
 
 import numpy as np
 
-
-def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+from pwl.core.geometry import left_normals, path_heading, wrap_angle  # noqa: F401  (re-exported)
 
 
 class ReferencePath:
@@ -129,20 +126,6 @@ def car_to_world(points: np.ndarray, pose) -> np.ndarray:
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(th), math.sin(th)
     return np.stack([x + c * points[:, 0] - s * points[:, 1], y + s * points[:, 0] + c * points[:, 1]], axis=1)
-
-
-def left_normals(theta: np.ndarray) -> np.ndarray:
-    """Left unit normals (k, 2) of headings theta."""
-    return np.stack([-np.sin(theta), np.cos(theta)], axis=1)
-
-
-def path_heading(xy: np.ndarray) -> np.ndarray:
-    """Heading of a polyline at its points: central differences inside, one-sided at the ends."""
-    d = np.empty_like(xy)
-    d[1:-1] = xy[2:] - xy[:-2]
-    d[0] = xy[1] - xy[0]
-    d[-1] = xy[-1] - xy[-2]
-    return np.arctan2(d[:, 1], d[:, 0])
 
 
 def modified_path(horizon_path: np.ndarray, offsets: np.ndarray) -> np.ndarray:

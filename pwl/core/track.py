@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import yaml
 
-from pwl.core.planning import wrap_angle
+from pwl.core.geometry import loop_heading_curvature, wrap_angle
 
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -261,17 +261,6 @@ def _drop_closing_duplicate(rows: np.ndarray, xy_cols: slice) -> np.ndarray:
     while n > 3 and np.hypot(*(xy[n - 1] - xy[0])) < 0.25 * step:
         n -= 1
     return rows[:n]
-
-
-def loop_heading_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Heading and curvature of a closed polyline from its geometry (central differences)."""
-    nxt, prv = np.roll(xy, -1, axis=0), np.roll(xy, 1, axis=0)
-    d = nxt - prv
-    theta = np.arctan2(d[:, 1], d[:, 0])
-    ds = np.hypot(*(nxt - xy).T) + np.hypot(*(xy - prv).T)
-    kappa = wrap_angle(np.roll(theta, -1) - np.roll(theta, 1)) / np.maximum(
-        np.roll(ds, -1) * 0.5 + np.roll(ds, 1) * 0.5, 1e-9)
-    return theta, kappa
 
 
 def detect_psi_convention(psi: np.ndarray, theta: np.ndarray, tol: float = 0.3) -> str:

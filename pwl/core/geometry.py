@@ -1,7 +1,9 @@
-"""Plain-float path geometry shared by the geometric controllers (Pure Pursuit, Stanley, LQR).
+"""Plane geometry shared by every layer: angle wrapping, headings, curvature, polyline projection.
 
-They run every 0.01 s substep on ~10-point paths, where Python floats beat numpy's per-call
-overhead by ~10x; numpy is used once per path, in `Polyline.__init__`.
+Two speeds of the same ideas: numpy functions for whole paths (planning, tracks, rendering), and
+`Polyline`, plain-float segment lists for the controllers, which run every 0.01 s substep on
+~10-point paths where Python floats beat numpy's per-call overhead by ~10x (numpy is used once
+per path, in `Polyline.__init__`).
 """
 from __future__ import annotations
 
@@ -10,12 +12,53 @@ import math
 
 import numpy as np
 
-from pwl.core.interfaces import Controller
-
 
 def wrap(a: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
+    """Wrap one angle to (-pi, pi] (plain float, for per-substep code)."""
     return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def wrap_angle(a):
+    """Wrap angles (array or scalar) to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+def left_normals(theta: np.ndarray) -> np.ndarray:
+    """Left unit normals (k, 2) of headings theta."""
+    return np.stack([-np.sin(theta), np.cos(theta)], axis=1)
+
+
+def path_heading(xy: np.ndarray) -> np.ndarray:
+    """Heading of an open polyline at its points: central differences inside, one-sided at the ends."""
+    d = np.empty_like(xy)
+    d[1:-1] = xy[2:] - xy[:-2]
+    d[0] = xy[1] - xy[0]
+    d[-1] = xy[-1] - xy[-2]
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def loop_heading_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Heading and curvature of a closed polyline from its geometry (central differences)."""
+    nxt, prv = np.roll(xy, -1, axis=0), np.roll(xy, 1, axis=0)
+    d = nxt - prv
+    theta = np.arctan2(d[:, 1], d[:, 0])
+    ds = np.hypot(*(nxt - xy).T) + np.hypot(*(xy - prv).T)
+    kappa = wrap_angle(np.roll(theta, -1) - np.roll(theta, 1)) / np.maximum(
+        np.roll(ds, -1) * 0.5 + np.roll(ds, 1) * 0.5, 1e-9)
+    return theta, kappa
+
+
+def drop_repeated_points(path: np.ndarray) -> np.ndarray:
+    """A path (n, k >= 4: x, y, v, theta, ...) without consecutive duplicates (zero-length
+    segments have no direction); a single point becomes a 0.1 m segment along its heading."""
+    path = np.asarray(path, dtype=float)
+    keep = np.ones(len(path), dtype=bool)
+    keep[1:] = np.hypot(*np.diff(path[:, :2], axis=0).T) > 1e-9
+    path = path[keep]
+    if len(path) == 1:
+        path = np.vstack([path, path])
+        path[1, :2] += 0.1 * np.array([math.cos(path[0, 3]), math.sin(path[0, 3])])
+    return path
 
 
 class Polyline:
@@ -31,13 +74,7 @@ class Polyline:
         path = np.asarray(path, dtype=float).reshape(-1, 4)
         if len(path) == 0:
             raise ValueError("a path needs at least one point")
-        # Consecutive duplicates would make zero-length segments (undefined direction).
-        keep = np.ones(len(path), dtype=bool)
-        keep[1:] = np.hypot(*np.diff(path[:, :2], axis=0).T) > 1e-9
-        path = path[keep]
-        if len(path) == 1:  # a single point: a short segment along its heading
-            x, y, v, th = path[0]
-            path = np.array([path[0], [x + 0.1 * math.cos(th), y + 0.1 * math.sin(th), v, th]])
+        path = drop_repeated_points(path)
         d = np.diff(path[:, :2], axis=0)
         len2 = d[:, 0] ** 2 + d[:, 1] ** 2
         self._xy, self._d = path[:, :2], d
@@ -54,9 +91,7 @@ class Polyline:
     @functools.cached_property
     def heading(self) -> list[float]:
         """Vertex headings (unwrapped): central differences inside, the end segments at the ends."""
-        xy, d = self._xy, self._d
-        chord = np.vstack([d[:1], xy[2:] - xy[:-2], d[-1:]])
-        return np.unwrap(np.arctan2(chord[:, 1], chord[:, 0])).tolist()
+        return np.unwrap(path_heading(self._xy)).tolist()
 
     @functools.cached_property
     def kappa(self) -> list[float]:
@@ -115,18 +150,3 @@ class Polyline:
                 return self.x[j] + s * dx, self.y[j] + s * dy
         return self.x[-1], self.y[-1]
 
-
-class PolylineController(Controller):
-    """Base of the geometric controllers: the path as a `Polyline`, rebuilt once per planning step."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._line: Polyline | None = None
-
-    def reset(self) -> None:
-        super().reset()
-        self._line = None
-
-    def set_path(self, path: np.ndarray) -> None:
-        super().set_path(path)
-        self._line = Polyline(self.path) if len(self.path) else None
