@@ -1,7 +1,7 @@
 """Kinematic bicycle model of the car (paper §II-A): state [x, y, v, theta] at the rear axle.
 
 Inputs are the desired steering angle and speed; the actuators follow them within the steering
-rate, acceleration and speed limits of DESIGN.md §4, and the state is integrated with RK4. Plain
+rate, acceleration and speed limits of docs/design.md §4, and the state is integrated with RK4. Plain
 Python floats on purpose: for one car this is ~10x faster than numpy (per-call overhead).
 """
 from __future__ import annotations
