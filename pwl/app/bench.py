@@ -18,6 +18,8 @@ import numpy as np
 import pwl  # noqa: F401  (thread env vars before numpy does heavy work)
 from envs.path_env import PathPlanningEnv
 from envs.world import World
+from pwl.app.bench_controllers import bench_controllers
+from pwl.raceline import bench_raceline
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -76,18 +78,8 @@ def run(quick: bool = False) -> dict:
                           f"Python {platform.python_version()}"}
     results.update(bench_env(1.0 if quick else 3.0))
     results.update(bench_lidar())
-    try:
-        from pwl.app.bench_controllers import bench_controllers
-
-        results.update(bench_controllers())
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from pwl.raceline import bench_raceline
-
-        results.update(bench_raceline())
-    except ImportError:  # pragma: no cover
-        pass
+    results.update(bench_controllers())
+    results.update(bench_raceline())
     return results
 
 
