@@ -147,6 +147,7 @@ class PathPlanningEnv(gym.Env):
         have_obstacles = len(world.obstacles) > 0
         survived, collided = 0, False
         trajectory = self.trajectory = [] if self.record_trajectory else None
+        poses = [] if self.record_frames else None  # substep poses, for smooth videos
         for k in range(self.substeps):
             steer, speed = controller.control(model.state)
             if k == 0 and self.record_frames:
@@ -155,12 +156,16 @@ class PathPlanningEnv(gym.Env):
             world.set_car_pose(model.x, model.y, model.theta)
             if trajectory is not None:
                 trajectory.append((model.x, model.y))
+            if poses is not None:
+                poses.append((model.x, model.y, model.theta, model.v))
             if world.car_collides():
                 collided = True
                 break
             survived += 1
             if have_obstacles:
                 self._stats["min_clearance"] = min(self._stats["min_clearance"], world.obstacle_clearance())
+        if poses is not None:
+            self._frame["substeps"] = np.array(poses, dtype=float).reshape(-1, 4)  # x, y, theta, v after each
         if collided and have_obstacles:
             self._stats["min_clearance"] = min(self._stats["min_clearance"], max(world.obstacle_clearance(), 0.0))
         step_time = (survived + (1 if collided else 0)) * cfg.dt
@@ -253,7 +258,9 @@ class PathPlanningEnv(gym.Env):
     # ------------------------------------------------------------------ rendering
 
     def _snapshot(self, offsets: np.ndarray, modified: np.ndarray) -> dict[str, Any]:
-        """The planning step as decided: pose, horizon path, offsets, modified path, controller aims."""
+        """The planning step as decided: pose, horizon path, offsets, modified path, controller aims.
+
+        `step` adds `substeps`: (n, 4) [x, y, theta, v] after each simulated substep (dt apart)."""
         m = self.model
         scan = self.scan()
         frame = {
@@ -263,9 +270,8 @@ class PathPlanningEnv(gym.Env):
             "modified_path": modified[:, :2].copy(),
             "lidar": np.array(scan, dtype=float),
         }
-        for key in ("lookahead_point", "predicted_path"):
-            if key in self.controller.debug:
-                frame[key] = np.array(self.controller.debug[key], dtype=float)
+        for key, value in self.controller.debug.items():  # lookahead_point, predicted_path, reference_path, ...
+            frame[key] = np.array(value, dtype=float)
         return frame
 
     def frame_data(self) -> dict[str, Any]:

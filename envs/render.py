@@ -2,7 +2,15 @@
 
 Colours follow the paper's figures: horizon path yellow, modified path red, lookahead point
 cyan. Frames are drawn from plain dicts (see `PathPlanningEnv._snapshot`), so the same code
-renders live and offline from `steps/*.csv`.
+renders live and offline from `steps/*.npz`.
+
+Two views. `full`: the whole track in one frame (scaled down to fit `max_frame` if needed).
+`follow`: a `max_frame`-sized window at `ppm` that keeps the car's reference point (rear axle)
+at the centre of the frame, **north-up** (world +y up, the map never rotates), with an overview
+inset of the whole track (boxes, the driven trail, the car and the window) in the bottom-right
+corner. The default (`view=None`) is `full` when the whole track fits `max_frame` at
+`READABLE_PPM` px/m or more, else `follow`. Static layers (occupancy, walls, waypoints) are drawn
+once per renderer and only cropped per frame.
 """
 from __future__ import annotations
 
@@ -18,86 +26,197 @@ from pwl.core.interfaces import VehicleParams
 # BGR
 WALL = (60, 60, 60)
 FREE = (250, 250, 250)
+OCCUPIED = (200, 200, 200)
 WAYPOINT = (170, 170, 170)
 OBSTACLE = (40, 40, 160)
 HORIZON = (0, 215, 255)  # yellow
 MODIFIED = (0, 0, 230)  # red
 LOOKAHEAD = (230, 230, 0)  # cyan
 PREDICTED = (200, 0, 200)  # magenta
+REFERENCE = (120, 120, 0)  # teal: the MPC's reference samples
+TARGET = (0, 140, 255)  # orange: Stanley's front-axle target
 CAR = (160, 80, 20)
 LIDAR = (90, 170, 90)
+TRAIL = (160, 80, 20)
 SHIFT = 2  # sub-pixel bits for cv2 drawing
 SCALE = 1 << SHIFT
+READABLE_PPM = 15.0  # below this the car is a few pixels: the default view becomes `follow`
+VIEWS = ("full", "follow")
+PATHS = (("horizon_path", HORIZON), ("modified_path", MODIFIED), ("predicted_path", PREDICTED))
+
+
+def _even(n: float) -> int:
+    n = max(int(math.ceil(n)), 2)
+    return n + n % 2  # even sizes keep video codecs (yuv420p) happy
 
 
 class Renderer:
-    """Draws frames of one track at `ppm` pixels per metre, cropped to the raceline + `margin`."""
+    """Draws frames of one track; see the module docstring for the views."""
 
-    def __init__(self, track: Track, lidar: Lidar | None = None, ppm: float = 30.0, margin: float = 1.5):
-        self.track, self.lidar, self.ppm = track, lidar, float(ppm)
-        pts = [track.waypoints[:, :2]]
-        lo = np.min(np.vstack(pts), axis=0) - margin
-        hi = np.max(np.vstack(pts), axis=0) + margin
-        self.origin = np.array([lo[0], hi[1]])
-        w, h = int(math.ceil((hi[0] - lo[0]) * ppm)), int(math.ceil((hi[1] - lo[1]) * ppm))
-        self.size = (w + w % 2, h + h % 2)  # even sizes keep video codecs happy
-        self.background = self._draw_background()
+    def __init__(self, track: Track, lidar: Lidar | None = None, ppm: float = 30.0, margin: float = 1.5,
+                 view: str | None = None, max_frame: tuple[int, int] = (1280, 720)):
+        if view is not None and view not in VIEWS:
+            raise ValueError(f"view {view!r} not supported; allowed: {', '.join(VIEWS)}")
+        self.track, self.lidar = track, lidar
+        lo = track.waypoints[:, :2].min(axis=0) - margin
+        hi = track.waypoints[:, :2].max(axis=0) + margin
+        self.origin = np.array([lo[0], hi[1]])  # world position of pixel (0, 0)'s corner
+        extent = hi - lo
+        cap_w, cap_h = int(max_frame[0]) // 2 * 2, int(max_frame[1]) // 2 * 2
+        fit = min((cap_w - 1) / extent[0], (cap_h - 1) / extent[1])
+        self.view = view or ("full" if fit >= READABLE_PPM else "follow")
+        self.ppm = float(ppm) if self.view == "follow" else min(float(ppm), fit)
+        self.world_size = (_even(extent[0] * self.ppm), _even(extent[1] * self.ppm))
+        self.size = self.world_size if self.view == "full" else (cap_w, cap_h)
+        self.background = self._draw_static(self.world_size, self.ppm, self.origin, detail=True)
+        self.inset = self._make_inset() if self.view == "follow" else None
+        if self.view == "follow":  # padded by half a frame: every crop around the track is one slice
+            w, h = self.size
+            self._pad = (w // 2 + 2, h // 2 + 2)
+            self._padded = cv2.copyMakeBorder(self.background, self._pad[1], self._pad[1], self._pad[0],
+                                              self._pad[0], cv2.BORDER_CONSTANT, value=FREE)
+            self._blank = np.full((h, w, 3), FREE, np.uint8)
 
-    def to_px(self, xy: np.ndarray) -> np.ndarray:
-        """World (k, 2) -> fixed-point pixel coordinates (k, 2) for cv2 with `shift=SHIFT`."""
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        u = (xy[:, 0] - self.origin[0]) * self.ppm
-        v = (self.origin[1] - xy[:, 1]) * self.ppm
-        return np.round(np.column_stack([u, v]) * SCALE).astype(np.int32)
+    # ------------------------------------------------------------------ static layers (drawn once)
 
-    def _draw_background(self) -> np.ndarray:
-        w, h = self.size
+    def _draw_static(self, size: tuple[int, int], ppm: float, origin: np.ndarray, detail: bool) -> np.ndarray:
+        w, h = size
         img = np.full((h, w, 3), FREE, np.uint8)
         occ = self.track.occupancy
-        if occ is not None:  # occupied cells, resampled into the view
-            cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-            wx = self.origin[0] + cols / self.ppm
-            wy = self.origin[1] - rows / self.ppm
-            pix = occ.world_to_pixel(np.stack([wx, wy], axis=-1))
-            c = np.floor(pix[..., 0]).astype(int)
-            r = np.floor(pix[..., 1]).astype(int)
-            inside = (c >= 0) & (r >= 0) & (c < occ.shape[1]) & (r < occ.shape[0])
-            mask = np.zeros((h, w), bool)
-            mask[inside] = occ.occupied[r[inside], c[inside]]
-            img[mask] = (200, 200, 200)
+        if occ is not None:  # occupied cells resampled into the view: one affine warp, nearest cell
+            ox, oy, yaw = occ.origin
+            c, s = math.cos(yaw), math.sin(yaw)
+            k = 1.0 / (ppm * occ.resolution)
+            # pixel (u, v) centre -> world (ox' + (u+.5)/ppm, oy' - (v+.5)/ppm) -> map cell (col, row from top)
+            dx, dy = origin[0] - ox, origin[1] - oy
+            a = np.array([[c * k, -s * k], [s * k, c * k]])
+            b = np.array([(c * dx + s * dy) / occ.resolution, (-s * dx + c * dy) / occ.resolution])
+            rows = occ.shape[0]
+            m = np.zeros((2, 3))
+            m[0, :2], m[0, 2] = a[0], b[0] + 0.5 * (a[0, 0] + a[0, 1]) - 0.5
+            m[1, :2], m[1, 2] = a[1], rows - b[1] + 0.5 * (a[1, 0] + a[1, 1]) - 0.5
+            flipped = np.ascontiguousarray(occ.occupied[::-1]).astype(np.uint8)
+            mask = cv2.warpAffine(flipped, m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            img[mask > 0] = OCCUPIED
         for poly in self.track.walls:
-            cv2.polylines(img, [self.to_px(poly)], True, WALL, 2, cv2.LINE_AA, SHIFT)
-        for p in self.to_px(self.track.waypoints[:, :2]):
-            cv2.circle(img, tuple(int(v) for v in p), 1 * SCALE, WAYPOINT, -1, cv2.LINE_AA, SHIFT)
+            cv2.polylines(img, [self._px(poly, ppm, origin)], True, WALL, 2 if detail else 1,
+                          cv2.LINE_AA, SHIFT)
+        if detail:
+            for p in self._px(self.track.waypoints[:, :2], ppm, origin):
+                cv2.circle(img, (int(p[0]), int(p[1])), 1 * SCALE, WAYPOINT, -1, cv2.LINE_AA, SHIFT)
+        else:
+            cv2.polylines(img, [self._px(self.track.waypoints[:, :2], ppm, origin)], True, WAYPOINT, 1,
+                          cv2.LINE_AA, SHIFT)
         return img
 
+    def _make_inset(self) -> dict:
+        w, h = self.size
+        extent = np.array(self.world_size) / self.ppm
+        ppm = min(0.3 * w / extent[0], 0.3 * h / extent[1])
+        size = (_even(extent[0] * ppm), _even(extent[1] * ppm))
+        img = self._draw_static(size, ppm, self.origin, detail=False)
+        cv2.rectangle(img, (0, 0), (size[0] - 1, size[1] - 1), WALL, 1)
+        return {"image": img, "ppm": ppm, "at": (w - size[0] - 8, h - size[1] - 8)}
+
+    # ------------------------------------------------------------------ coordinates
+
+    @staticmethod
+    def _px(xy: np.ndarray, ppm: float, origin: np.ndarray, offset=(0, 0)) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        u = (xy[:, 0] - origin[0]) * ppm - offset[0]
+        v = (origin[1] - xy[:, 1]) * ppm - offset[1]
+        return np.round(np.column_stack([u, v]) * SCALE).astype(np.int32)
+
+    def to_px(self, xy: np.ndarray, offset=(0, 0)) -> np.ndarray:
+        """World (k, 2) -> fixed-point pixel coordinates (k, 2) of the static layer (minus the crop
+        `offset` in whole pixels), for cv2 with `shift=SHIFT`."""
+        return self._px(xy, self.ppm, self.origin, offset)
+
+    def crop_offset(self, x: float, y: float) -> tuple[int, int]:
+        """Top-left pixel of the follow window in the static layer: (x, y) lands on the frame centre."""
+        w, h = self.size
+        return (int(math.floor((x - self.origin[0]) * self.ppm)) - w // 2,
+                int(math.floor((self.origin[1] - y) * self.ppm)) - h // 2)
+
+    def _crop(self, off: tuple[int, int]) -> np.ndarray:
+        w, h = self.size
+        bh, bw = self._padded.shape[:2]
+        u0, v0 = off[0] + self._pad[0], off[1] + self._pad[1]
+        if u0 >= 0 and v0 >= 0 and u0 + w <= bw and v0 + h <= bh:
+            return self._padded[v0:v0 + h, u0:u0 + w].copy()
+        img = self._blank.copy()  # the car is far outside the track's box
+        su, sv = max(u0, 0), max(v0, 0)
+        eu, ev = min(u0 + w, bw), min(v0 + h, bh)
+        if eu > su and ev > sv:
+            img[sv - v0:ev - v0, su - u0:eu - u0] = self._padded[sv:ev, su:eu]
+        return img
+
+    # ------------------------------------------------------------------ per frame
+
     def draw(self, frame: dict, obstacle_corners: np.ndarray, vehicle: VehicleParams = VehicleParams(),
-             rgb: bool = True) -> np.ndarray:
-        """One frame as an (h, w, 3) uint8 image (RGB unless `rgb=False`, then BGR for video)."""
-        img = self.background.copy()
-        for box in np.asarray(obstacle_corners).reshape(-1, 4, 2):
-            cv2.fillPoly(img, [self.to_px(box)], OBSTACLE, cv2.LINE_AA, SHIFT)
-        x, y, th = frame["x"], frame["y"], frame["theta"]
+             rgb: bool = True, pose: tuple[float, float, float] | None = None,
+             trail: np.ndarray | None = None, t: float | None = None, v: float | None = None) -> np.ndarray:
+        """One frame as an (h, w, 3) uint8 image (RGB unless `rgb=False`, then BGR for video).
+
+        The planning step's layers (paths, lidar, controller aims) come from `frame`; the car is drawn
+        at `pose` (x, y, theta) if given (a substep between planning steps), else at the frame's pose.
+        `trail` (k, 2): the driven positions so far, drawn in the follow view's inset.
+        """
+        x, y, th = pose if pose is not None else (frame["x"], frame["y"], frame["theta"])
+        off = self.crop_offset(x, y) if self.view == "follow" else (0, 0)
+        img = self._crop(off) if self.view == "follow" else self.background.copy()
+        boxes = np.asarray(obstacle_corners, dtype=float).reshape(-1, 4, 2)
+        for box in boxes:
+            cv2.fillPoly(img, [self.to_px(box, off)], OBSTACLE, cv2.LINE_AA, SHIFT)
+        fx, fy, fth = frame["x"], frame["y"], frame["theta"]
         if self.lidar is not None and "lidar" in frame:
             ranges = np.asarray(frame["lidar"], dtype=float)
-            if len(ranges) == self.lidar.beams:
+            if len(ranges) == self.lidar.beams:  # hits where the scan was taken (the planning step's pose)
                 local = self.lidar.points(ranges)
-                c, s = math.cos(th), math.sin(th)
-                hits = np.column_stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]])
-                for p in self.to_px(hits[ranges < self.lidar.max_range]):
-                    cv2.circle(img, tuple(int(v) for v in p), 2 * SCALE, LIDAR, -1, cv2.LINE_AA, SHIFT)
-        for key, colour in (("horizon_path", HORIZON), ("modified_path", MODIFIED), ("predicted_path", PREDICTED)):
+                c, s = math.cos(fth), math.sin(fth)
+                hits = np.column_stack([fx + c * local[:, 0] - s * local[:, 1], fy + s * local[:, 0] + c * local[:, 1]])
+                for p in self.to_px(hits[ranges < self.lidar.max_range], off):
+                    cv2.circle(img, (int(p[0]), int(p[1])), 2 * SCALE, LIDAR, -1, cv2.LINE_AA, SHIFT)
+        if "reference_path" in frame and len(frame["reference_path"]):
+            for p in self.to_px(frame["reference_path"], off):
+                cv2.circle(img, (int(p[0]), int(p[1])), 2 * SCALE, REFERENCE, 1, cv2.LINE_AA, SHIFT)
+        for key, colour in PATHS:
             if key in frame and len(frame[key]):
-                pts = self.to_px(frame[key])
+                pts = self.to_px(frame[key], off)
                 cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA, SHIFT)
                 for p in pts:
-                    cv2.circle(img, tuple(int(v) for v in p), 3 * SCALE, colour, -1, cv2.LINE_AA, SHIFT)
+                    cv2.circle(img, (int(p[0]), int(p[1])), 3 * SCALE, colour, -1, cv2.LINE_AA, SHIFT)
         corners = box_corners(x, y, th, vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang,
                               vehicle.width / 2)
-        cv2.fillPoly(img, [self.to_px(corners)], CAR, cv2.LINE_AA, SHIFT)
-        if "lookahead_point" in frame and len(frame["lookahead_point"]):
-            p = self.to_px(frame["lookahead_point"])[0]
-            cv2.drawMarker(img, (int(p[0]) // SCALE, int(p[1]) // SCALE), LOOKAHEAD, cv2.MARKER_TRIANGLE_UP, 14, 3)
-        text = f"t {frame.get('t', 0.0):5.1f} s  v {frame.get('v', 0.0):4.2f} m/s"
-        cv2.putText(img, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.fillPoly(img, [self.to_px(corners, off)], CAR, cv2.LINE_AA, SHIFT)
+        for key, colour, marker in (("lookahead_point", LOOKAHEAD, cv2.MARKER_TRIANGLE_UP),
+                                    ("front_axle_target", TARGET, cv2.MARKER_DIAMOND)):
+            if key in frame and len(frame[key]):
+                p = self.to_px(frame[key], off)[0]
+                cv2.drawMarker(img, (int(p[0]) // SCALE, int(p[1]) // SCALE), colour, marker, 14, 3)
+        t = frame.get("t", 0.0) if t is None else t
+        v = frame.get("v", 0.0) if v is None else v
+        cv2.putText(img, f"t {t:5.1f} s  v {v:4.2f} m/s", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        if self.inset is not None:
+            self._draw_inset(img, boxes, (x, y), trail, off)
         return img[..., ::-1].copy() if rgb else img
+
+    def _draw_inset(self, img: np.ndarray, boxes: np.ndarray, xy, trail: np.ndarray | None, off) -> None:
+        ins = self.inset
+        small = ins["image"].copy()
+        ppm = ins["ppm"]
+        for box in boxes:
+            cv2.fillPoly(small, [self._px(box, ppm, self.origin)], OBSTACLE, cv2.LINE_8, SHIFT)
+        if trail is not None and len(trail) > 1:
+            cv2.polylines(small, [self._px(trail, ppm, self.origin)], False, TRAIL, 1, cv2.LINE_8, SHIFT)
+        w, h = self.size
+        k = ppm / self.ppm  # the follow window, outlined
+        cv2.rectangle(small, (int(off[0] * k), int(off[1] * k)), (int((off[0] + w) * k), int((off[1] + h) * k)),
+                      MODIFIED, 1)
+        p = self._px(np.asarray(xy), ppm, self.origin)[0]
+        cv2.circle(small, (int(p[0]), int(p[1])), 3 * SCALE, CAR, -1, cv2.LINE_AA, SHIFT)
+        u, v = ins["at"]
+        sh, sw = small.shape[:2]
+        img[v:v + sh, u:u + sw] = small

@@ -9,6 +9,7 @@ import yaml
 
 from pwl.app.config import ConfigError, apply_override, load_experiment
 from pwl.app.run import main
+from pwl.app.steps import load_steps
 
 ROOT = Path(__file__).resolve().parent.parent
 QUICK = ROOT / "assets" / "experiments" / "quickstart.yaml"
@@ -97,8 +98,8 @@ def test_eval_writes_results_and_is_deterministic(tmp_path):
     assert cfg["env"]["planner_hz"] == 10 and cfg["controller"]["lookahead"] == 0.8
     assert (a / "episode_000.mp4").stat().st_size > 1000
     assert len(list((a / "frames").glob("*.png"))) == 3
-    steps = pd.read_csv(a / "steps" / "000.csv")
-    assert len(steps) == df.steps[0] and "modified_path_x_9" in steps.columns
+    steps = load_steps(a / "steps" / "000.npz")
+    assert len(steps) == df.steps[0] and steps.frames[0]["modified_path"].shape == (10, 2)
 
 
 def test_offline_render_matches_live(tmp_path):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import pydantic
 import yaml
@@ -47,6 +47,9 @@ class AgentConfig(pydantic.BaseModel):
         return dict(self.model_extra or {})
 
 
+FrameSide = Annotated[int, pydantic.Field(ge=64, le=8192)]
+
+
 class EvalConfig(StrictModel):
     """Evaluation episodes and what they write."""
 
@@ -57,7 +60,12 @@ class EvalConfig(StrictModel):
     video: bool = True
     video_episodes: int = pydantic.Field(1, ge=0)
     frames: int = pydantic.Field(3, ge=0)  # PNG snapshots of the first video episode
-    ppm: float = pydantic.Field(30.0, gt=0)  # render scale, pixels per metre
+    ppm: float = pydantic.Field(30.0, gt=0)  # render scale, pixels per metre (follow view; full view may shrink)
+    # full: whole track (fit into max_frame); follow: car-centred, north-up window + overview inset;
+    # null: full if the whole track fits max_frame at >= 15 px/m, else follow (envs/render.py)
+    view: Optional[Literal["full", "follow"]] = None
+    max_frame: tuple[FrameSide, FrameSide] = (1280, 720)  # frame size cap [width, height] in pixels
+    fps: Optional[float] = pydantic.Field(30.0, gt=0, le=1000)  # video frame rate; null: one per planning step
     progress_bar: bool = True
 
 

@@ -1,5 +1,5 @@
 """Figures with matplotlib: learning curves from train.csv (paper Fig. 6, 8 bottom) and path
-snapshots from steps CSVs (paper Fig. 5, 8 top: horizon path yellow, modified red, lookahead cyan).
+snapshots from steps/<episode>.npz (paper Fig. 5, 8 top: horizon path yellow, modified red, lookahead cyan).
 
     python -m pwl.plot curves results/bc_pp_1m results/bc_mpc_1m -o fig6.png [--x samples --y eval_return]
     python -m pwl.plot snapshots results/bc_pp_1m -o fig5.png [--steps 40 80 120]
@@ -7,7 +7,6 @@ snapshots from steps CSVs (paper Fig. 5, 8 top: horizon path yellow, modified re
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -17,12 +16,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-import yaml  # noqa: E402
 
-from pwl.core.track import Track  # noqa: E402
 from envs.world import box_corners  # noqa: E402
-from pwl.app.evaluate import unflatten_row  # noqa: E402
-from pwl.core.interfaces import VehicleParams  # noqa: E402
+from pwl.app.steps import load_steps, open_run  # noqa: E402
 
 X_DEFAULTS = ("samples", "global_step")
 
@@ -57,32 +53,22 @@ def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list
     return out
 
 
-def _run_track(run: Path) -> tuple[Track, dict]:
-    cfg = yaml.safe_load((run / "config.yaml").read_text())
-    tc = cfg["track"]
-    track = Track.load(map=tc.get("map"), raceline=tc.get("raceline_file") or tc.get("raceline"),
-                       centerline=tc.get("centerline"), name=tc.get("name"))
-    return track, cfg
-
-
 def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode: int = 0,
                    window: float = 3.0) -> Path:
     """Zoomed views of a few planning steps of one episode (needs eval.save_steps: true)."""
-    csv = run / "steps" / f"{episode:03d}.csv"
-    if not csv.is_file():
-        raise FileNotFoundError(f"{csv} not found: run the experiment with eval.save_steps: true")
-    track, cfg = _run_track(run)
-    rows = pd.read_csv(csv).to_dict("records")
-    meta_path = csv.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    obstacles = np.array(meta.get("obstacles", []), dtype=float).reshape(-1, 2)
-    half = np.array(meta.get("obstacle_size", (0.35, 0.35))) / 2
+    path = run / "steps" / f"{episode:03d}.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run the experiment with eval.save_steps: true")
+    setup = open_run(run)
+    track, v = setup.track, setup.vehicle
+    records = load_steps(path)
+    rows = records.frames
+    obstacles, half = records.obstacles, np.array(records.obstacle_size) / 2
     if steps is None:
         steps = list(np.linspace(0, len(rows) - 1, 5).round().astype(int)[1:-1])
-    v = VehicleParams()
     fig, axes = plt.subplots(1, len(steps), figsize=(4 * len(steps), 4), squeeze=False)
     for ax, k in zip(axes[0], steps):
-        f = unflatten_row(rows[min(k, len(rows) - 1)])
+        f = rows[min(k, len(rows) - 1)]
         for wall in track.walls:
             closed = np.vstack([wall, wall[:1]])
             ax.plot(closed[:, 0], closed[:, 1], color="0.3", lw=1.5)
@@ -93,6 +79,10 @@ def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode
         ax.plot(*f["modified_path"].T, "-^", color="red", ms=4, label="modified path")
         if "lookahead_point" in f:
             ax.plot(*f["lookahead_point"], "^", color="cyan", ms=10, mec="k", label="lookahead point")
+        if "front_axle_target" in f:
+            ax.plot(*f["front_axle_target"], "D", color="orange", ms=7, mec="k", label="Stanley target")
+        if "reference_path" in f:
+            ax.plot(*f["reference_path"].T, "o", mfc="none", color="teal", ms=4, label="MPC reference")
         if "predicted_path" in f:
             ax.plot(*f["predicted_path"].T, "-", color="m", lw=1, label="MPC prediction")
         car = box_corners(f["x"], f["y"], f["theta"], v.length - v.rear_overhang, v.rear_overhang, v.width / 2)
@@ -118,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--x", default=None)
     c.add_argument("--y", nargs="+", default=["eval_return"], help="one panel per column")
     c.add_argument("--title", default=None)
-    s = sub.add_parser("snapshots", help="path snapshots from steps CSVs")
+    s = sub.add_parser("snapshots", help="path snapshots from steps/*.npz")
     s.add_argument("run", type=Path)
     s.add_argument("-o", "--out", type=Path, default=None)
     s.add_argument("--steps", type=int, nargs="*", default=None)

@@ -1,70 +1,110 @@
-"""`python -m pwl.render results/<name>`: redraw the videos of a run offline from its steps CSVs."""
+"""`python -m pwl.render results/<name>`: redraw the videos of a run offline from its steps files.
+
+    python -m pwl.render results/quickstart                        # as the run's eval section says
+    python -m pwl.render results/big --view follow --fps 30 --max-frame 1280 720 --ppm 30
+    python -m pwl.render results/quickstart --gif --clip 2 8 --fps 10 --ppm 15   # a small README GIF
+
+Reads `steps/<episode>.npz` (written with `eval.save_steps: true`); nothing is re-simulated.
+"""
 from __future__ import annotations
 
 import argparse
-import json
+import logging
 import sys
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-import yaml
 from tqdm import tqdm
 
-from envs.render import Renderer
-from pwl.core.track import Track
-from envs.world import World
-from pwl.app.evaluate import VideoWriter, save_snapshots, unflatten_row
+from envs.render import VIEWS, Renderer
+from pwl.app.steps import load_steps, open_run
+from pwl.app.video import EpisodeVideo, VideoWriter, draw_snapshots, write_gif
+
+log = logging.getLogger("pwl")
 
 
-def render_run(run_dir: Path, out_dir: Path | None = None, ppm: float | None = None) -> list[Path]:
-    """One mp4 per `steps/<episode>.csv` of `run_dir`, written to `out_dir` (default run_dir/render)."""
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
-    cfg = yaml.safe_load(cfg_path.read_text())
-    steps = sorted((run_dir / "steps").glob("*.csv"))
-    if not steps:
-        raise FileNotFoundError(f"{run_dir}/steps has no CSVs: run with eval.save_steps: true")
-    tc = cfg["track"]
-    raceline = tc.get("raceline_file") or tc.get("raceline")
-    track = Track.load(map=tc.get("map"), raceline=raceline, centerline=tc.get("centerline"), name=tc.get("name"))
-    env = cfg["env"]
-    world = World([], lidar_beams=env["lidar_beams"], lidar_fov=np.radians(env["lidar_fov_deg"]),
-                  lidar_range=env["lidar_range"], lidar_offset=env["lidar_offset"])
-    renderer = Renderer(track, world.lidar, ppm=ppm or cfg.get("eval", {}).get("ppm", 30.0))
+class _Frames:
+    """A stand-in writer that keeps frames (GIFs only: they are short and small)."""
+
+    def __init__(self):
+        self.frames = []
+
+    def add(self, img):
+        self.frames.append(img)
+
+    def close(self):
+        pass
+
+
+def render_run(run_dir: Path, out_dir: Path | None = None, ppm: float | None = None, view: str | None = None,
+               fps: float | None = -1.0, max_frame: tuple[int, int] | None = None, episodes: list[int] | None = None,
+               gif: bool = False, clip: tuple[float, float] | None = None) -> list[Path]:
+    """One mp4 (or GIF) per `steps/<episode>.npz` of `run_dir`, written to `out_dir` (default run_dir/render).
+
+    Unset options come from the run's `eval` section (`fps=-1` means unset; `None` = one frame per
+    planning step). `clip` = (start, end) simulated seconds to keep (GIF only)."""
+    run = open_run(run_dir)
+    files = sorted((run_dir / "steps").glob("*.npz"))
+    if episodes is not None:
+        files = [f for f in files if f.stem.isdigit() and int(f.stem) in episodes]
+    if not files:
+        raise FileNotFoundError(f"{run_dir}/steps has no episode .npz files: run with eval.save_steps: true")
+    ev = run.cfg.get("eval", {})
+    fps = ev.get("fps", 30.0) if fps is not None and fps < 0 else fps
+    renderer = Renderer(run.track, run.lidar, ppm=ppm or ev.get("ppm", 30.0), view=view or ev.get("view"),
+                        max_frame=tuple(max_frame or ev.get("max_frame", (1280, 720))))
     out_dir = out_dir or run_dir / "render"
+    rate = fps or run.cfg["env"]["planner_hz"]
     written = []
-    for csv in tqdm(steps, desc="render", unit="ep"):
-        meta_path = csv.with_suffix(".json")
-        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-        world.set_obstacles(np.array(meta.get("obstacles", []), dtype=float).reshape(-1, 2),
-                            meta.get("obstacle_size", (0.35, 0.35)))
-        corners = world.obstacle_corners()
-        frames = [renderer.draw(unflatten_row(row), corners, rgb=False)
-                  for row in pd.read_csv(csv).to_dict("records")]
+    for path in tqdm(files, desc="render", unit="ep", disable=len(files) < 2):
+        rec = load_steps(path)
+        run.world.set_obstacles(rec.obstacles, rec.obstacle_size)
+        corners = run.world.obstacle_corners()
+        frames = rec.frames
         if not frames:
             continue
-        h, w = frames[0].shape[:2]
-        path = out_dir / f"episode_{csv.stem}.mp4"
-        writer = VideoWriter(path, (w, h), env["planner_hz"])
+        dt = rec.meta.get("dt", run.cfg["env"]["dt"])
+        target = out_dir / f"episode_{path.stem}.{'gif' if gif else 'mp4'}"
+        writer = _Frames() if gif else VideoWriter(target, renderer.size, rate)
+        video = EpisodeVideo(renderer, writer, corners, run.vehicle, dt, fps)
         for f in frames:
-            writer.add(f)
-        writer.close()
-        save_snapshots(frames, out_dir / "frames", f"ep{csv.stem}", cfg.get("eval", {}).get("frames", 3))
-        written.append(path)
+            video.add_step(f)
+        video.close()
+        if gif:
+            first, last = (0, len(writer.frames)) if clip is None else (int(clip[0] * rate), int(clip[1] * rate))
+            if not writer.frames[first:last]:
+                raise ValueError(f"--clip {clip[0]} {clip[1]}: no frames in that window")
+            write_gif(writer.frames[first:last], target, rate)
+        draw_snapshots(renderer, frames, corners, run.vehicle, out_dir / "frames", f"ep{path.stem}",
+                       ev.get("frames", 3))
+        written.append(target)
     return written
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pwl.render", description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path, help="a results/<name> folder with steps/*.csv")
+    parser.add_argument("run", type=Path, help="a results/<name> folder with steps/*.npz")
     parser.add_argument("-o", "--out", type=Path, default=None, help="output folder (default RUN/render)")
+    parser.add_argument("--view", choices=VIEWS, default=None, help="default: the run's eval.view (auto)")
     parser.add_argument("--ppm", type=float, default=None, help="pixels per metre")
+    parser.add_argument("--fps", type=float, default=-1.0, help="video frame rate; 0: one frame per planning step")
+    parser.add_argument("--max-frame", type=int, nargs=2, metavar=("W", "H"), default=None,
+                        help="frame size cap in pixels (default 1280 720)")
+    parser.add_argument("--episodes", type=int, nargs="*", default=None, help="only these episode numbers")
+    parser.add_argument("--gif", action="store_true", help="animated GIFs instead of mp4s")
+    parser.add_argument("--clip", type=float, nargs=2, metavar=("START", "END"), default=None,
+                        help="simulated seconds to keep (with --gif)")
     args = parser.parse_args(argv)
+    fps = None if args.fps == 0 else args.fps
     try:
-        paths = render_run(args.run, args.out, args.ppm)
-    except FileNotFoundError as e:
+        if args.ppm is not None and args.ppm <= 0:
+            raise ValueError(f"--ppm must be > 0, got {args.ppm}")
+        if fps is not None and fps < 0 and args.fps != -1.0:
+            raise ValueError(f"--fps must be >= 0, got {args.fps}")
+        if args.max_frame is not None and min(args.max_frame) < 64:
+            raise ValueError(f"--max-frame must be at least 64 64, got {args.max_frame}")
+        paths = render_run(args.run, args.out, args.ppm, args.view, fps, args.max_frame, args.episodes, args.gif,
+                           args.clip)
+    except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for p in paths:

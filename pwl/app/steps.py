@@ -1,0 +1,164 @@
+"""Per-step records of an episode: one typed `steps/<episode>.npz` (replaces the flattened steps CSV).
+
+Each key of the env's frames (`PathPlanningEnv._snapshot`: t, x, y, theta, v, steer, offsets,
+horizon_path, modified_path, lidar, substeps, the controller's debug outputs such as lookahead_point,
+predicted_path, reference_path, front_axle_target) plus reward, cte and collided becomes one array
+whose first axis is the planning step. Keys whose shape varies from step to step (e.g. `substeps`,
+shorter on the colliding step) are stored concatenated along their first axis as `<key>` with the
+per-step lengths in `<key>__len`. `obstacles` (k, 2), `obstacle_size` (2,) and a JSON `meta` string
+(episode, seed, dt, planner_hz, track, format) are stored alongside. No pickles: `np.load` reads it.
+
+    records = load_steps("results/quickstart/steps/000.npz")
+    records.frames[10]["modified_path"]   # (H, 2), as the env drew it
+    records.table()                       # pandas DataFrame of the scalar columns
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "pwl-steps-1"
+RAGGED = "__len"
+EXTRA = ("obstacles", "obstacle_size", "meta")
+
+
+class StepRecorder:
+    """Collects the frames of one episode in memory (a few kB per planning step) and writes the npz."""
+
+    def __init__(self):
+        self.frames: list[dict[str, Any]] = []
+
+    def add(self, frame: dict[str, Any], reward: float, info: dict[str, Any]) -> dict[str, Any]:
+        rec = {k: (np.asarray(v, dtype=float) if np.ndim(v) else v) for k, v in frame.items()}
+        rec.update(reward=float(reward), cte=float(info.get("cte", np.nan)),
+                   collided=bool(info.get("collided", False)))
+        self.frames.append(rec)
+        return rec
+
+    def save(self, path: Path, obstacles: np.ndarray, obstacle_size, **meta) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = pack(self.frames)
+        arrays["obstacles"] = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+        arrays["obstacle_size"] = np.asarray(obstacle_size, dtype=float).reshape(2)
+        arrays["meta"] = np.array(json.dumps({"format": FORMAT, **meta}))
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(path)
+        return path
+
+
+def pack(frames: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """List of frame dicts -> arrays keyed by name (stacked, or ragged with `<key>__len`)."""
+    keys: list[str] = []
+    for f in frames:
+        keys += [k for k in f if k not in keys]
+    out: dict[str, np.ndarray] = {}
+    for key in keys:
+        if key in EXTRA or key.endswith(RAGGED):
+            raise ValueError(f"frame key {key!r} is reserved in the steps file")
+        values = [np.asarray(f[key]) if key in f else None for f in frames]
+        shapes = {v.shape for v in values if v is not None}
+        missing = any(v is None for v in values)
+        if not missing and len(shapes) == 1:
+            out[key] = np.stack(values)
+            continue
+        trailing = {s[1:] for s in shapes}
+        if len(trailing) != 1 or () in shapes:
+            raise ValueError(f"frame key {key!r} has incompatible shapes {sorted(shapes)}")
+        tail = trailing.pop()
+        dtype = np.result_type(*[v.dtype for v in values if v is not None])
+        parts = [v if v is not None else np.zeros((0, *tail), dtype) for v in values]
+        out[key] = np.concatenate(parts).astype(dtype)
+        out[key + RAGGED] = np.array([len(p) for p in parts], dtype=np.int64)
+    return out
+
+
+def unpack(arrays: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    """Inverse of `pack`: one dict per planning step (scalars as Python numbers, ragged keys split;
+    a ragged key with zero length at a step is absent from that step, as it was when recorded)."""
+    cols = {k: v for k, v in arrays.items() if k not in EXTRA and not k.endswith(RAGGED)}
+    n = max((len(arrays[k + RAGGED]) if k + RAGGED in arrays else len(v) for k, v in cols.items()), default=0)
+    frames: list[dict[str, Any]] = [{} for _ in range(n)]
+    for key, arr in cols.items():
+        if key + RAGGED in arrays:
+            lengths = arrays[key + RAGGED]
+            for f, part, size in zip(frames, np.split(arr, np.cumsum(lengths)[:-1]), lengths):
+                if size:
+                    f[key] = part
+        elif arr.ndim == 1:
+            for f, v in zip(frames, arr.tolist()):
+                f[key] = v
+        else:
+            for f, v in zip(frames, arr):
+                f[key] = v
+    return frames
+
+
+@dataclass
+class StepRecords:
+    """A loaded steps file: per-step frames, the episode's obstacles, and metadata."""
+
+    frames: list[dict[str, Any]]
+    obstacles: np.ndarray
+    obstacle_size: tuple[float, float]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def table(self):
+        """The scalar columns (t, x, y, theta, v, steer, reward, cte, collided) as a DataFrame."""
+        import pandas as pd
+
+        return pd.DataFrame([{k: v for k, v in f.items() if np.ndim(v) == 0} for f in self.frames])
+
+
+def load_steps(path: str | Path) -> StepRecords:
+    """Read a `steps/<episode>.npz` written by `StepRecorder.save`."""
+    with np.load(Path(path), allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    size = arrays.get("obstacle_size", np.array([0.35, 0.35]))
+    return StepRecords(unpack(arrays), arrays.get("obstacles", np.zeros((0, 2))).reshape(-1, 2),
+                       (float(size[0]), float(size[1])), meta)
+
+
+@dataclass
+class RunSetup:
+    """What a results folder's config.yaml describes for drawing: its track, a world with its lidar, the car."""
+
+    cfg: dict[str, Any]
+    track: Any
+    world: Any
+    vehicle: Any
+
+    @property
+    def lidar(self):
+        return self.world.lidar
+
+
+def open_run(run_dir: str | Path) -> RunSetup:
+    """Track, lidar and vehicle of a results folder (from its config.yaml), for offline drawing."""
+    import math
+
+    import yaml
+
+    from envs.world import World
+    from pwl.core.interfaces import VehicleParams
+    from pwl.core.track import Track
+
+    cfg_path = Path(run_dir) / "config.yaml"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
+    cfg = yaml.safe_load(cfg_path.read_text())
+    tc, env = cfg["track"], cfg["env"]
+    track = Track.load(map=tc.get("map"), raceline=tc.get("raceline_file") or tc.get("raceline"),
+                       centerline=tc.get("centerline"), name=tc.get("name"))
+    vehicle = VehicleParams(**(env.get("vehicle") or {}))
+    world = World([], vehicle, lidar_beams=env["lidar_beams"], lidar_fov=math.radians(env["lidar_fov_deg"]),
+                  lidar_range=env["lidar_range"], lidar_offset=env["lidar_offset"])
+    return RunSetup(cfg, track, world, vehicle)

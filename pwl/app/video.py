@@ -1,0 +1,222 @@
+"""Episode videos: frames drawn at a fixed fps from the recorded substeps, streamed to an H.264 mp4.
+
+`VideoWriter` encodes H.264 (yuv420p, `+faststart`: plays in browsers) through PyAV's bundled
+libx264; without it, OpenCV's MPEG-4 Part 2 (`mp4v`, not browser-playable) is used and a warning
+is logged once. `EpisodeVideo` takes the planning steps one by one as the episode runs and writes
+every video frame that falls inside that step right away (nothing is held), the car at the last
+simulated substep at or before the frame's instant, the paths and the lidar of the planning step
+in force. Snapshots (PNG) are redrawn from the per-step records (`draw_snapshots`), so a live run
+and an offline re-render (`python -m pwl.render`) give identical pictures.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from envs.render import Renderer
+from pwl.core.interfaces import VehicleParams
+
+log = logging.getLogger("pwl")
+_warned: set[str] = set()
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        log.warning(message)
+
+
+class VideoWriter:
+    """mp4 from BGR frames: H.264 through PyAV, or OpenCV mp4v as a fallback (logged once).
+
+    `threads` = encoder threads (0: libx264 decides; 1: one core, as in `pwl.bench`)."""
+
+    def __init__(self, path: Path, size: tuple[int, int], fps: float, crf: int = 26, preset: str = "veryfast",
+                 threads: int = 0, backend: str | None = None):
+        w, h = size
+        if w % 2 or h % 2:
+            raise ValueError(f"video frame size must be even for yuv420p, got {w}x{h}")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.size, self.frames = path, (w, h), 0
+        self.codec = None
+        if backend in (None, "av"):
+            try:
+                self._open_av(fps, crf, preset, threads)
+            except Exception as e:  # no PyAV, or no libx264 in its FFmpeg build
+                if backend == "av":
+                    raise
+                _warn_once("av", f"H.264 through PyAV unavailable ({e}); writing OpenCV mp4v videos, "
+                                 "which browsers do not play")
+        if self.codec is None:
+            self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+            if not self.writer.isOpened():
+                raise RuntimeError(f"OpenCV cannot write {path} (mp4v codec unavailable)")
+            self.codec = "mp4v"
+
+    def _open_av(self, fps: float, crf: int, preset: str, threads: int) -> None:
+        import av
+
+        self.container = av.open(str(self.path), mode="w", options={"movflags": "+faststart"})
+        try:
+            stream = self.container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+            stream.width, stream.height = self.size
+            stream.pix_fmt = "yuv420p"
+            stream.options = {"crf": str(crf), "preset": preset}
+            stream.codec_context.thread_count = threads
+        except Exception:
+            self.container.close()
+            raise
+        self.stream, self._av = stream, av
+        self.codec = "h264"
+
+    def add(self, bgr: np.ndarray) -> None:
+        if bgr.shape[1::-1] != self.size:
+            raise ValueError(f"frame is {bgr.shape[1]}x{bgr.shape[0]}, video is {self.size[0]}x{self.size[1]}")
+        if self.codec == "h264":
+            yuv = cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420)  # faster than swscale's bgr24 -> yuv420p
+            frame = self._av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+            frame.pts = self.frames
+            self.container.mux(self.stream.encode(frame))
+        else:
+            self.writer.write(bgr)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.codec == "h264":
+            self.container.mux(self.stream.encode(None))
+            self.container.close()
+        else:
+            self.writer.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def pose_at(frame: dict[str, Any], k: int) -> tuple[float, float, float, float]:
+    """(x, y, theta, v) `k` substeps into a planning step (0: the step's own pose)."""
+    sub = frame.get("substeps")
+    if k <= 0 or sub is None or not len(sub):
+        return frame["x"], frame["y"], frame["theta"], frame.get("v", 0.0)
+    return tuple(float(a) for a in sub[min(k, len(sub)) - 1])
+
+
+class EpisodeVideo:
+    """Streams one episode to `writer`: `add_step(frame)` per planning step, then `close()`.
+
+    `fps=None` draws one frame per planning step (the old behaviour, also for records without
+    substeps). Otherwise frame j shows the instant j / fps; an episode of T simulated seconds gives
+    ceil(T * fps) frames. Only the trail (one point per planning step) grows with the episode."""
+
+    def __init__(self, renderer: Renderer, writer: VideoWriter | None, obstacle_corners: np.ndarray,
+                 vehicle: VehicleParams, dt: float, fps: float | None):
+        self.renderer, self.writer, self.corners, self.vehicle = renderer, writer, obstacle_corners, vehicle
+        self.dt, self.fps = dt, fps
+        self.trail: list[tuple[float, float]] = []
+        self.frames = 0
+
+    def _emit(self, img: np.ndarray) -> None:
+        if self.writer is not None:
+            self.writer.add(img)
+        self.frames += 1
+
+    def add_step(self, frame: dict[str, Any]) -> None:
+        self.trail.append((frame["x"], frame["y"]))
+        draw = self.renderer.draw
+        if self.fps is None or "substeps" not in frame:
+            self._emit(draw(frame, self.corners, self.vehicle, rgb=False, trail=np.array(self.trail)))
+            return
+        t0, n = float(frame["t"]), len(frame["substeps"])
+        t_end = t0 + n * self.dt
+        trail = np.array(self.trail)
+        while self.frames / self.fps < t_end - 1e-9:
+            tau = self.frames / self.fps
+            k = int(math.floor((tau - t0) / self.dt + 1e-9))
+            x, y, th, v = pose_at(frame, k)
+            here = np.vstack([trail, [(x, y)]])
+            self._emit(draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th), trail=here, t=tau, v=v))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def snapshot_steps(n_steps: int, count: int) -> list[int]:
+    """`count` evenly spaced planning steps of an episode of `n_steps` (the ends left out)."""
+    if count <= 0 or n_steps <= 0:
+        return []
+    if count >= n_steps:
+        return list(range(n_steps))
+    return sorted(set(np.linspace(0, n_steps - 1, count + 2).round().astype(int)[1:-1].tolist()))
+
+
+def draw_snapshots(renderer: Renderer, frames: Sequence[dict[str, Any]], obstacle_corners: np.ndarray,
+                   vehicle: VehicleParams, folder: Path, prefix: str, count: int) -> list[Path]:
+    """PNGs of `count` evenly spaced planning steps, drawn from the records (`<prefix>_stepNNNN.png`)."""
+    picks = snapshot_steps(len(frames), count)
+    if not picks:
+        return []
+    folder.mkdir(parents=True, exist_ok=True)
+    trail = np.array([(f["x"], f["y"]) for f in frames])
+    out = []
+    for k in picks:
+        img = renderer.draw(frames[k], obstacle_corners, vehicle, rgb=False, trail=trail[:k + 1])
+        p = folder / f"{prefix}_step{k:04d}.png"
+        cv2.imwrite(str(p), img)
+        out.append(p)
+    return out
+
+
+def write_gif(frames_bgr, path: Path, fps: float) -> Path:
+    """An animated GIF (Pillow, adaptive palette) from BGR frames; for README figures."""
+    from PIL import Image
+
+    images = [Image.fromarray(f[..., ::-1]).convert("P", palette=Image.Palette.ADAPTIVE, colors=64)
+              for f in frames_bgr]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0,
+                   optimize=True)
+    return path
+
+
+def bench_render(frames_n: int = 300, size: tuple[int, int] = (1280, 720)) -> dict[str, float]:
+    """Drawing + H.264 encoding frames/s of the follow view at `size` on skir, one encoder thread."""
+    import tempfile
+    import time
+
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"obstacles": {"layout": "4obs"}})
+    env.record_frames = True
+    env.reset(seed=0)
+    steps = []
+    while len(steps) * env.substeps * 3 < frames_n * 10:  # ~frames_n frames at 30 fps
+        _, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape))
+        steps.append(env.frame_data())
+        if term or trunc:
+            break
+    renderer = Renderer(env.track, env.world.lidar, ppm=30.0, view="follow", max_frame=size)
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = VideoWriter(Path(tmp) / "bench.mp4", renderer.size, 30.0, threads=1)
+        video = EpisodeVideo(renderer, writer, env.world.obstacle_corners(), env.vehicle, env.cfg.env.dt, 30.0)
+        t0 = time.process_time(), time.perf_counter()
+        for f in steps:
+            video.add_step(f)
+        video.close()
+        cpu, wall = time.process_time() - t0[0], time.perf_counter() - t0[1]
+        draw_t = time.perf_counter()
+        for f in steps[:20]:
+            renderer.draw(f, video.corners, env.vehicle, rgb=False)
+        draw_ms = (time.perf_counter() - draw_t) / min(len(steps), 20) * 1e3
+    w, h = size
+    return {f"render_fps_{w}x{h}": video.frames / wall, f"render_cpu_fps_{w}x{h}": video.frames / cpu,
+            f"render_draw_ms_{w}x{h}": draw_ms}
