@@ -61,6 +61,26 @@ def bench_env(seconds: float = 3.0) -> dict:
             "step_split_us": split, "step_us": 1e6 / sps}
 
 
+def bench_env_nudging(seconds: float = 3.0) -> dict:
+    """Planning steps/s of the nudging workload: 4 boxes, random actions, through `gym.make`."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the id)
+
+    env = gym.make("pwl/PathPlanning-v0", config={"obstacles": {"layout": "4obs"}, "env": {"predict_time": 2.0}})
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        n += 1
+        if term or trunc:
+            env.reset()
+    sps = n / (time.perf_counter() - t0)
+    env.close()
+    return {"env_steps_per_s_nudging": sps}
+
+
 def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
     """µs per scan, averaged over poses spread along the raceline (ray lengths vary a lot)."""
     pts = env.ref.sample(np.linspace(0.0, env.ref.length, poses, endpoint=False))
@@ -77,6 +97,7 @@ def run(quick: bool = False) -> dict:
     results = {"machine": f"{platform.processor() or platform.machine()}, {platform.system()}, "
                           f"Python {platform.python_version()}"}
     results.update(bench_env(1.0 if quick else 3.0))
+    results.update(bench_env_nudging(1.0 if quick else 3.0))
     results.update(bench_lidar())
     results.update(bench_controllers())
     results.update(bench_raceline())
