@@ -1,21 +1,25 @@
 """`python -m pwl.run FILE.yaml [--set dotted.key=value ...]`: validate, then run the stages.
 
-A bad file is one line on stderr and exit code 2, before anything is computed or written.
+A bad file is one line on stderr and exit code 2, before anything is computed or written
+(pwl/app/checks.py lists what is checked; `--debug` shows the traceback). One run per folder:
+`<output>/.lock` is held while a run writes (a second run into it is refused).
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
 
 import pwl
+from pwl.app.checks import check_env, check_output
 from pwl.app.config import ConfigError, Experiment, load_experiments
+from pwl.app.errors import error_types, report
 from pwl.app.stages import RunContext
 from pwl.core import registry
-from pwl.core.results import write_yaml
-from pwl.core.track import TrackError
+from pwl.core.results import RunLock, clean_temp_files, write_yaml
 
 log = logging.getLogger("pwl")
 
@@ -36,15 +40,18 @@ def resolved_config(exp: Experiment, ctx: RunContext) -> dict:
 def prepare(exp: Experiment) -> RunContext:
     """Everything that can fail on bad input, done before any stage runs (nothing written)."""
     ctx = RunContext(out_dir=exp.output_dir)
+    check_output(ctx.out_dir)
     try:
         if exp.track.raceline == "optimize":
             from pwl.raceline import load_or_optimize
 
             ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
                                             map_path=exp.track.map)
-        ctx.make_env(exp).close()  # builds the track, obstacles and controller once
-    except (TrackError, ValueError) as e:
-        raise ConfigError(str(e).splitlines()[0]) from None
+        check_env(exp, ctx)  # builds the env, resets and steps it once, loads the checkpoints
+    except ValueError as e:
+        if isinstance(e, error_types()):
+            raise
+        raise ConfigError(str(e).splitlines()[0] if str(e) else repr(e)) from None
     return ctx
 
 
@@ -59,18 +66,40 @@ def setup_logging(level: int = logging.INFO) -> None:
     logger.setLevel(level)
 
 
+def _positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return int(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pwl.run", description=__doc__.splitlines()[0])
     parser.add_argument("experiment", type=Path, help="experiment YAML file")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set eval.episodes=3 (repeatable)")
+    parser.add_argument("--workers", type=_positive, default=None, metavar="N",
+                        help="run sweep variants in N processes (default: the free cores; pwl/app/sweep.py)")
+    parser.add_argument("--executor", choices=["local", "ray"], default="local",
+                        help="local processes, or Ray tasks on a cluster (pip install -e '.[ray]')")
+    parser.add_argument("--address", default=None, help="Ray cluster address, e.g. auto or HOST:6379")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     setup_logging()
     try:
         runs = [(exp, prepare(exp)) for exp in load_experiments(args.experiment, args.overrides)]
-    except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
-        return 2
+        outs = [Path(ctx.out_dir).resolve() for _, ctx in runs]
+        if len(set(outs)) < len(outs):
+            raise ConfigError(f"{args.experiment}: two sweep variants write into the same folder")
+    except error_types() as e:
+        if args.debug:
+            raise
+        return report(e)
+    if args.debug:
+        logging.getLogger("pwl").setLevel(logging.DEBUG)
+    if len(runs) > 1 or args.executor != "local":
+        from pwl.app.sweep import run_sweep
+
+        return run_sweep(runs, workers=args.workers, executor=args.executor, address=args.address)
     for exp, ctx in runs:
         code = run_experiment(exp, ctx)
         if code:
@@ -79,8 +108,28 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_experiment(exp: Experiment, ctx: RunContext) -> int:
-    """Run the stages of one validated experiment; 130 if interrupted."""
-    ctx.out_dir.mkdir(parents=True, exist_ok=True)
+    """Run the stages of one validated experiment; 130 if interrupted, 2 if its folder is in use.
+
+    An input error that only shows during a stage is one line and exit 2 as well; a folder this
+    run created is then removed again (nothing written).
+    """
+    created = not Path(ctx.out_dir).exists()
+    lock = RunLock(ctx.out_dir)
+    try:
+        lock.acquire()
+    except error_types() as e:
+        return report(e)
+    try:
+        if lock.previous:
+            log.info(f"[{exp.name}] took over the stale lock of a run that is gone ({lock.previous})")
+        for tmp in clean_temp_files(ctx.out_dir):
+            log.info(f"[{exp.name}] removed {tmp} (left by an interrupted write)")
+        return _run_stages(exp, ctx, created)
+    finally:
+        lock.release()
+
+
+def _run_stages(exp: Experiment, ctx: RunContext, created: bool) -> int:
     write_yaml(ctx.out_dir / "config.yaml", resolved_config(exp, ctx))
     start = time.perf_counter()
     try:
@@ -92,6 +141,10 @@ def run_experiment(exp: Experiment, ctx: RunContext) -> int:
     except KeyboardInterrupt:
         print(f"\n[{exp.name}] interrupted; results so far are in {ctx.out_dir}", file=sys.stderr)
         return 130
+    except error_types(inputs=False) as e:
+        if created:
+            shutil.rmtree(ctx.out_dir, ignore_errors=True)
+        return report(e)
     log.info(f"[{exp.name}] finished in {time.perf_counter() - start:.1f} s -> {ctx.out_dir}")
     return 0
 

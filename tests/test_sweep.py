@@ -1,0 +1,106 @@
+"""Parallel sweeps (pwl/app/sweep.py): executors give byte-identical results, failures are isolated."""
+import importlib.util
+import logging
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pwl.app.run import main
+from pwl.app.sweep import default_workers
+
+ROOT = Path(__file__).resolve().parent.parent
+SKIR = ROOT / "assets" / "tracks" / "skir"
+
+
+@pytest.fixture(autouse=True)
+def fresh_log_handler():
+    """pwl.run installs its stdout handler once; let each test's captured stdout get its own."""
+    logging.getLogger("pwl").handlers.clear()
+    yield
+    logging.getLogger("pwl").handlers.clear()
+
+
+def sweep_file(tmp_path, out: str, controllers=("pure_pursuit", "stanley"), **eval_):
+    d = {"name": "sw", "sweep": {"controller.name": list(controllers)},
+         "track": {"map": str(SKIR / "skir_map.yaml"), "raceline": str(SKIR / "skir_raceline.csv")},
+         "eval": {"episodes": 1, "video": True, "frames": 1, "progress_bar": False, **eval_},
+         "output": str(tmp_path / out)}
+    p = tmp_path / f"{out}.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    """Every result file of a sweep except the logs (they hold times), by relative path."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != "run.log"}
+
+
+def same_results(a: Path, b: Path) -> None:
+    fa, fb = files(a), files(b)
+    assert sorted(fa) == sorted(fb)
+    for name in fa:
+        if name.endswith("config.yaml"):  # the output folder differs by construction
+            fa[name] = fa[name].replace(str(a).encode(), b"OUT")
+            fb[name] = fb[name].replace(str(b).encode(), b"OUT")
+        assert fa[name] == fb[name], name
+
+
+def test_workers_1_and_2_give_byte_identical_results(tmp_path, capsys):
+    assert main([str(sweep_file(tmp_path, "w1")), "--workers", "1"]) == 0
+    assert main([str(sweep_file(tmp_path, "w2")), "--workers", "2"]) == 0
+    out = capsys.readouterr().out
+    w1, w2 = tmp_path / "w1", tmp_path / "w2"
+    assert sorted(p.name for p in w2.iterdir()) == ["pure_pursuit", "stanley"]
+    for v in ("pure_pursuit", "stanley"):
+        assert (w1 / v / "episodes.csv").read_bytes() == (w2 / v / "episodes.csv").read_bytes()
+        log = (w2 / v / "run.log").read_text()
+        assert f"[sw-{v}] stage eval" in log and "eval: 1/1 laps" in log  # the stage log went to the file ...
+    assert "stage eval" not in out and "2 local worker(s)" in out  # ... not to the console
+    same_results(w1, w2)  # also the mp4, the frames and config.yaml
+
+
+def test_a_failing_variant_does_not_stop_the_others(tmp_path, capsys):
+    path = sweep_file(tmp_path, "f", controllers=("pure_pursuit", "stanley", "lqr"), video=False)
+    (tmp_path / "f").mkdir()
+    (tmp_path / "f" / "stanley").write_text("a file where the variant's folder should be")
+    assert main([str(path), "--workers", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 3 variant(s) failed: sw-stanley" in err and "Traceback" not in err
+    assert (tmp_path / "f" / "pure_pursuit" / "episodes.csv").is_file()
+    assert (tmp_path / "f" / "lqr" / "episodes.csv").is_file()
+
+
+def test_bad_workers_and_missing_ray_are_usage_errors(tmp_path, capsys, monkeypatch):
+    path = sweep_file(tmp_path, "u")
+    with pytest.raises(SystemExit) as e:
+        main([str(path), "--workers", "0"])
+    assert e.value.code == 2
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
+    capsys.readouterr()
+    assert main([str(path), "--executor", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and 'pip install -e ".[ray]"' in err
+    assert not (tmp_path / "u").exists()
+
+
+def test_default_workers_are_the_free_cores_capped_by_the_variants():
+    assert default_workers(1) == 1
+    assert default_workers(1000) == len(os.sched_getaffinity(0))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
+def test_ray_executor_gives_the_same_results(tmp_path):
+    import ray
+
+    assert main([str(sweep_file(tmp_path, "local")), "--workers", "1"]) == 0
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert main([str(sweep_file(tmp_path, "ray")), "--executor", "ray"]) == 0
+    finally:
+        ray.shutdown()
+    same_results(tmp_path / "local", tmp_path / "ray")
+    assert "stage eval" in (tmp_path / "ray" / "stanley" / "run.log").read_text()
