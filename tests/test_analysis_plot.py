@@ -1,10 +1,13 @@
 """pandas summary over result folders, and the figure CLIs."""
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
+from scipy.stats import trim_mean as scipy_trim_mean
 
-from pwl.app.analysis import load, main as analysis_main, summary
+from pwl.app.analysis import (METRICS, bootstrap_ci, curve_statistics, iqm, load, main as analysis_main,
+                              run_folders, seed_groups, seed_statistics, summary)
 from pwl.app.plot import main as plot_main
 from pwl.app.run import main as run_main
 
@@ -41,3 +44,89 @@ def test_snapshot_figure(tmp_path):
     assert plot_main(["snapshots", str(a), "-o", str(out), "--steps", "5", "10"]) == 0
     assert out.stat().st_size > 10_000
     assert plot_main(["curves", str(a), "-o", str(tmp_path / "c.png")]) == 2  # no train.csv: clear error
+
+
+# ---- seed statistics (no simulation: result folders written by hand) -----------------------------------
+
+def fake_run(folder: Path, seed: int, controller: str = "pure_pursuit", speed: float = 2.0,
+             laps=(True, True), cte=(0.01, 0.02), train=None) -> Path:
+    folder.mkdir(parents=True)
+    cfg = {"name": f"exp-{folder.name}", "seed": seed, "output": str(folder), "env": {"speed": speed},
+           "controller": {"name": controller}, "eval": {"episodes": len(laps)}}
+    (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
+    pd.DataFrame({"episode": range(len(laps)), "track": "skir", "controller": controller, "agent": "zero",
+                  "obstacles": "none", "lap_completed": laps, "collided": [not lap for lap in laps],
+                  "lap_time_s": [15.0 + seed if lap else np.nan for lap in laps], "mean_cte_m": cte,
+                  "max_cte_m": [2 * c for c in cte], "mean_abs_offset_m": 0.0, "return": 1.0}).to_csv(
+        folder / "episodes.csv", index=False)
+    if train is not None:
+        train.to_csv(folder / "train.csv", index=False)
+    return folder
+
+
+def test_iqm_closed_forms():
+    assert iqm(np.arange(1, 9)) == 4.5  # middle four of 1..8
+    assert iqm([0, 1, 2, 3, 100]) == 2.0  # 5 runs: the lowest and the highest are cut
+    assert iqm([7.0] * 4) == 7.0
+
+
+def test_bootstrap_ci_contains_the_true_mean_and_matches_a_numpy_bootstrap():
+    rng = np.random.default_rng(1)
+    x = rng.normal(3.0, 1.0, 2000)
+    lo, hi = bootstrap_ci(x, "mean", n_resamples=4000)
+    assert lo < 3.0 < hi
+    half = 1.96 / np.sqrt(len(x))  # normal-theory half width
+    assert abs((hi - lo) / 2 - half) < 0.15 * half
+    # numpy reference: resample the runs, take the 2.5 / 97.5 percentiles of the IQM
+    small = rng.normal(0.0, 1.0, 40)
+    idx = np.random.default_rng(2).integers(0, len(small), (20000, len(small)))
+    ref = np.percentile(scipy_trim_mean(small[idx], 0.25, axis=1), [2.5, 97.5])
+    lo, hi = bootstrap_ci(small, "iqm", n_resamples=20000)
+    se = scipy_trim_mean(small[idx], 0.25, axis=1).std()
+    assert abs(lo - ref[0]) < 0.1 * se and abs(hi - ref[1]) < 0.1 * se
+    assert np.isnan(bootstrap_ci([1.0], "mean")[0])  # one run: no interval
+
+
+def test_seed_groups_and_statistics(tmp_path, capsys):
+    sweep = tmp_path / "sweep"
+    pp_laps = [(True, True), (True, False), (False, False), (True, True), (True, True)]
+    for s, laps in enumerate(pp_laps):
+        fake_run(sweep / f"pp_{s}", s, laps=laps, cte=(0.01 * (s + 1), 0.03))
+    for s in range(3):
+        fake_run(sweep / f"st_{s}", s, controller="stanley")
+    fake_run(tmp_path / "fast", 0, speed=3.0)
+    groups = seed_groups(sweep, tmp_path / "fast")
+    assert [len(v) for v in groups.values()] == [5, 3, 1]
+    assert "controller.name=stanley" in list(groups)[1] and "env.speed=3.0" in list(groups)[2]
+    labels = list(seed_groups(sweep))  # labels name what differs among the groups given
+    assert labels == ["controller.name=pure_pursuit", "controller.name=stanley"]
+    st = seed_statistics(sweep, n_resamples=2000).set_index(["group", "metric"])
+    row = st.loc[(labels[0], "clean_lap_rate")]
+    per_run = np.array([np.mean(laps) for laps in pp_laps])  # 1, .5, 0, 1, 1
+    assert row["runs"] == 5 and row["mean"] == per_run.mean() and row["iqm"] == np.mean(np.sort(per_run)[1:4])
+    assert row["mean_lo"] <= row["mean"] <= row["mean_hi"] and 0 <= row["iqm_lo"] <= row["iqm_hi"] <= 1
+    cte = st.loc[(labels[0], "mean_cte_m")]
+    assert abs(cte["mean"] - np.mean([(0.01 * (s + 1) + 0.03) / 2 for s in range(5)])) < 1e-15
+    lap_time = st.loc[(labels[0], "lap_time_s")]  # the seed-2 run completed no lap: 4 runs
+    assert lap_time["runs"] == 4 and lap_time["mean"] == np.mean([15, 16, 18, 19])
+    same = st.loc[(labels[1], "mean_cte_m")]  # identical runs: a zero-width interval
+    assert same["mean_lo"] == same["mean_hi"] == same["mean"]
+    assert analysis_main([str(sweep), "--stats-csv", str(tmp_path / "st.csv"), "--resamples", "500"]) == 0
+    out = capsys.readouterr().out
+    assert "seed statistics" in out and "iqm [95% CI]" in out
+    assert len(pd.read_csv(tmp_path / "st.csv")) == 2 * len(METRICS)
+
+
+def test_curve_statistics_and_ci_figure(tmp_path):
+    slopes = [1.0, 2.0, 3.0, 4.0, 10.0]
+    for s, k in enumerate(slopes):
+        xs = np.arange(0, 1001, 100) if s else np.arange(0, 1001, 50)  # one run logs twice as often
+        fake_run(tmp_path / "sw" / str(s), s, train=pd.DataFrame({"global_step": xs, "eval_return": k * xs}))
+    c = curve_statistics(run_folders(tmp_path / "sw"), "global_step", "eval_return", "iqm", n_resamples=500)
+    assert list(c["x"]) == list(np.arange(0, 1001, 50))
+    assert np.allclose(c["value"], iqm(slopes) * c["x"])  # linear curves: interpolation is exact
+    assert (c["lo"] <= c["value"] + 1e-9).all() and (c["value"] <= c["hi"] + 1e-9).all()
+    assert c["hi"].iloc[-1] > c["lo"].iloc[-1]
+    out = tmp_path / "ci.png"
+    assert plot_main(["curves", str(tmp_path / "sw"), "--ci", "mean", "-o", str(out)]) == 0
+    assert out.stat().st_size > 10_000

@@ -1,15 +1,27 @@
-"""Analysis with pandas: many result folders -> one DataFrame of episodes -> a per-run summary.
+"""Analysis with pandas: many result folders -> one DataFrame of episodes -> a per-run summary,
+and seed statistics over runs that differ only by their seed.
 
     python -m pwl.analysis results/* [--csv out.csv] [--markdown out.md]
+    python -m pwl.analysis results/<sweep> [--stats-csv stats.csv] [--stats-markdown stats.md]
+
+A folder without an episodes.csv stands for its sub-folders (a sweep). Runs whose resolved
+config.yaml are equal once `seed`, `name` and `output` are removed form a group; per group and metric
+(each run's mean over its episodes) the table gives the mean and the interquartile mean (IQM, the
+mean of the middle 50 % of runs) with 95 % percentile bootstrap confidence intervals, resampling the
+runs within each group (rliable's stratified bootstrap, Agarwal et al. 2021; `scipy.stats.bootstrap`).
 """
 from __future__ import annotations
 
 import argparse
+import inspect
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
+from scipy import stats
 
 # Config values that tell runs apart, as `column: (section, key)`.
 CONFIG_COLUMNS = {
@@ -37,8 +49,7 @@ def _get(cfg: dict, keys: tuple[str, ...]):
 def load(*paths: str | Path) -> pd.DataFrame:
     """The episodes of every given result folder (those with an episodes.csv), with config columns."""
     frames = []
-    for p in paths:
-        p = Path(p)
+    for p in run_folders(*paths):
         csv = p / "episodes.csv"
         if not csv.is_file():
             continue
@@ -84,23 +95,197 @@ def to_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+
+def run_folders(*paths: str | Path) -> list[Path]:
+    """The result folders among `paths`: a folder without episodes.csv stands for its sub-folders that
+    have one (a sweep, sorted by name)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir() and not (p / "episodes.csv").is_file() and not (p / "train.csv").is_file():
+            out += sorted(c for c in p.iterdir() if (c / "episodes.csv").is_file() or (c / "train.csv").is_file())
+        else:
+            out.append(p)
+    return out
+
+
+# ---- seed statistics ---------------------------------------------------------------------------------
+
+IGNORED_KEYS = ("seed", "name", "output")  # what may differ between the runs of one group
+# Per-run metrics (the mean over the run's episodes; lap time over completed laps only).
+METRICS = ["clean_lap_rate", "collision_rate", "lap_time_s", "mean_cte_m", "max_cte_m", "mean_abs_offset_m",
+           "return"]
+
+
+def iqm(x, axis=None):
+    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean, 25 % cut on each side),
+    as in rliable."""
+    return stats.trim_mean(x, 0.25, axis=axis)
+
+
+def _mean(x, axis=None):
+    return np.mean(x, axis=axis)
+
+
+STATISTICS = {"mean": _mean, "iqm": iqm}
+_RNG_KEY = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"  # scipy < 1.15
+
+
+def bootstrap_ci(values, statistic="iqm", confidence: float = 0.95, n_resamples: int = 9999, seed: int = 0,
+                 axis: int = 0) -> tuple:
+    """Percentile bootstrap CI of `statistic` ("mean", "iqm" or a function of (x, axis)) over `axis`
+    (the runs of one group); NaN for fewer than 2 runs. Seeded: the same input gives the same interval."""
+    fn = STATISTICS[statistic] if isinstance(statistic, str) else statistic
+    x = np.asarray(values, dtype=float)
+    if x.shape[axis] < 2:
+        nan = np.full(np.delete(x.shape, axis), np.nan) if x.ndim > 1 else np.nan
+        return nan, nan
+    res = stats.bootstrap((x,), fn, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
+                          vectorized=True, axis=axis, **{_RNG_KEY: np.random.default_rng(seed)})
+    return res.confidence_interval.low, res.confidence_interval.high
+
+
+def _config_key(run: Path) -> str:
+    cfg_path = run / "config.yaml"
+    if not cfg_path.is_file():
+        return f"path:{run}"
+    cfg = yaml.safe_load(cfg_path.read_text()) or {}
+    return json.dumps({k: v for k, v in cfg.items() if k not in IGNORED_KEYS}, sort_keys=True, default=str)
+
+
+def _flat(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v, default=str)
+    return out
+
+
+def _common_prefix(names: list[str]) -> str:
+    prefix = names[0]
+    for n in names[1:]:
+        while not n.startswith(prefix):
+            prefix = prefix[:-1]
+    return prefix.rstrip("-_ ")
+
+
+def seed_groups(*paths: str | Path) -> dict[str, list[Path]]:
+    """Runs that differ only by seed, `{label: [run folders]}` in the order first seen. The label
+    names the config values that tell the groups apart (`controller.name=mpc`), else the runs' common
+    name."""
+    groups: dict[str, list[Path]] = {}
+    for run in run_folders(*paths):
+        groups.setdefault(_config_key(run), []).append(run)
+    configs = [json.loads(k) if not k.startswith("path:") else {} for k in groups]
+    flats = [_flat(c) for c in configs]
+    keys = sorted(set().union(*flats)) if flats else []
+    differing = [k for k in keys if len({f.get(k) for f in flats}) > 1]
+    labels = {}
+    for key, flat, runs in zip(groups, flats, groups.values()):
+        parts = [f"{k}={json.loads(flat[k]) if k in flat else '-'}" for k in differing]
+        label = ", ".join(parts) if parts and not key.startswith("path:") else ""
+        label = label or _common_prefix([r.name for r in runs] if key.startswith("path:") else
+                                        [_run_name(r) for r in runs]) or runs[0].name
+        while label in labels:
+            label += "'"
+        labels[label] = runs
+    return labels
+
+
+def _run_name(run: Path) -> str:
+    cfg = yaml.safe_load((run / "config.yaml").read_text()) or {}
+    return str(cfg.get("name") or run.name)
+
+
+def run_metrics(df: pd.DataFrame) -> pd.DataFrame:
+    """One row per run folder (`path`): the mean of each metric over the run's episodes."""
+    d = df.assign(clean_lap_rate=(df["lap_completed"].astype(bool) & ~df["collided"].astype(bool)).astype(float),
+                  collision_rate=df["collided"].astype(float))
+    cols = [m for m in METRICS if m in d.columns]
+    return d.groupby("path", sort=False)[cols].mean()
+
+
+def seed_statistics(*paths: str | Path, confidence: float = 0.95, n_resamples: int = 9999,
+                    seed: int = 0) -> pd.DataFrame:
+    """Per group (`seed_groups`) and metric: runs, mean, IQM and their bootstrap CIs (long format)."""
+    per_run = run_metrics(load(*paths))
+    rows = []
+    for label, runs in seed_groups(*paths).items():
+        runs = [str(r) for r in runs if str(r) in per_run.index]
+        if not runs:
+            continue
+        for metric in per_run.columns:
+            x = per_run.loc[runs, metric].dropna().to_numpy()
+            row = {"group": label, "metric": metric, "runs": len(x)}
+            for name, fn in STATISTICS.items():
+                row[name] = float(fn(x)) if len(x) else np.nan
+                lo, hi = bootstrap_ci(x, name, confidence, n_resamples, seed) if len(x) else (np.nan, np.nan)
+                row[f"{name}_lo"], row[f"{name}_hi"] = float(lo), float(hi)
+            rows.append(row)
+    return pd.DataFrame(rows, columns=["group", "metric", "runs", "mean", "mean_lo", "mean_hi", "iqm", "iqm_lo",
+                                       "iqm_hi"])
+
+
+def format_statistics(table: pd.DataFrame) -> pd.DataFrame:
+    """`value [lo, hi]` strings for printing."""
+    def cell(v, lo, hi) -> str:
+        ci = "" if np.isnan(lo) else f" [{lo:.4g}, {hi:.4g}]"
+        return f"{v:.4g}{ci}"
+
+    out = table[["group", "metric", "runs"]].copy()
+    for name in STATISTICS:
+        out[f"{name} [95% CI]"] = [cell(*r) for r in table[[name, f"{name}_lo", f"{name}_hi"]].to_numpy()]
+    return out
+
+
+def curve_statistics(runs: list[Path], x: str, y: str, statistic: str = "iqm", confidence: float = 0.95,
+                     n_resamples: int = 9999, seed: int = 0) -> pd.DataFrame:
+    """Training curves of several runs (train.csv) -> columns x, value, lo, hi: `statistic` over the runs
+    at each x and its bootstrap CI. Curves logged at different x are interpolated onto the union of
+    their x values within the range they share."""
+    series = []
+    for run in runs:
+        df = pd.read_csv(Path(run) / "train.csv")
+        if y not in df.columns or x not in df.columns:
+            raise KeyError(f"{run}/train.csv: no column {y if y not in df.columns else x!r}")
+        d = df[[x, y]].dropna().drop_duplicates(x, keep="last")
+        series.append(pd.Series(d[y].to_numpy(float), index=d[x].to_numpy(float)))
+    wide = pd.concat(series, axis=1).sort_index()
+    wide = wide.interpolate(method="index", limit_area="inside").dropna()
+    values = wide.to_numpy().T  # (runs, x)
+    lo, hi = bootstrap_ci(values, statistic, confidence, n_resamples, seed, axis=0)
+    return pd.DataFrame({"x": wide.index, "value": STATISTICS[statistic](values, axis=0), "lo": lo, "hi": hi})
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.analysis", description="Per-run summary of result folders.")
-    parser.add_argument("runs", nargs="+", type=Path, help="results/<name> folders")
+    parser = argparse.ArgumentParser(prog="python -m pwl.analysis",
+                                     description="Per-run summary of result folders, and seed statistics.")
+    parser.add_argument("runs", nargs="+", type=Path, help="results/<name> folders (or a sweep folder)")
     parser.add_argument("--csv", type=Path, help="also write the summary as CSV")
     parser.add_argument("--markdown", type=Path, help="also write the summary as a Markdown table")
+    parser.add_argument("--stats-csv", type=Path, help="also write the seed statistics as CSV")
+    parser.add_argument("--stats-markdown", type=Path, help="also write the seed statistics as Markdown")
+    parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
     args = parser.parse_args(argv)
     try:
         table = summary(load(*args.runs))
+        st = seed_statistics(*args.runs, n_resamples=args.resamples)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+        if (st["runs"] > 1).any():
+            print("\nseed statistics: per group of runs differing only by seed, 95 % bootstrap CIs over runs")
+            print(format_statistics(st).to_string(index=False))
     if args.csv:
         table.to_csv(args.csv, index=False)
     if args.markdown:
         args.markdown.write_text(to_markdown(table))
+    if args.stats_csv:
+        st.to_csv(args.stats_csv, index=False)
+    if args.stats_markdown:
+        args.stats_markdown.write_text(to_markdown(format_statistics(st)))
     return 0
 
 

@@ -2,6 +2,7 @@
 snapshots from steps/<episode>.npz (paper Fig. 5, 8 top: horizon path yellow, modified red, lookahead cyan).
 
     python -m pwl.plot curves results/bc_pp_1m results/bc_mpc_1m -o fig6.png [--x samples --y eval_return]
+    python -m pwl.plot curves results/<seed sweep> --ci iqm -o curves.png   # IQM over seeds + 95 % CI band
     python -m pwl.plot snapshots results/bc_pp_1m -o fig5.png [--steps 40 80 120]
 """
 from __future__ import annotations
@@ -24,12 +25,15 @@ X_DEFAULTS = ("samples", "global_step")
 
 
 def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list[str] = "eval_return",
-                title: str | None = None) -> Path:
+                title: str | None = None, ci: str | None = None) -> Path:
     """One panel per column of `y`, one line per run, against `x` (default: samples for BC,
-    global_step for PPO)."""
+    global_step for PPO). With `ci` ("mean" or "iqm"), one line per group of runs that differ only by
+    seed (a sweep folder stands for its runs): that statistic over the seeds and its 95 % bootstrap band."""
     ys = [y] if isinstance(y, str) else list(y)
     fig, axes = plt.subplots(1, len(ys), figsize=(6 * len(ys), 4), squeeze=False)
-    for run in runs:
+    if ci:
+        _ci_curves(axes[0], runs, x, ys, ci)
+    for run in ([] if ci else runs):
         csv = Path(run) / "train.csv"
         if not csv.is_file():
             raise FileNotFoundError(f"{run} has no train.csv")
@@ -51,6 +55,23 @@ def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list
     fig.savefig(out, dpi=130)
     plt.close(fig)
     return out
+
+
+def _ci_curves(axes, runs: list[Path], x: str | None, ys: list[str], statistic: str) -> None:
+    from pwl.app.analysis import curve_statistics, seed_groups
+
+    for label, members in seed_groups(*runs).items():
+        missing = [r for r in members if not (r / "train.csv").is_file()]
+        if missing:
+            raise FileNotFoundError(f"{missing[0]} has no train.csv")
+        columns = pd.read_csv(members[0] / "train.csv", nrows=0).columns
+        xcol = x or next((c for c in X_DEFAULTS if c in columns), columns[0])
+        for ax, col in zip(axes, ys):
+            c = curve_statistics(members, xcol, col, statistic)
+            (line,) = ax.plot(c["x"], c["value"], label=f"{label} ({statistic} of {len(members)})")
+            ax.fill_between(c["x"], c["lo"], c["hi"], color=line.get_color(), alpha=0.25, lw=0)
+            ax.set_xlabel(xcol)
+            ax.set_ylabel(col)
 
 
 def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode: int = 0,
@@ -108,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--x", default=None)
     c.add_argument("--y", nargs="+", default=["eval_return"], help="one panel per column")
     c.add_argument("--title", default=None)
+    c.add_argument("--ci", choices=["mean", "iqm"], default=None,
+                   help="one curve per group of seeds (this statistic) with a 95 %% bootstrap band")
     s = sub.add_parser("snapshots", help="path snapshots from steps/*.npz")
     s.add_argument("run", type=Path)
     s.add_argument("-o", "--out", type=Path, default=None)
@@ -116,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.cmd == "curves":
-            path = plot_curves(args.runs, args.out, args.x, args.y, args.title)
+            path = plot_curves(args.runs, args.out, args.x, args.y, args.title, args.ci)
         else:
             path = plot_snapshots(args.run, args.out or args.run / "snapshots.png", args.steps, args.episode)
     except (FileNotFoundError, KeyError) as e:
