@@ -1,5 +1,7 @@
 """Track loading: ROS maps -> walls, raceline/centerline CSVs -> waypoints, heading conventions."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -39,7 +41,7 @@ def test_map_errors(tmp_path):
     with pytest.raises(TrackError, match="not found"):
         load_map(tmp_path / "nope.yaml")
     (tmp_path / "bad.yaml").write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
-    with pytest.raises(TrackError, match="cannot read map image"):
+    with pytest.raises(TrackError, match="cannot read map image|image: file not found"):
         load_map(tmp_path / "bad.yaml")
     (tmp_path / "bad2.yaml").write_text("image: x.pgm\n")
     with pytest.raises(TrackError, match="resolution"):
@@ -162,3 +164,102 @@ def test_columns_by_header_name_and_other_delimiters(skir, tmp_path):
     np.savetxt(bad, raw[:, :5], delimiter=",")
     with pytest.raises(TrackError, match="neither a raceline"):
         load_waypoints(bad)
+
+
+# --------------------------------------------------------------------------- track checks (issue 10)
+
+from pwl.core.interfaces import VehicleParams  # noqa: E402
+from pwl.core.trackcheck import FootprintChecker, check_track  # noqa: E402
+from helpers import write_circle_track  # noqa: E402
+
+CAR = VehicleParams()
+FRONT, HW = CAR.length - CAR.rear_overhang, CAR.width / 2
+
+
+def ring_raceline(folder, radius, name="line", centre=(6.0, 6.0), n=400):
+    """A circular raceline CSV (x convention) of `radius` around `centre`, counter-clockwise."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    x, y = centre[0] + radius * np.cos(t), centre[1] + radius * np.sin(t)
+    wp = np.column_stack([x, y, np.full(n, 2.0), t + np.pi / 2, np.full(n, 1 / radius)])
+    path = folder / f"{name}_raceline.csv"
+    write_raceline_csv(path, wp, psi_convention="x")
+    return path
+
+
+def test_footprint_clearance_on_a_ring_matches_closed_form(tmp_path):
+    # Ring 3..5 m around (6, 6); car on radius R heading along the circle: the outer front corner
+    # is at sqrt((R + hw)^2 + front^2) from the centre, the inner side at R - hw.
+    yaml_path, _ = write_circle_track(tmp_path, radius=4.0, width=2.0)
+    for radius in (4.0, 3.6, 4.4):
+        tr = Track.load(map=yaml_path, raceline=ring_raceline(tmp_path, radius))
+        prof = check_track(tr, CAR, margin=0.02)
+        expected = min(5.0 - np.hypot(radius + HW, FRONT), radius - HW - 3.0)
+        assert prof.clearance.min() == pytest.approx(expected, abs=0.03)
+
+
+def test_line_too_close_to_a_wall_is_refused_with_where_and_fix(tmp_path):
+    yaml_path, _ = write_circle_track(tmp_path, radius=4.0, width=2.0)
+    tr = Track.load(map=yaml_path, raceline=ring_raceline(tmp_path, 4.85))  # outer corner in the wall
+    with pytest.raises(TrackError) as e:
+        check_track(tr, CAR)
+    msg = str(e.value)
+    assert "\n" not in msg and "inside a wall" in msg and "python -m pwl.raceline CENTERLINE --map MAP" in msg
+    s = float(msg.split(" at s=")[1].split(" m")[0])
+    assert 0 <= s < tr.length
+    # the same line with a thinner car fits: the check uses the vehicle's footprint
+    assert check_track(tr, VehicleParams(width=0.1, length=0.35, lf=0.1, lr=0.1)).clearance.min() > 0.02
+
+
+def test_line_outside_the_map_and_all_wall_map_are_refused(tmp_path):
+    yaml_path, _ = write_circle_track(tmp_path, radius=4.0, width=2.0)
+    far = Track.load(map=yaml_path, raceline=ring_raceline(tmp_path, 4.0, name="far", centre=(106.0, 6.0)))
+    with pytest.raises(TrackError, match="leaves ring.yaml at s="):
+        check_track(far, CAR)
+    wall = write_map(tmp_path, np.ones((100, 100), bool), name="wall")
+    with pytest.raises(TrackError, match="no free space"):
+        check_track(Track.load(map=wall, raceline=ring_raceline(tmp_path, 1.0, centre=(2.5, 2.5))), CAR)
+    # a line through the middle of the solid part of a map (not near any free cell) is inside a wall
+    occ = np.ones((240, 240), bool)
+    occ[:20] = False
+    inside = Track.load(map=write_map(tmp_path, occ, name="block"), raceline=ring_raceline(tmp_path, 2.0))
+    with pytest.raises(TrackError, match="inside a wall"):
+        check_track(inside, CAR)
+
+
+def test_shipped_tracks_pass_and_checker_field_is_signed(skir):
+    tr = Track.load(map=skir / "skir_map.yaml", raceline=skir / "skir_raceline.csv")
+    assert check_track(tr, CAR).clearance.min() > 0.1
+    checker = FootprintChecker(tr.occupancy, CAR)
+    occ = tr.occupancy
+    rows, cols = np.nonzero(occ.occupied)
+    wall_xy = occ.pixel_to_world(cols[:50] + 0.5, rows[:50] + 0.5)
+    assert np.all(checker.field(wall_xy) < 0)
+    assert np.all(checker.field(tr.waypoints[:, :2]) > 0)
+
+
+def test_track_section_defaults_only_when_absent(tmp_path):
+    from envs.config import TrackConfig
+
+    assert TrackConfig().raceline is not None and TrackConfig().map is not None  # skir
+    tc = TrackConfig(map=tmp_path / "m.yaml", centerline=tmp_path / "c.csv")
+    assert tc.raceline is None and tc.centerline == tmp_path / "c.csv"
+    with pytest.raises(ValueError, match="needs a raceline or a centerline"):
+        TrackConfig(map=tmp_path / "m.yaml")
+    assert TrackConfig.model_validate(["a", "b/*"]).pool == [Path("a"), Path("b/*")]
+    assert TrackConfig.model_validate("gen/*").map is None
+
+
+def test_run_refuses_a_line_in_a_wall_in_one_line_writing_nothing(tmp_path, capsys):
+    import yaml
+
+    from pwl.app.run import main
+
+    yaml_path, _ = write_circle_track(tmp_path, radius=4.0, width=2.0)
+    line = ring_raceline(tmp_path, 4.85)
+    exp = {"name": "t", "track": {"map": str(yaml_path), "raceline": str(line)},
+           "eval": {"episodes": 1, "video": False, "progress_bar": False}, "output": str(tmp_path / "out")}
+    (tmp_path / "e.yaml").write_text(yaml.safe_dump(exp))
+    assert main([str(tmp_path / "e.yaml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "inside a wall" in err and "pwl.raceline" in err
+    assert not (tmp_path / "out").exists()

@@ -75,3 +75,27 @@ def test_obstacle_clearance_closed_form():
     assert w.obstacle_clearance() == pytest.approx(2.0 - 0.175 - front, abs=1e-9)
     w.set_car_pose(2.0, 1.0, 0.0)  # beside the box: gap between y = 0.175 and the car's side
     assert w.obstacle_clearance() == pytest.approx(1.0 - p.width / 2 - 0.175, abs=1e-9)
+
+
+def test_occupied_cells_are_solid():
+    from types import SimpleNamespace
+
+    # a 10 x 10 m map, 0.1 m cells, origin (-5, -5); the block x in [1, 4], y in [-2, 2] is occupied
+    occupied = np.zeros((100, 100), bool)
+    occupied[30:70, 60:90] = True
+    occ = SimpleNamespace(occupied=occupied, resolution=0.1, origin=(-5.0, -5.0, 0.0))
+    block = [np.array([[1.0, -2.0], [4.0, -2.0], [4.0, 2.0], [1.0, 2.0]])]
+    w = World(square_room(5.0) + block, occupancy=occ)
+    w.set_car_pose(2.0, 0.0, 0.0)  # wholly inside the block: crosses no wall segment
+    assert not w.car_touches()
+    assert w.car_in_solid() and w.car_collides()
+    w.set_car_pose(-2.0, 0.0, 0.0)
+    assert not w.car_collides()
+    w.set_car_pose(20.0, 0.0, 0.0)  # off the map
+    assert w.car_collides()
+    w.set_car_pose(0.999 - 0.4551, 0.0, 0.0)  # rear axle in free space, the bumper just short of the block
+    assert not w.car_collides()
+    # without a grid the old behaviour: a car inside a wall touches nothing
+    w0 = World(square_room(5.0) + block)
+    w0.set_car_pose(2.0, 0.0, 0.0)
+    assert not w0.car_collides()
