@@ -68,22 +68,23 @@ class Renderer:
         self.ppm = float(ppm) if self.view == "follow" else min(float(ppm), fit)
         self.world_size = (_even(extent[0] * self.ppm), _even(extent[1] * self.ppm))
         self.size = self.world_size if self.view == "full" else (cap_w, cap_h)
-        self.background = self._draw_static(self.world_size, self.ppm, self.origin, detail=True)
         self.inset = self._make_inset() if self.view == "follow" else None
+        size = self.world_size
         if self.view == "follow":  # padded by half a frame: every crop around the track is one slice
-            w, h = self.size
-            self._pad = (w // 2 + 2, h // 2 + 2)
-            self._padded = cv2.copyMakeBorder(self.background, self._pad[1], self._pad[1], self._pad[0],
-                                              self._pad[0], cv2.BORDER_CONSTANT, value=FREE)
-            self._blank = np.full((h, w, 3), FREE, np.uint8)
+            pad = np.array([cap_w // 2 + 2, cap_h // 2 + 2])
+            self.origin = self.origin + np.array([-pad[0], pad[1]]) / self.ppm
+            size = (size[0] + 2 * pad[0], size[1] + 2 * pad[1])
+            self._blank = np.full((cap_h, cap_w, 3), FREE, np.uint8)
+        self.background = self._draw_static(size, self.ppm, self.origin, detail=True)
 
     # ------------------------------------------------------------------ static layers (drawn once)
 
     def _draw_static(self, size: tuple[int, int], ppm: float, origin: np.ndarray, detail: bool) -> np.ndarray:
         w, h = size
-        img = np.full((h, w, 3), FREE, np.uint8)
         occ = self.track.occupancy
-        if occ is not None:  # occupied cells resampled into the view: one affine warp, nearest cell
+        if occ is None:
+            img = np.full((h, w, 3), FREE, np.uint8)
+        else:  # occupied cells resampled into the view: one affine warp, nearest cell
             ox, oy, yaw = occ.origin
             c, s = math.cos(yaw), math.sin(yaw)
             k = 1.0 / (ppm * occ.resolution)
@@ -95,10 +96,11 @@ class Renderer:
             m = np.zeros((2, 3))
             m[0, :2], m[0, 2] = a[0], b[0] + 0.5 * (a[0, 0] + a[0, 1]) - 0.5
             m[1, :2], m[1, 2] = a[1], rows - b[1] + 0.5 * (a[1, 0] + a[1, 1]) - 0.5
-            flipped = np.ascontiguousarray(occ.occupied[::-1]).astype(np.uint8)
-            mask = cv2.warpAffine(flipped, m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            img[mask > 0] = OCCUPIED
+            grey = np.where(occ.occupied[::-1], OCCUPIED[0], FREE[0]).astype(np.uint8)  # both colours are grey
+            grey = cv2.warpAffine(grey, m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=FREE[0])
+            img = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+            del grey
         for poly in self.track.walls:
             cv2.polylines(img, [self._px(poly, ppm, origin)], True, WALL, 2 if detail else 1,
                           cv2.LINE_AA, SHIFT)
@@ -117,7 +119,7 @@ class Renderer:
         size = (_even(extent[0] * ppm), _even(extent[1] * ppm))
         img = self._draw_static(size, ppm, self.origin, detail=False)
         cv2.rectangle(img, (0, 0), (size[0] - 1, size[1] - 1), WALL, 1)
-        return {"image": img, "ppm": ppm, "at": (w - size[0] - 8, h - size[1] - 8)}
+        return {"image": img, "ppm": ppm, "origin": self.origin.copy(), "at": (w - size[0] - 8, h - size[1] - 8)}
 
     # ------------------------------------------------------------------ coordinates
 
@@ -141,15 +143,15 @@ class Renderer:
 
     def _crop(self, off: tuple[int, int]) -> np.ndarray:
         w, h = self.size
-        bh, bw = self._padded.shape[:2]
-        u0, v0 = off[0] + self._pad[0], off[1] + self._pad[1]
+        bh, bw = self.background.shape[:2]
+        u0, v0 = off
         if u0 >= 0 and v0 >= 0 and u0 + w <= bw and v0 + h <= bh:
-            return self._padded[v0:v0 + h, u0:u0 + w].copy()
+            return self.background[v0:v0 + h, u0:u0 + w].copy()
         img = self._blank.copy()  # the car is far outside the track's box
         su, sv = max(u0, 0), max(v0, 0)
         eu, ev = min(u0 + w, bw), min(v0 + h, bh)
         if eu > su and ev > sv:
-            img[sv - v0:ev - v0, su - u0:eu - u0] = self._padded[sv:ev, su:eu]
+            img[sv - v0:ev - v0, su - u0:eu - u0] = self.background[sv:ev, su:eu]
         return img
 
     # ------------------------------------------------------------------ per frame
@@ -206,16 +208,16 @@ class Renderer:
     def _draw_inset(self, img: np.ndarray, boxes: np.ndarray, xy, trail: np.ndarray | None, off) -> None:
         ins = self.inset
         small = ins["image"].copy()
-        ppm = ins["ppm"]
+        ppm, origin = ins["ppm"], ins["origin"]
         for box in boxes:
-            cv2.fillPoly(small, [self._px(box, ppm, self.origin)], OBSTACLE, cv2.LINE_8, SHIFT)
+            cv2.fillPoly(small, [self._px(box, ppm, origin)], OBSTACLE, cv2.LINE_8, SHIFT)
         if trail is not None and len(trail) > 1:
-            cv2.polylines(small, [self._px(trail, ppm, self.origin)], False, TRAIL, 1, cv2.LINE_8, SHIFT)
-        w, h = self.size
-        k = ppm / self.ppm  # the follow window, outlined
-        cv2.rectangle(small, (int(off[0] * k), int(off[1] * k)), (int((off[0] + w) * k), int((off[1] + h) * k)),
-                      MODIFIED, 1)
-        p = self._px(np.asarray(xy), ppm, self.origin)[0]
+            cv2.polylines(small, [self._px(trail, ppm, origin)], False, TRAIL, 1, cv2.LINE_8, SHIFT)
+        w, h = self.size  # the follow window, outlined
+        corners = self.origin + np.array([[off[0], -off[1]], [off[0] + w, -(off[1] + h)]]) / self.ppm
+        (u0, v0), (u1, v1) = self._px(corners, ppm, origin) // SCALE
+        cv2.rectangle(small, (int(u0), int(v0)), (int(u1), int(v1)), MODIFIED, 1)
+        p = self._px(np.asarray(xy), ppm, origin)[0]
         cv2.circle(small, (int(p[0]), int(p[1])), 3 * SCALE, CAR, -1, cv2.LINE_AA, SHIFT)
         u, v = ins["at"]
         sh, sw = small.shape[:2]

@@ -2,7 +2,8 @@
 
 Prints env planning steps/s (default config, one process), lidar µs per scan at 108 and 1080
 beams, the cost split of one planning step, MPC solve and controller step times, and the
-raceline optimiser's runtime. Single-threaded, like an env worker.
+raceline optimiser's runtime, and video frames/s (drawing + H.264 encoding, follow view, 1280x720,
+`render_fps_1280x720`). Single-threaded, like an env worker.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from envs.path_env import PathPlanningEnv
 from envs.world import World
 from pwl.app.bench_controllers import bench_controllers
 from pwl.raceline import bench_raceline
+from pwl.app.video import bench_render
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -101,6 +103,7 @@ def run(quick: bool = False) -> dict:
     results.update(bench_lidar())
     results.update(bench_controllers())
     results.update(bench_raceline())
+    results.update(bench_render(150 if quick else 300))  # draw + H.264, follow view, one core
     return results
 
 

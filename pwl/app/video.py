@@ -189,7 +189,8 @@ def write_gif(frames_bgr, path: Path, fps: float) -> Path:
 
 
 def bench_render(frames_n: int = 300, size: tuple[int, int] = (1280, 720)) -> dict[str, float]:
-    """Drawing + H.264 encoding frames/s of the follow view at `size` on skir, one encoder thread."""
+    """Drawing + H.264 encoding frames per CPU second of the follow view at `size` on skir (4 boxes,
+    lidar, paths, inset), one encoder thread, frames streamed as in an eval episode."""
     import tempfile
     import time
 
@@ -199,7 +200,8 @@ def bench_render(frames_n: int = 300, size: tuple[int, int] = (1280, 720)) -> di
     env.record_frames = True
     env.reset(seed=0)
     steps = []
-    while len(steps) * env.substeps * 3 < frames_n * 10:  # ~frames_n frames at 30 fps
+    per_step = env.substeps * env.cfg.env.dt * 30.0  # video frames per planning step at 30 fps
+    while len(steps) * per_step < frames_n:
         _, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape))
         steps.append(env.frame_data())
         if term or trunc:
@@ -208,15 +210,9 @@ def bench_render(frames_n: int = 300, size: tuple[int, int] = (1280, 720)) -> di
     with tempfile.TemporaryDirectory() as tmp:
         writer = VideoWriter(Path(tmp) / "bench.mp4", renderer.size, 30.0, threads=1)
         video = EpisodeVideo(renderer, writer, env.world.obstacle_corners(), env.vehicle, env.cfg.env.dt, 30.0)
-        t0 = time.process_time(), time.perf_counter()
+        t0 = time.process_time()  # CPU time of this (single-threaded) process: robust to other load
         for f in steps:
             video.add_step(f)
         video.close()
-        cpu, wall = time.process_time() - t0[0], time.perf_counter() - t0[1]
-        draw_t = time.perf_counter()
-        for f in steps[:20]:
-            renderer.draw(f, video.corners, env.vehicle, rgb=False)
-        draw_ms = (time.perf_counter() - draw_t) / min(len(steps), 20) * 1e3
-    w, h = size
-    return {f"render_fps_{w}x{h}": video.frames / wall, f"render_cpu_fps_{w}x{h}": video.frames / cpu,
-            f"render_draw_ms_{w}x{h}": draw_ms}
+        cpu = time.process_time() - t0
+    return {f"render_fps_{size[0]}x{size[1]}": video.frames / cpu}
