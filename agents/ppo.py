@@ -1,31 +1,32 @@
 """Stage `ppo`: PPO (paper eq. 6) bends the horizon path around static obstacles, bootstrapped by BC.
 
-CleanRL's ppo_continuous_action, read top to bottom: a Gaussian actor (the BC `Actor`: 4 x 256 tanh,
-state-independent log-std) and a 4 x 256 tanh critic; rollouts from a gymnasium vector env; GAE;
-the clipped surrogate and clipped value loss. pwl adds what the paper's setting needs:
+CleanRL's ppo_continuous_action, read top to bottom in `train`: collect a rollout into a
+`RolloutBuffer` (agents/rollout.py), GAE, `ppo_update` (clipped surrogate and clipped value loss),
+one log row. The actor is the BC `Actor` (4 x 256 tanh, state-independent log-std), the critic a
+4 x 256 tanh MLP. pwl adds what the paper's setting needs:
 
 - the actor starts from a BC checkpoint (`agent.init`, or the `bc` stage earlier in the run) with a
   small log-std so the BC behaviour survives, and an optional critic warm-up (value-only updates
   for the first K rollouts) so the first policy gradients use a sensible baseline;
-- gymnasium 1.x vector envs auto-reset on the step *after* an episode ends (NEXT_STEP mode): that
-  reset step is not a transition and is dropped from the batch, and the observation it starts from
-  is the episode's final observation, so a time-limit truncation bootstraps with V(s_final);
-- a completed lap is bootstrapped like a time limit too (`bootstrap_on_lap`): the car could drive
-  on, and where the lap ends depends on the random start, which the observation does not contain,
-  so a value that drops to 0 there is one the critic cannot predict (Pardo et al. 2018);
+- gymnasium 1.x NEXT_STEP autoreset: the reset step is not a transition, a time-limit truncation
+  (and a completed lap, `bootstrap_on_lap`) bootstraps with V(s_final) (agents/rollout.py);
 - checkpoints every N updates and on Ctrl-C (model, optimiser, RNG states, counters), and
-  `train.ppo.resume: true` continues a run, appending to train.csv without gaps or duplicates.
+  `train.ppo.resume: true` continues a run, rewriting train.csv without gaps or duplicates;
+- the envs on every free core (`vector: auto`, agents/vector.py), TensorBoard if asked (`log`).
 
 The budget `total_steps` is counted in planning steps (one env step = 0.1 s of simulation).
 """
 from __future__ import annotations
 
 import io
+import logging
 import math
 import os
 import signal
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
 
@@ -37,17 +38,23 @@ from torch import nn
 from tqdm import tqdm
 
 from agents.networks import Actor, Critic
-from agents.policy import CheckpointError, load_policy, save_policy
+from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
+from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
+from agents.train_log import TrainLog, check_backends
+from agents.vector import make_vector_env
 from pwl.core.interfaces import StrictModel
-from pwl.core.results import CsvLog, atomic_write_bytes
+from pwl.core.results import atomic_write_bytes
+
+log = logging.getLogger("pwl")
 
 TRAIN_COLUMNS = ["global_step", "episodic_return", "episodic_length", "lap_rate", "collision_rate", "policy_loss",
                  "value_loss", "entropy", "approx_kl", "clipfrac", "sps", "wall_time_s",
                  # pwl's extras, after the stable CleanRL-style names
                  "update", "episodes", "lap_time_s", "mean_abs_offset_m", "log_std", "explained_variance",
-                 "learning_rate"]
+                 "learning_rate", "rollout_s", "env_s", "update_s"]
 CHECKPOINT_FORMAT = "pwl-ppo-train/1"
 CHECKPOINT_NAME = "ppo_checkpoint.pt"
+POLICY_NAME, CSV_NAME = "policy.pt", "train.csv"  # the run's final policy and PPO's log
 
 
 class PPOParams(StrictModel):
@@ -72,27 +79,26 @@ class PPOParams(StrictModel):
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
     reward_scale: float = pydantic.Field(0.01, gt=0)  # rewards x this for the losses (returns logged raw)
-    bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit, see `episode_ends`
+    bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit (agents/rollout.py)
     obs_norm_steps: int = pydantic.Field(4096, ge=0)  # from scratch: steps whose obs set the ObsNorm
     obs_std_floor: float = pydantic.Field(0.1, ge=0)  # ObsNorm std floor (obs are metres), see floor_obs_norm
     refit_obs_norm: bool = False  # BC init: refit ObsNorm on obs_norm_steps steps (actor function kept)
     hidden: int = pydantic.Field(256, ge=1)  # from scratch only (a BC actor keeps its architecture)
     layers: int = pydantic.Field(4, ge=1)
-    vector: Literal["sync", "async"] = "sync"  # async pays off only when an env step >> 100 us of IPC
+    # auto: batched when > 1 core is free, else sync; batched = `workers` processes x k envs (agents/vector.py)
+    vector: Literal["auto", "sync", "async", "batched"] = "auto"
+    workers: Optional[int] = pydantic.Field(None, ge=1)  # batched: processes (default: the free cores)
     checkpoint_every: int = pydantic.Field(10, ge=1)  # updates between checkpoints
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
+    log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True
-    torch_threads: int = pydantic.Field(1, ge=1)
+    torch_threads: int = pydantic.Field(1, ge=1)  # rollout inference (env workers have one core each)
+    update_threads: Optional[int] = pydantic.Field(None, ge=1)  # the update (default: torch_threads)
 
-
-# ---------------------------------------------------------------------------------------------------- env
-
-
-def make_vector_env(env_fns: list[Callable[[], gym.Env]], vector: str = "sync") -> gym.vector.VectorEnv:
-    """Sync or async vector env in gymnasium's default NEXT_STEP autoreset mode (handled by `train`)."""
-    if vector == "async":
-        return gym.vector.AsyncVectorEnv(env_fns, context="spawn")
-    return gym.vector.SyncVectorEnv(env_fns)
+    @pydantic.field_validator("log")
+    @classmethod
+    def _log(cls, v: list[str]) -> list[str]:
+        return check_backends(v)
 
 
 # ---------------------------------------------------------------------------------------------------- agent
@@ -119,6 +125,16 @@ class ActorCritic(nn.Module):
             action = dist.loc + dist.scale * torch.randn(dist.loc.shape, generator=generator)
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(obs)
 
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rollout inference: (action, log-prob, value), the numbers of `get_action_and_value`
+        (Normal's own formulas) without building a distribution or its entropy every step."""
+        mean = self.actor(obs)
+        scale = self.actor.log_std.expand_as(mean).exp()
+        action = mean + scale * torch.randn(mean.shape, generator=generator)
+        logprob = -((action - mean) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
+        return action, logprob.sum(-1), self.critic(obs)
+
 
 def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None, obs_spec: dict,
                 ) -> tuple[ActorCritic, dict | None]:
@@ -135,6 +151,16 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
     critic = Critic(obs_dim, actor.hidden, actor.layers)
     critic.norm.load_state_dict(actor.norm.state_dict())
     return ActorCritic(actor, critic), blob
+
+
+def agent_from_checkpoint(blob: dict, obs_spec: dict) -> ActorCritic:
+    check_obs_spec(blob["obs_spec"], obs_spec, "PPO checkpoint")
+    arch = blob["arch"]
+    actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
+    actor.load_state_dict(blob["actor"])
+    critic = Critic(arch["obs_dim"], arch["hidden"], arch["layers"])
+    critic.load_state_dict(blob["critic"])
+    return ActorCritic(actor, critic)
 
 
 @torch.no_grad()
@@ -163,118 +189,89 @@ def floor_obs_norm(actor: Actor, floor: float) -> None:
         renormalise(actor, actor.norm.mean, actor.norm.std.clamp(min=floor))
 
 
-# ---------------------------------------------------------------------------------------------------- GAE
+def fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sampler: torch.Generator,
+                 floor: float = 0.0, keep_function: bool = False) -> int:
+    """Fix ObsNorm (actor and critic) to the statistics of `steps` steps of the initial policy.
 
-
-def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: np.ndarray, terminated: np.ndarray,
-                truncated: np.ndarray, valid: np.ndarray, gamma: float, lam: float,
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Advantages and returns (T, N) for a NEXT_STEP-autoreset rollout.
-
-    Step t moved from obs[t] to the obs of step t+1 (`next_value` after the last step). When step
-    t ended its episode, the obs it returned is the episode's final observation and step t+1 is
-    the reset step (`valid[t+1] = False`): no transition, advantage 0. So the value after a done
-    step is V(s_final): kept on truncation (the episode could have gone on), 0 on termination.
-    Nothing propagates across an episode boundary.
+    From scratch the fresh actor simply gets the statistics; a BC actor is `renormalise`d (same actions).
     """
-    T = len(rewards)
-    adv = np.zeros_like(rewards, dtype=np.float64)
-    last = np.zeros(rewards.shape[1:], dtype=np.float64)
-    for t in reversed(range(T)):
-        nxt = values[t + 1] if t + 1 < T else next_value
-        nxt = np.where(terminated[t], 0.0, nxt)
-        delta = rewards[t] + gamma * nxt - values[t]
-        done = terminated[t] | truncated[t]
-        last = np.where(done, delta, delta + gamma * lam * last)
-        last = np.where(valid[t], last, 0.0)
-        adv[t] = last
-    returns = adv + values
-    return adv, returns
+    seen, count, nxt = [first_obs], 0, first_obs
+    while count < steps:
+        action, _, _ = agent.act(torch.as_tensor(nxt, dtype=torch.float32), sampler)
+        nxt, _, _, _, _ = envs.step(action.numpy().astype(np.float32))
+        seen.append(nxt)
+        count += len(nxt)
+    data = np.concatenate(seen)
+    mean, std = data.mean(0), np.maximum(data.std(0), max(floor, 1e-3))
+    if keep_function:
+        renormalise(agent.actor, mean, std)
+    else:
+        agent.actor.norm.set(mean, std)
+    agent.critic.norm.load_state_dict(agent.actor.norm.state_dict())
+    return count
 
 
-# ---------------------------------------------------------------------------------------------------- rollout
+# ---------------------------------------------------------------------------------------------------- update
 
 
-def episode_ends(term: np.ndarray, trunc: np.ndarray, infos: dict, valid: np.ndarray,
-                 bootstrap_on_lap: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(terminated, truncated) for GAE: only real transitions; a completed lap counts as a truncation."""
-    lap = term & np.asarray(infos.get("lap_completed", np.zeros_like(term)), dtype=bool)
-    if not bootstrap_on_lap:
-        lap = np.zeros_like(term)
-    return term & ~lap & valid, (trunc | lap) & valid
+def _mean(xs) -> float:
+    xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return float(np.mean(xs)) if xs else math.nan
 
 
-class EpisodeTracker:
-    """Raw (unscaled) returns and lengths per env; the episodes finished since the last `pop`."""
+def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
+               shuffler: np.random.Generator, critic_only: bool = False) -> dict:
+    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up)."""
+    n = len(batch)
+    mb_size = max(1, n // p.num_minibatches)
+    pg_losses, v_losses, entropies, kls, clipfracs = [], [], [], [], []
+    params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
+    for _epoch in range(p.update_epochs):
+        order = shuffler.permutation(n)
+        for start in range(0, n - mb_size + 1, mb_size):
+            mb = torch.as_tensor(order[start:start + mb_size])
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(batch.obs[mb], batch.actions[mb])
+            logratio = newlogprob - batch.logprobs[mb]
+            ratio = logratio.exp()
+            with torch.no_grad():
+                kls.append(float(((ratio - 1) - logratio).mean()))  # the k3 estimator (CleanRL)
+                clipfracs.append(float(((ratio - 1.0).abs() > p.clip_coef).float().mean()))
 
-    def __init__(self, num_envs: int):
-        self.ret = np.zeros(num_envs)
-        self.len = np.zeros(num_envs, dtype=np.int64)
-        self.finished: list[dict[str, Any]] = []
+            mb_adv = batch.advantages[mb]
+            if p.norm_adv and len(mb) > 1:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
 
-    def step(self, rewards: np.ndarray, valid: np.ndarray, done: np.ndarray, infos: dict) -> None:
-        self.ret += np.where(valid, rewards, 0.0)
-        self.len += valid
-        stats, mask = infos.get("episode_stats", {}), infos.get("_episode_stats", np.zeros(len(done), bool))
-        for i in np.flatnonzero(done & valid):
-            ep = {"return": float(self.ret[i]), "length": int(self.len[i])}
-            if mask[i]:
-                ep.update({k: v[i] for k, v in stats.items() if not k.startswith("_")})
-            self.finished.append(ep)
-            self.ret[i], self.len[i] = 0.0, 0
+            # clipped surrogate (paper eq. 6)
+            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
 
-    def pop(self) -> list[dict[str, Any]]:
-        out, self.finished = self.finished, []
-        return out
+            # clipped value loss
+            returns, old_values = batch.returns[mb], batch.values[mb]
+            if p.clip_vloss:
+                v_unclipped = (newvalue - returns) ** 2
+                v_clipped = old_values + torch.clamp(newvalue - old_values, -p.clip_coef, p.clip_coef)
+                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - returns) ** 2).mean()
+            else:
+                v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
 
-
-class Stop(Exception):
-    """Ctrl-C arrived: leave the rollout, checkpoint the model as at the last update, exit."""
-
-
-class Interrupts:
-    """First Ctrl-C asks to stop at the next safe point (checkpoint written); a second one aborts."""
-
-    def __init__(self):
-        self.requested = False
-        self._old = None
-
-    def __enter__(self) -> "Interrupts":
-        if threading_is_main():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def _handler(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\nppo: Ctrl-C, writing a checkpoint and stopping (Ctrl-C again to abort)", flush=True)
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
-def threading_is_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+            entropy_loss = entropy.mean()
+            loss = v_loss * p.vf_coef if critic_only else pg_loss - p.ent_coef * entropy_loss + v_loss * p.vf_coef
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, p.max_grad_norm)
+            if critic_only:
+                for q in agent.actor.parameters():
+                    q.grad = None  # Adam skips them: the actor (and its moments) stay untouched
+            optimizer.step()
+            pg_losses.append(pg_loss.item())
+            v_losses.append(v_loss.item())
+            entropies.append(entropy_loss.item())
+        if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
+            break
+    return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
+            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs)}
 
 
 # ---------------------------------------------------------------------------------------------------- checkpoints
-
-
-def _env_rng_states(envs: gym.vector.VectorEnv) -> list[dict]:
-    return [g.bit_generator.state for g in envs.get_attr("np_random")]
-
-
-def _set_env_rng_states(envs: gym.vector.VectorEnv, states: list[dict]) -> None:
-    gens = []
-    for st in states:
-        bitgen = getattr(np.random, st["bit_generator"])()
-        bitgen.state = st
-        gens.append(np.random.Generator(bitgen))
-    envs.set_attr("np_random", gens)
 
 
 def save_checkpoint(path: Path, agent: ActorCritic, optimizer: torch.optim.Optimizer, state: dict) -> None:
@@ -296,292 +293,269 @@ def load_checkpoint(path: Path) -> dict:
     return blob
 
 
+def is_finished(out_dir: Path, total_steps: int) -> bool:
+    """Whether `out_dir` holds a PPO run that reached `total_steps` (its checkpoint and policy.pt)."""
+    ckpt, policy = Path(out_dir) / CHECKPOINT_NAME, Path(out_dir) / POLICY_NAME
+    if not (ckpt.is_file() and policy.is_file()):
+        return False
+    try:
+        return load_checkpoint(ckpt)["global_step"] >= total_steps
+    except (CheckpointError, KeyError):
+        return False
+
+
+def _env_rng_states(envs: gym.vector.VectorEnv) -> list[dict]:
+    return [g.bit_generator.state for g in envs.get_attr("np_random")]
+
+
+def _set_env_rng_states(envs: gym.vector.VectorEnv, states: list[dict]) -> None:
+    gens = []
+    for st in states:
+        bitgen = getattr(np.random, st["bit_generator"])()
+        bitgen.state = st
+        gens.append(np.random.Generator(bitgen))
+    envs.set_attr("np_random", gens)
+
+
+# ---------------------------------------------------------------------------------------------------- Ctrl-C
+
+
+class Stop(Exception):
+    """Ctrl-C arrived: leave the rollout, checkpoint the model as at the last update, exit."""
+
+
+class Interrupts:
+    """First Ctrl-C asks to stop at the next safe point (checkpoint written); a second one aborts."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def __enter__(self) -> "Interrupts":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("\nppo: Ctrl-C, writing a checkpoint and stopping (Ctrl-C again to abort)")
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
 # ---------------------------------------------------------------------------------------------------- training
 
 
-def _mean(xs) -> float:
-    xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
-    return float(np.mean(xs)) if xs else math.nan
+@dataclass
+class Run:
+    """A training run's state: what a checkpoint saves, plus the envs' current observations."""
+
+    agent: ActorCritic
+    optimizer: torch.optim.Optimizer
+    sampler: torch.Generator  # the actions
+    shuffler: np.random.Generator  # the minibatches
+    obs_spec: dict
+    init: Optional[str]  # the policy the actor started from
+    next_obs: np.ndarray = None
+    update: int = 0
+    global_step: int = 0
+    committed_step: int = 0  # global_step at the last update (a stopped rollout's steps do not count)
+    wall_offset: float = 0.0  # wall time of the runs before a resume
+    t0: float = field(default_factory=time.perf_counter)
+    rows: list[dict] = field(default_factory=list)  # train.csv so far, saved in every checkpoint
+    params: dict = field(default_factory=dict)  # train.ppo, as run
+
+    def state(self, envs) -> dict:
+        return {"update": self.update, "global_step": self.global_step,
+                "wall_time_s": self.wall_offset + time.perf_counter() - self.t0,
+                "torch_rng": self.sampler.get_state(), "np_rng": self.shuffler.bit_generator.state,
+                "env_rngs": _env_rng_states(envs), "obs_spec": self.obs_spec, "params": self.params,
+                "init": self.init, "rows": list(self.rows)}
+
+
+def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
+    """A fresh run (actor from `agent.init` / the bc stage's policy, or from scratch) or a resumed one."""
+    obs_spec = envs.get_attr("obs_spec")[0]
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    sampler = torch.Generator().manual_seed(exp.seed)
+    shuffler = np.random.default_rng(exp.seed)
+    ckpt = out / CHECKPOINT_NAME
+    if p.resume and ckpt.is_file():
+        blob = load_checkpoint(ckpt)
+        agent = agent_from_checkpoint(blob, obs_spec)
+        run = Run(agent, torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5), sampler, shuffler,
+                  obs_spec, blob["init"], update=blob["update"], global_step=blob["global_step"],
+                  wall_offset=blob["wall_time_s"], rows=list(blob["rows"]))
+        run.optimizer.load_state_dict(blob["optimizer"])
+        sampler.set_state(blob["torch_rng"])
+        shuffler.bit_generator.state = blob["np_rng"]
+        _set_env_rng_states(envs, blob["env_rngs"])
+        log.info(f"ppo: resumed at update {run.update}, step {run.global_step}/{p.total_steps}")
+        run.next_obs, _ = envs.reset()  # episodes in progress at the checkpoint cannot be restored: fresh ones
+    else:
+        if p.resume:
+            log.info(f"ppo: resume requested but {ckpt} does not exist; starting fresh")
+        init = exp.agent.init or ctx.checkpoint
+        if init is not None and Path(init).resolve() == (out / POLICY_NAME).resolve():
+            init = _keep_init_policy(Path(init), out)
+        if init is not None:
+            log.info(f"ppo: actor initialised from {init}")
+        torch.manual_seed(exp.seed)  # fresh weights: the same for a seed whatever ran before in the process
+        agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if init else None, obs_spec)
+        run = Run(agent, torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5), sampler, shuffler,
+                  obs_spec, str(init) if init else None)
+        run.next_obs, _ = envs.reset(seed=exp.seed)
+        if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:
+            run.global_step += fit_obs_norm(envs, agent, run.next_obs, p.obs_norm_steps, sampler, p.obs_std_floor,
+                                            keep_function=init is not None)
+            run.next_obs, _ = envs.reset()
+    run.committed_step, run.params = run.global_step, p.model_dump(mode="json")
+    run.t0 = time.perf_counter()
+    return run
+
+
+def _keep_init_policy(init: Path, out: Path) -> Path:
+    """`init` is the policy.pt this run will overwrite (a results folder of an older version, whose
+    bc stage wrote policy.pt + train.csv): keep them as bc_policy.pt and bc_train.csv first."""
+    kept = out / "bc_policy.pt"
+    atomic_write_bytes(kept, init.read_bytes())
+    if (out / CSV_NAME).is_file():
+        os.replace(out / CSV_NAME, out / "bc_train.csv")
+    return kept
+
+
+def collect_rollout(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
+                    interrupts: Interrupts) -> tuple[np.ndarray, float]:
+    """Fill `buffer` with `num_steps` vector steps of the current policy; returns (autoreset, env seconds).
+
+    The model is that of the last update throughout, so a Ctrl-C (`Stop`) can leave at any step.
+    """
+    obs_t = torch.as_tensor(run.next_obs, dtype=torch.float32)
+    env_s = 0.0
+    for step in range(buffer.num_steps):
+        if interrupts.requested:
+            raise Stop
+        valid = ~autoreset  # after a done step comes the reset step: not a transition
+        action, logprob, value = run.agent.act(obs_t, run.sampler)
+        t = time.perf_counter()
+        next_obs, reward, term, trunc, infos = envs.step(action.numpy().astype(np.float32))
+        env_s += time.perf_counter() - t
+        buffer.add(step, obs_t, action, logprob, value.numpy(), valid, reward, term, trunc, infos)
+        tracker.step(reward, valid, term | trunc, infos)
+        run.global_step += int(valid.sum())
+        autoreset = term | trunc
+        run.next_obs, obs_t = next_obs, torch.as_tensor(next_obs, dtype=torch.float32)
+    return autoreset, env_s
+
+
+def log_row(run: Run, episodes: list[dict], stats: dict, batch: Batch, lr: float, steps: int,
+            times: dict[str, float]) -> dict:
+    """The train.csv row of one update (rates over the episodes that ended in its rollout)."""
+    now = time.perf_counter()
+    y, v = batch.returns.numpy(), batch.values.numpy()
+    var_y = float(np.var(y))
+    return {
+        "global_step": run.global_step,
+        "episodic_return": _mean(e["return"] for e in episodes),
+        "episodic_length": _mean(e["length"] for e in episodes),
+        "lap_rate": _mean(bool(e.get("lap_completed", False)) for e in episodes),
+        "collision_rate": _mean(bool(e.get("collided", False)) for e in episodes),
+        **stats,
+        "sps": steps / max(now - times["start"], 1e-9),
+        "wall_time_s": run.wall_offset + now - run.t0,
+        "update": run.update,
+        "episodes": len(episodes),
+        "lap_time_s": _mean(e.get("lap_time_s") for e in episodes),
+        "mean_abs_offset_m": _mean(e.get("mean_abs_offset_m") for e in episodes),
+        "log_std": run.agent.actor.log_std.mean().item(),
+        "explained_variance": math.nan if var_y == 0 else 1.0 - float(np.var(y - v)) / var_y,
+        "learning_rate": lr,
+        "rollout_s": times["rollout"], "env_s": times["env"], "update_s": times["update"],
+    }
+
+
+def save(run: Run, envs, out: Path, exp) -> None:
+    """ppo_checkpoint.pt (to continue) and policy.pt (the actor, for eval), both atomic."""
+    save_checkpoint(out / CHECKPOINT_NAME, run.agent, run.optimizer, run.state(envs))
+    save_policy(out / POLICY_NAME, run.agent.actor, run.obs_spec, "ppo", exp.model_dump(mode="json"),
+                update=run.update, global_step=run.global_step, init=run.init)
 
 
 def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
           on_update: Callable[[int, ActorCritic], None] | None = None) -> Path:
-    """Run PPO for `exp`; returns the path of the final policy.pt.
-
-    `env_fns` replaces the experiment's env (tests use a toy task; an env must have `obs_spec`);
-    `on_update(update, agent)` is called after every update's train.csv row.
-    """
+    """Run PPO for `exp` on the envs `env_fns` build (the app's ppo stage; tests use toy tasks);
+    returns the path of policy.pt. `on_update(update, agent)` is called after every train.csv row."""
     p = params or PPOParams(**exp.stage_params("ppo"))
-    torch.set_num_threads(p.torch_threads)
-    out = Path(ctx.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path, csv_path, policy_path = out / CHECKPOINT_NAME, out / "train.csv", out / "policy.pt"
-
-    # ---- seeding: one seed -> env seeds, the action sampler and the minibatch shuffler
     if env_fns is None:
         raise ValueError("ppo.train needs env_fns (the app's ppo stage builds them from the experiment)")
     if len(env_fns) != p.num_envs:
         raise ValueError(f"train.ppo.num_envs is {p.num_envs} but {len(env_fns)} env factories were given")
-    envs = make_vector_env(env_fns, p.vector)
+    out = Path(ctx.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(p.torch_threads)
+    envs = make_vector_env(env_fns, p.vector, p.workers)
     try:
-        obs_spec = envs.get_attr("obs_spec")[0]
-        obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-        sampler = torch.Generator().manual_seed(exp.seed)
-        shuffler = np.random.default_rng(exp.seed)
-
-        resume = load_checkpoint(ckpt_path) if p.resume and ckpt_path.is_file() else None
-        if p.resume and resume is None:
-            print(f"ppo: resume requested but {ckpt_path} does not exist; starting fresh")
-        init = exp.agent.init or ctx.checkpoint
-        if resume is None and init is not None and Path(init).resolve() == policy_path.resolve():
-            # the bc stage wrote results/<name>/policy.pt, which PPO overwrites: keep the BC policy beside it
-            kept = out / "bc_policy.pt"
-            atomic_write_bytes(kept, Path(init).read_bytes())
-            init = kept
-            if csv_path.is_file():  # and the bc stage's train.csv, which PPO's train.csv replaces
-                os.replace(csv_path, out / "bc_train.csv")
-        if resume is None and init is not None:
-            print(f"ppo: actor initialised from {init}")
-        agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if (init and resume is None) else None, obs_spec)
-        if resume is not None:
-            agent = _agent_from_checkpoint(resume, p, obs_spec)
-        optimizer = torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5)
-
-        update, global_step, wall_offset = 0, 0, 0.0
-        history: list[dict] = []  # the train.csv rows so far, saved in every checkpoint
-        if resume is not None:
-            optimizer.load_state_dict(resume["optimizer"])
-            update, global_step, wall_offset = resume["update"], resume["global_step"], resume["wall_time_s"]
-            sampler.set_state(resume["torch_rng"])
-            shuffler.bit_generator.state = resume["np_rng"]
-            _set_env_rng_states(envs, resume["env_rngs"])
-            history = list(resume["rows"])
-            init = resume["init"]  # what the run was bootstrapped from (not a bc stage re-run now)
-            print(f"ppo: resumed at update {update}, step {global_step}/{p.total_steps}")
-            next_obs, _ = envs.reset()  # episodes in progress at the checkpoint cannot be restored: fresh ones
-        else:
-            next_obs, _ = envs.reset(seed=exp.seed)
-            if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:
-                global_step += _fit_obs_norm(envs, agent, next_obs, p.obs_norm_steps, sampler, p.obs_std_floor,
-                                             keep_function=init is not None)
-                next_obs, _ = envs.reset()
-
-        def checkpoint_state() -> dict:
-            return {"update": update, "global_step": global_step, "wall_time_s": wall_offset + time.perf_counter() - t0,
-                    "torch_rng": sampler.get_state(), "np_rng": shuffler.bit_generator.state,
-                    "env_rngs": _env_rng_states(envs), "obs_spec": obs_spec, "params": p.model_dump(mode="json"),
-                    "init": str(init) if init else None, "rows": list(history)}
-
-        def write_checkpoint() -> None:
-            save_checkpoint(ckpt_path, agent, optimizer, checkpoint_state())
-            save_policy(policy_path, agent.actor, obs_spec, "ppo", exp.model_dump(mode="json"),
-                        update=update, global_step=global_step, init=str(init) if init else None)
-
-        # ---- rollout storage (T, N); `valid` is False on NEXT_STEP reset steps
-        obs = torch.zeros((p.num_steps, p.num_envs, obs_dim))
-        actions = torch.zeros((p.num_steps, p.num_envs, act_dim))
-        logprobs = torch.zeros((p.num_steps, p.num_envs))
-        rewards = np.zeros((p.num_steps, p.num_envs))
-        values = np.zeros((p.num_steps, p.num_envs))
-        terminated = np.zeros((p.num_steps, p.num_envs), dtype=bool)
-        truncated = np.zeros((p.num_steps, p.num_envs), dtype=bool)
-        valid = np.zeros((p.num_steps, p.num_envs), dtype=bool)
-        autoreset = np.zeros(p.num_envs, dtype=bool)  # fresh reset: the next step is a real transition
-        tracker = EpisodeTracker(p.num_envs)
-        # On resume train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) and
-        # any file another stage wrote meanwhile are replaced, so no row is duplicated or missing.
-        log = CsvLog(csv_path, TRAIN_COLUMNS)
-        for row in history:
-            log.write(row)
-        t0 = time.perf_counter()
-        committed_step = global_step  # global_step at the last update
-        bar = tqdm(total=p.total_steps, initial=min(global_step, p.total_steps), desc=f"ppo {exp.name}",
+        run = start(exp, ctx, p, envs, out)
+        # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
+        logger = TrainLog(out / CSV_NAME, TRAIN_COLUMNS, p.log, rows=run.rows)
+        buffer = RolloutBuffer(p.num_steps, p.num_envs, envs.single_observation_space.shape[0],
+                               envs.single_action_space.shape[0], p.reward_scale, p.bootstrap_on_lap)
+        tracker, autoreset = EpisodeTracker(p.num_envs), np.zeros(p.num_envs, dtype=bool)
+        bar = tqdm(total=p.total_steps, initial=min(run.global_step, p.total_steps), desc=f"ppo {exp.name}",
                    unit="step", disable=not p.progress_bar, dynamic_ncols=True, smoothing=0.05)
         try:
             with Interrupts() as interrupts:
-                while global_step < p.total_steps:
-                    t_update = time.perf_counter()
-                    frac = max(1.0 - global_step / p.total_steps, 0.0)
-                    lr = p.learning_rate * frac if p.anneal_lr else p.learning_rate
-                    for group in optimizer.param_groups:
+                while run.global_step < p.total_steps:
+                    t_start, steps_before = time.perf_counter(), run.global_step
+                    lr = p.learning_rate * max(1.0 - run.global_step / p.total_steps, 0.0) if p.anneal_lr \
+                        else p.learning_rate
+                    for group in run.optimizer.param_groups:
                         group["lr"] = lr
 
-                    # ---- collect a rollout (the model is that of the last update: safe to stop here)
-                    next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32)
-                    steps_before = global_step
-                    for step in range(p.num_steps):
-                        if interrupts.requested:
-                            raise Stop
-                        obs[step] = next_obs_t
-                        valid[step] = ~autoreset
-                        with torch.no_grad():
-                            action, logprob, _, value = agent.get_action_and_value(next_obs_t, generator=sampler)
-                        actions[step], logprobs[step], values[step] = action, logprob, value.numpy()
-                        next_obs, reward, term, trunc, infos = envs.step(action.numpy().astype(np.float32))
-                        rewards[step] = np.where(valid[step], reward, 0.0) * p.reward_scale
-                        terminated[step], truncated[step] = episode_ends(term, trunc, infos, valid[step],
-                                                                         p.bootstrap_on_lap)
-                        tracker.step(reward, valid[step], term | trunc, infos)
-                        global_step += int(valid[step].sum())
-                        autoreset = term | trunc
-                        next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32)
-                    bar.update(min(global_step, p.total_steps) - min(steps_before, p.total_steps))
+                    autoreset, env_s = collect_rollout(envs, run, buffer, tracker, autoreset, interrupts)
+                    bar.update(min(run.global_step, p.total_steps) - min(steps_before, p.total_steps))
+                    t_rollout = time.perf_counter()
 
-                    # ---- GAE (bootstrapping V(s_final) on truncation, see compute_gae)
-                    with torch.no_grad():
-                        next_value = agent.get_value(next_obs_t).numpy()
-                    advantages, returns = compute_gae(rewards, values, next_value, terminated, truncated, valid,
-                                                      p.gamma, p.gae_lambda)
+                    with torch.no_grad():  # GAE, bootstrapping V(s_final) on truncation
+                        next_value = run.agent.get_value(torch.as_tensor(run.next_obs, dtype=torch.float32))
+                    buffer.compute_returns_and_advantage(next_value.numpy(), p.gamma, p.gae_lambda)
+                    batch = buffer.batch()  # the valid transitions (reset steps dropped)
+                    torch.set_num_threads(p.update_threads or p.torch_threads)
+                    warmup = run.update < p.critic_warmup
+                    stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup)
+                    torch.set_num_threads(p.torch_threads)
+                    run.update += 1
 
-                    # ---- PPO update on the valid transitions (reset steps dropped)
-                    keep = np.flatnonzero(valid.reshape(-1))
-                    b_obs = obs.reshape(-1, obs_dim)[keep]
-                    b_actions = actions.reshape(-1, act_dim)[keep]
-                    b_logprobs = logprobs.reshape(-1)[keep]
-                    b_adv = torch.as_tensor(advantages.reshape(-1)[keep], dtype=torch.float32)
-                    b_returns = torch.as_tensor(returns.reshape(-1)[keep], dtype=torch.float32)
-                    b_values = torch.as_tensor(values.reshape(-1)[keep], dtype=torch.float32)
-                    warmup = update < p.critic_warmup
-                    stats = ppo_update(agent, optimizer, p, b_obs, b_actions, b_logprobs, b_adv, b_returns,
-                                       b_values, shuffler, critic_only=warmup)
-                    update += 1
-
-                    # ---- log one row per update
-                    episodes = tracker.pop()
-                    now = time.perf_counter()
-                    y, v = b_returns.numpy(), b_values.numpy()
-                    var_y = float(np.var(y))
-                    row = {
-                        "global_step": global_step,
-                        "episodic_return": _mean(e["return"] for e in episodes),
-                        "episodic_length": _mean(e["length"] for e in episodes),
-                        "lap_rate": _mean(bool(e.get("lap_completed", False)) for e in episodes),
-                        "collision_rate": _mean(bool(e.get("collided", False)) for e in episodes),
-                        **stats,
-                        "sps": (global_step - steps_before) / max(now - t_update, 1e-9),
-                        "wall_time_s": wall_offset + now - t0,
-                        "update": update,
-                        "episodes": len(episodes),
-                        "lap_time_s": _mean(e.get("lap_time_s") for e in episodes),
-                        "mean_abs_offset_m": _mean(e.get("mean_abs_offset_m") for e in episodes),
-                        "log_std": agent.actor.log_std.mean().item(),
-                        "explained_variance": math.nan if var_y == 0 else 1.0 - float(np.var(y - v)) / var_y,
-                        "learning_rate": lr,
-                    }
-                    log.write(row)
-                    history.append(row)
-                    committed_step = global_step
+                    times = {"start": t_start, "rollout": t_rollout - t_start, "env": env_s,
+                             "update": time.perf_counter() - t_rollout}
+                    row = log_row(run, tracker.pop(), stats, batch, lr, run.global_step - steps_before, times)
+                    logger.write(row)
+                    run.rows.append(row)
+                    run.committed_step = run.global_step
                     bar.set_postfix(lap=f"{row['lap_rate']:.2f}", coll=f"{row['collision_rate']:.2f}",
                                     ret=f"{row['episodic_return']:.0f}", sps=f"{row['sps']:.0f}",
                                     warmup="y" if warmup else "n")
                     if on_update is not None:
-                        on_update(update, agent)
-                    if update % p.checkpoint_every == 0 or global_step >= p.total_steps:
-                        write_checkpoint()
+                        on_update(run.update, run.agent)
+                    if run.update % p.checkpoint_every == 0 or run.global_step >= p.total_steps:
+                        save(run, envs, out, exp)
                     if interrupts.requested:
                         raise Stop
         except Stop:
-            global_step = committed_step  # a partial rollout is discarded, and so are its steps
-            write_checkpoint()
-            print(f"ppo: stopped at update {update}, step {global_step}/{p.total_steps}; checkpoint {ckpt_path} "
-                  f"(continue with --set train.ppo.resume=true)")
+            run.global_step = run.committed_step  # a partial rollout is discarded, and so are its steps
+            save(run, envs, out, exp)
+            log.warning(f"ppo: stopped at update {run.update}, step {run.global_step}/{p.total_steps}; checkpoint "
+                        f"{out / CHECKPOINT_NAME} (continue with --set train.ppo.resume=true)")
             raise KeyboardInterrupt from None
         finally:
             bar.close()
-            log.close()
-        if not policy_path.is_file():
-            write_checkpoint()  # resumed a finished run
-        return policy_path
+            logger.close()
+        if not (out / POLICY_NAME).is_file():
+            save(run, envs, out, exp)  # resumed a finished run
+        return out / POLICY_NAME
     finally:
         envs.close()
-
-
-def _agent_from_checkpoint(blob: dict, p: PPOParams, obs_spec: dict) -> ActorCritic:
-    from agents.policy import check_obs_spec
-
-    check_obs_spec(blob["obs_spec"], obs_spec, "PPO checkpoint")
-    arch = blob["arch"]
-    actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
-    actor.load_state_dict(blob["actor"])
-    critic = Critic(arch["obs_dim"], arch["hidden"], arch["layers"])
-    critic.load_state_dict(blob["critic"])
-    return ActorCritic(actor, critic)
-
-
-def _fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sampler: torch.Generator,
-                  floor: float = 0.0, keep_function: bool = False) -> int:
-    """Fix ObsNorm (actor and critic) to the statistics of `steps` steps of the initial policy.
-
-    From scratch the fresh actor simply gets the statistics; a BC actor is `renormalise`d (same actions).
-    """
-    seen, count, nxt = [first_obs], 0, first_obs
-    while count < steps:
-        with torch.no_grad():
-            action, _, _, _ = agent.get_action_and_value(torch.as_tensor(nxt, dtype=torch.float32), generator=sampler)
-        nxt, _, _, _, _ = envs.step(action.numpy().astype(np.float32))
-        seen.append(nxt)
-        count += len(nxt)
-    data = np.concatenate(seen)
-    mean, std = data.mean(0), np.maximum(data.std(0), max(floor, 1e-3))
-    if keep_function:
-        renormalise(agent.actor, mean, std)
-    else:
-        agent.actor.norm.set(mean, std)
-    agent.critic.norm.load_state_dict(agent.actor.norm.state_dict())
-    return count
-
-
-def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, b_obs, b_actions, b_logprobs,
-               b_adv, b_returns, b_values, shuffler: np.random.Generator, critic_only: bool = False) -> dict:
-    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up)."""
-    n = len(b_obs)
-    mb_size = max(1, n // p.num_minibatches)
-    pg_losses, v_losses, entropies, kls, clipfracs = [], [], [], [], []
-    params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
-    for _epoch in range(p.update_epochs):
-        order = shuffler.permutation(n)
-        for start in range(0, n - mb_size + 1, mb_size):
-            mb = torch.as_tensor(order[start:start + mb_size])
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
-            logratio = newlogprob - b_logprobs[mb]
-            ratio = logratio.exp()
-            with torch.no_grad():
-                kls.append(float(((ratio - 1) - logratio).mean()))  # the k3 estimator (CleanRL)
-                clipfracs.append(float(((ratio - 1.0).abs() > p.clip_coef).float().mean()))
-
-            mb_adv = b_adv[mb]
-            if p.norm_adv and len(mb) > 1:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-
-            # clipped surrogate (paper eq. 6)
-            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
-
-            # clipped value loss
-            if p.clip_vloss:
-                v_unclipped = (newvalue - b_returns[mb]) ** 2
-                v_clipped = b_values[mb] + torch.clamp(newvalue - b_values[mb], -p.clip_coef, p.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_returns[mb]) ** 2).mean()
-            else:
-                v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
-
-            entropy_loss = entropy.mean()
-            loss = v_loss * p.vf_coef if critic_only else pg_loss - p.ent_coef * entropy_loss + v_loss * p.vf_coef
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(params, p.max_grad_norm)
-            if critic_only:
-                for q in agent.actor.parameters():
-                    q.grad = None  # Adam skips them: the actor (and its moments) stay untouched
-            optimizer.step()
-            pg_losses.append(pg_loss.item())
-            v_losses.append(v_loss.item())
-            entropies.append(entropy_loss.item())
-        if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
-            break
-    return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
-            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs)}
-
-
-# ---------------------------------------------------------------------------------------------------- stage
-
-

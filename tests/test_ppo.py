@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import agents.ppo as ppo
+import agents.rollout as rollout
 from agents.networks import Actor
 from agents.policy import CheckpointError, load_policy, save_policy
 from pwl.app.config import validate
@@ -90,7 +91,7 @@ def test_gae_matches_hand_computed_example():
     r = np.array([[1.0], [2.0], [3.0]])
     v = np.array([[0.5], [1.0], [1.5]])
     no = np.zeros((3, 1), bool)
-    adv, ret = ppo.compute_gae(r, v, np.array([2.0]), no, no, ~no, gamma, lam)
+    adv, ret = rollout.compute_gae(r, v, np.array([2.0]), no, no, ~no, gamma, lam)
     # delta_2 = 3 + .9*2 - 1.5 = 3.3; delta_1 = 2 + .9*1.5 - 1 = 2.35; delta_0 = 1 + .9*1 - .5 = 1.4
     expected = np.array([1.4 + 0.72 * (2.35 + 0.72 * 3.3), 2.35 + 0.72 * 3.3, 3.3])
     np.testing.assert_allclose(adv[:, 0], expected, rtol=1e-12)
@@ -105,8 +106,8 @@ def test_truncation_bootstraps_final_value_termination_does_not():
     ended = np.array([[False], [True], [False]])
     valid = np.array([[True], [True], [False]])
     no = np.zeros((3, 1), bool)
-    adv_term, _ = ppo.compute_gae(r, v, np.array([7.0]), ended, no, valid, gamma, lam)
-    adv_trunc, _ = ppo.compute_gae(r, v, np.array([7.0]), no, ended, valid, gamma, lam)
+    adv_term, _ = rollout.compute_gae(r, v, np.array([7.0]), ended, no, valid, gamma, lam)
+    adv_trunc, _ = rollout.compute_gae(r, v, np.array([7.0]), no, ended, valid, gamma, lam)
     np.testing.assert_allclose(adv_term[:, 0], [1.4 + 0.72 * 1.0, 2.0 - 1.0, 0.0])  # V(terminal) = 0
     np.testing.assert_allclose(adv_trunc[:, 0], [1.4 + 0.72 * 2.35, 2.0 + 0.9 * 1.5 - 1.0, 0.0])  # V(s_final)
     # nothing of the next episode (next_value 7) leaks across the boundary
@@ -116,8 +117,8 @@ def test_truncation_bootstraps_final_value_termination_does_not():
 def test_truncation_at_rollout_end_uses_next_value():
     r, v = np.array([[1.0]]), np.array([[0.5]])
     ended, no = np.array([[True]]), np.array([[False]])
-    adv_trunc, _ = ppo.compute_gae(r, v, np.array([2.0]), no, ended, ~no, 0.9, 0.8)
-    adv_term, _ = ppo.compute_gae(r, v, np.array([2.0]), ended, no, ~no, 0.9, 0.8)
+    adv_trunc, _ = rollout.compute_gae(r, v, np.array([2.0]), no, ended, ~no, 0.9, 0.8)
+    adv_term, _ = rollout.compute_gae(r, v, np.array([2.0]), ended, no, ~no, 0.9, 0.8)
     assert adv_trunc[0, 0] == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
     assert adv_term[0, 0] == pytest.approx(1.0 - 0.5)
 
@@ -127,12 +128,12 @@ def test_completed_lap_is_bootstrapped_like_a_time_limit_collision_is_terminal()
     trunc = np.array([False, False, True, False])
     infos = {"lap_completed": np.array([True, False, False, False]), "_lap_completed": np.ones(4, bool)}
     valid = np.ones(4, bool)
-    te, tr = ppo.episode_ends(term, trunc, infos, valid)
+    te, tr = rollout.episode_ends(term, trunc, infos, valid)
     assert te.tolist() == [False, True, False, False]  # the collision
     assert tr.tolist() == [True, False, True, False]  # the lap and the time limit
-    te, tr = ppo.episode_ends(term, trunc, infos, valid, bootstrap_on_lap=False)
+    te, tr = rollout.episode_ends(term, trunc, infos, valid, bootstrap_on_lap=False)
     assert te.tolist() == [True, True, False, False] and tr.tolist() == [False, False, True, False]
-    te, tr = ppo.episode_ends(term, trunc, infos, np.array([True, False, True, True]))
+    te, tr = rollout.episode_ends(term, trunc, infos, np.array([True, False, True, True]))
     assert te.tolist() == [False, False, False, False]
 
 
