@@ -1,4 +1,6 @@
-"""pandas summary over result folders, and the figure CLIs."""
+"""pandas summary over result folders, seed statistics, the figure CLIs and the HTML report."""
+import subprocess
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -9,9 +11,11 @@ from scipy.stats import trim_mean as scipy_trim_mean
 from pwl.app.analysis import (METRICS, bootstrap_ci, curve_statistics, iqm, load, main as analysis_main,
                               run_folders, seed_groups, seed_statistics, summary)
 from pwl.app.plot import main as plot_main
+from pwl.app.report import main as report_main
 from pwl.app.run import main as run_main
 
 ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = "/usr/bin/chromium"
 
 
 def run(tmp_path, name, **eval_):
@@ -130,3 +134,64 @@ def test_curve_statistics_and_ci_figure(tmp_path):
     out = tmp_path / "ci.png"
     assert plot_main(["curves", str(tmp_path / "sw"), "--ci", "mean", "-o", str(out)]) == 0
     assert out.stat().st_size > 10_000
+
+
+class PageChecker(HTMLParser):
+    """Strict enough: every non-void element closed in order; collects src/href references."""
+
+    VOID = {"meta", "img", "br", "hr", "link", "input", "source"}
+
+    def __init__(self):
+        super().__init__()
+        self.stack, self.refs, self.tags, self.doctype = [], [], [], False
+
+    def handle_decl(self, decl):
+        self.doctype = decl.lower() == "doctype html"
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        self.refs += [v for k, v in attrs if k in ("src", "href")]
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        assert self.stack and self.stack.pop() == tag, f"unbalanced </{tag}>"
+
+
+def test_report_is_valid_html_with_every_referenced_file(tmp_path, capsys):
+    import cv2
+
+    sweep = tmp_path / "sweep"
+    for s in range(4):
+        xs = np.arange(0, 501, 100)
+        run = fake_run(sweep / str(s), s, cte=(0.01 * (s + 1), 0.02),
+                       train=pd.DataFrame({"samples": xs, "eval_return": xs * (1 + s)}))
+        (run / "frames").mkdir()
+        cv2.imwrite(str(run / "frames" / "ep000_step0005.png"), np.full((40, 60, 3), 50 * s, np.uint8))
+        (run / "episode_000.mp4").write_bytes(b"\0" * 100)
+    assert report_main([str(sweep), "--resamples", "500"]) == 0
+    page = sweep / "report.html"
+    text = page.read_text()
+    checker = PageChecker()
+    checker.feed(text)
+    checker.close()
+    assert checker.doctype and not checker.stack
+    assert checker.tags.count("table") == 2 and "video" in checker.tags
+    files = [r for r in checker.refs if not r.startswith("data:")]
+    assert files == ["0/episode_000.mp4"]  # the first run's video, relative to the page
+    assert all((page.parent / f).is_file() for f in files)
+    assert sum(r.startswith("data:image/png;base64,") for r in checker.refs) == 3  # intervals, curves, snapshot
+    st = seed_statistics(sweep, n_resamples=500)
+    iqm_cte = st.set_index("metric").loc["mean_cte_m"]
+    assert f"{iqm_cte['iqm']:.4g} [{iqm_cte['iqm_lo']:.4g}, {iqm_cte['iqm_hi']:.4g}]" in text
+    other = tmp_path / "elsewhere" / "r.html"  # a page elsewhere refers to the video relative to itself
+    assert report_main([str(sweep), "-o", str(other), "--resamples", "200"]) == 0
+    assert 'src="../sweep/0/episode_000.mp4"' in other.read_text()
+    assert report_main([str(tmp_path / "nothing")]) == 2
+    assert not (tmp_path / "nothing").exists()
+    if Path(CHROMIUM).exists():
+        shot = tmp_path / "shot.png"
+        subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
+                        "--window-size=1200,2000", page.as_uri()], check=True, capture_output=True, timeout=60)
+        img = cv2.imread(str(shot))
+        assert img is not None and img.std() > 5  # something was drawn

@@ -23,6 +23,8 @@ import pandas as pd
 import yaml
 from scipy import stats
 
+from pwl.app.errors import error_types, report
+
 # Config values that tell runs apart, as `column: (section, key)`.
 CONFIG_COLUMNS = {
     "run": ("name",),
@@ -181,6 +183,17 @@ def seed_groups(*paths: str | Path) -> dict[str, list[Path]]:
     flats = [_flat(c) for c in configs]
     keys = sorted(set().union(*flats)) if flats else []
     differing = [k for k in keys if len({f.get(k) for f in flats}) > 1]
+    # the fewest keys that tell the groups apart, keys set in every group first (controller.name
+    # rather than the controller parameters that come with it)
+    differing.sort(key=lambda k: (sum(k not in f for f in flats), k))
+    chosen: list[str] = []
+    for k in differing:
+        distinct = len({tuple(f.get(c) for c in chosen) for f in flats})
+        if len({tuple(f.get(c) for c in chosen + [k]) for f in flats}) > distinct:
+            chosen.append(k)
+        if len({tuple(f.get(c) for c in chosen) for f in flats}) == len(flats):
+            break
+    differing = chosen
     labels = {}
     for key, flat, runs in zip(groups, flats, groups.values()):
         parts = [f"{k}={json.loads(flat[k]) if k in flat else '-'}" for k in differing]
@@ -266,13 +279,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stats-csv", type=Path, help="also write the seed statistics as CSV")
     parser.add_argument("--stats-markdown", type=Path, help="also write the seed statistics as Markdown")
     parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     try:
         table = summary(load(*args.runs))
         st = seed_statistics(*args.runs, n_resamples=args.resamples)
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
+        if args.debug:
+            raise
+        return report(e)
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         if (st["runs"] > 1).any():

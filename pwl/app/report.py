@@ -1,0 +1,154 @@
+"""`python -m pwl.report results/<sweep> [-o report.html]`: one HTML page for a sweep (or any runs).
+
+The page holds the per-run summary, the seed statistics (mean and IQM with 95 % bootstrap CIs over
+the runs of each group, `pwl.app.analysis`), a figure of those intervals, the training curves with CI
+bands when the runs have a train.csv, the snapshots of the first run of each group and the first
+evaluation video. Figures and snapshots are embedded (base64 PNG); the video is a <video> element
+referring to the run's mp4 by a path relative to the page. Default output: `<first folder>/report.html`.
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import datetime
+import html
+import io
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+import pwl  # noqa: E402
+from pwl.app.analysis import format_statistics, load, run_folders, seed_groups, seed_statistics, summary  # noqa: E402
+
+CURVE_COLUMNS = ("eval_return", "eval_lap_rate", "episodic_return", "lap_rate")  # BC, then PPO train.csv
+FIGURE_METRICS = ("clean_lap_rate", "mean_cte_m", "lap_time_s", "return")
+MAX_SNAPSHOT_GROUPS = 12
+
+STYLE = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:90%}th,td{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}img{max-width:100%}
+.snaps img{max-width:32%;margin-right:1%}.note{color:#666;font-size:90%}"""
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return _img(buf.getvalue())
+
+
+def _img(data: bytes, alt: str = "figure") -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+
+
+def _table(df: pd.DataFrame) -> str:
+    return df.to_html(index=False, border=0, na_rep="", float_format=lambda v: f"{v:.4g}")
+
+
+def interval_figure(stats: pd.DataFrame) -> str:
+    """IQM (filled) and mean (open) with their 95 % CIs, one panel per metric, one row per group."""
+    metrics = [m for m in FIGURE_METRICS if m in set(stats["metric"])]
+    groups = list(dict.fromkeys(stats["group"]))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 0.5 * len(groups) + 1.6),
+                             squeeze=False, sharey=True)
+    y = np.arange(len(groups))
+    for ax, metric in zip(axes[0], metrics):
+        d = stats[stats["metric"] == metric].set_index("group").reindex(groups)
+        for name, marker, dy in (("iqm", "o", -0.12), ("mean", "s", 0.12)):
+            v = d[name].to_numpy(float)
+            err = np.abs(np.vstack([v - d[f"{name}_lo"].to_numpy(float), d[f"{name}_hi"].to_numpy(float) - v]))
+            ax.errorbar(v, y + dy, xerr=np.nan_to_num(err), fmt=marker, ms=5, capsize=3, label=name,
+                        mfc="C0" if name == "iqm" else "white", color="C0" if name == "iqm" else "C1")
+        ax.set_title(metric, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_yticks(y, [g if len(g) < 40 else g[:37] + "..." for g in groups], fontsize=8)
+    axes[0][0].invert_yaxis()
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def curves_figure(runs: list[Path]) -> str | None:
+    """Training curves (IQM over seeds + 95 % band) of the runs that have a train.csv, or None."""
+    from pwl.app.plot import plot_curves
+
+    trained = [r for r in runs if (r / "train.csv").is_file()]
+    if not trained:
+        return None
+    common = set.intersection(*(set(pd.read_csv(r / "train.csv", nrows=0).columns) for r in trained))
+    ys = [c for c in CURVE_COLUMNS if c in common][:2]
+    if not ys:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = plot_curves(trained, Path(tmp) / "curves.png", y=ys, title="training curves (IQM over seeds, 95 % CI)",
+                           ci="iqm")
+        return _img(path.read_bytes(), "training curves")
+
+
+def build(paths: list[Path], out: Path, n_resamples: int = 9999) -> str:
+    """The page's HTML for the result folders `paths` (a sweep folder stands for its runs)."""
+    runs = run_folders(*paths)
+    episodes = load(*paths)
+    table = summary(episodes)
+    stats = seed_statistics(*paths, n_resamples=n_resamples)
+    groups = seed_groups(*paths)
+    title = " ".join(p.name for p in paths)
+    parts = [f"<h1>pwl report: {html.escape(title)}</h1>",
+             f'<p class="note">{len(runs)} run(s), {len(episodes)} evaluation episode(s); {len(groups)} group(s) '
+             f"of runs differing only by seed. pwl {html.escape(pwl.__version__)}, "
+             f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC.</p>",
+             "<h2>Seed statistics</h2>",
+             '<p class="note">Per group: each run\'s mean over its episodes, then the mean and the interquartile '
+             "mean (IQM) over the runs, with 95 % percentile bootstrap confidence intervals resampling the runs "
+             "(rliable's protocol). No interval for a group of one run.</p>",
+             _table(format_statistics(stats)), interval_figure(stats) if len(stats) else "",
+             "<h2>Runs</h2>", _table(table)]
+    curves = curves_figure(runs)
+    if curves:
+        parts += ["<h2>Training curves</h2>", curves]
+    snaps = []
+    for label, members in list(groups.items())[:MAX_SNAPSHOT_GROUPS]:
+        frames = sorted((members[0] / "frames").glob("*.png"))[:3]
+        if frames:
+            snaps.append(f"<h3>{html.escape(label)}: {html.escape(members[0].name)}</h3><div class=\"snaps\">"
+                         + "".join(_img(f.read_bytes(), f.name) for f in frames) + "</div>")
+    if snaps:
+        parts += ["<h2>Snapshots</h2>"] + snaps
+    video = next((v for r in runs for v in sorted(r.glob("episode_*.mp4"))[:1]), None)
+    if video is not None:
+        rel = Path(os.path.relpath(video.resolve(), out.resolve().parent)).as_posix()
+        parts += ["<h2>First evaluation video</h2>", f"<p>{html.escape(str(video))}</p>",
+                  f'<video controls width="720" src="{html.escape(rel)}"></video>']
+    body = "\n".join(parts)
+    return (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n<title>pwl report: '
+            f"{html.escape(title)}</title>\n<style>{STYLE}</style>\n</head>\n<body>\n{body}\n</body>\n</html>\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pwl.report", description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="a sweep folder results/<sweep>, or run folders")
+    parser.add_argument("-o", "--out", type=Path, default=None, help="default: <first folder>/report.html")
+    parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
+    args = parser.parse_args(argv)
+    out = args.out or args.runs[0] / "report.html"
+    try:
+        page = build(args.runs, out, args.resamples)
+    except (FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page)
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
