@@ -1,4 +1,5 @@
 """Rendering and video: typed per-step records, views, H.264 output, frame counts, bounded memory."""
+import gc
 import math
 import shutil
 import subprocess
@@ -13,6 +14,8 @@ import yaml
 
 from envs.path_env import PathPlanningEnv
 from envs.render import CAR, Renderer
+from pwl.app.config import validate
+from pwl.app.evaluate import build_agent, evaluate
 from pwl.app.render import main as render_main
 from pwl.app.run import main as run_main
 from pwl.app.steps import StepRecorder, load_steps, pack, unpack
@@ -134,18 +137,27 @@ def test_rerender_in_follow_view_matches_live_and_gif(tmp_path):
 
 
 def _peak_mib(tmp_path, name, seconds):
+    """Peak traced memory of `evaluate` (1 episode, follow view, 640 x 360 at 30 fps), env built before."""
+    exp = validate({"name": name, "output": str(tmp_path / name),
+                    "track": {"map": str(SKIR / "skir_map.yaml"), "raceline": str(SKIR / "skir_raceline.csv")},
+                    "env": {"time_limit_s": seconds},
+                    "eval": {"episodes": 1, "video": True, "view": "follow", "max_frame": [640, 360], "fps": 30,
+                             "frames": 0, "progress_bar": False}})
+    env = PathPlanningEnv(exp.env_config())
+    agent = build_agent(exp, env)
+    gc.collect()
     tracemalloc.start()
-    run_eval(tmp_path, name, view="follow", max_frame=[640, 360], fps=30, frames=0, save_steps=False,
-             time_limit_s=seconds)
+    rows = evaluate(exp, env, agent, tmp_path / name)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
+    assert rows[0]["sim_time_s"] == pytest.approx(seconds)  # no collision, no lap: the whole time limit
     return peak / 2**20
 
 
 def test_video_memory_does_not_grow_with_episode_length(tmp_path):
     frame_mib = 640 * 360 * 3 / 2**20
     short = _peak_mib(tmp_path, "short", 1.0)
-    long = _peak_mib(tmp_path, "long", 6.0)  # 150 more frames: +100 MiB if they were held
+    long = _peak_mib(tmp_path, "long", 8.0)  # 210 more frames: +138 MiB if they were held
     assert long - short < 2 * frame_mib, (short, long)
 
 
