@@ -1,0 +1,346 @@
+"""The `lattice` agent: a sampling (Frenet-style) local planner in the policy's action space.
+
+It sees only what a policy with `env.observation: [lidar, horizon_path, ...]` sees: the lidar
+ranges and the horizon path in the car frame (no obstacle list, no pose). Per planning step:
+
+1. lidar hits -> car-frame points (beam i at -fov/2 + i fov/(n-1), `lidar_offset` ahead of the
+   rear axle); consecutive hits closer than `join_m` are joined by extra points (walls are seen
+   at grazing angles with gaps of ~1 m between beams; a box's edge and the wall behind it are not
+   joined);
+2. every point -> Frenet coordinates (s along the horizon path, l along its left normal), then
+   an occupancy grid of rows `ds` m apart in s and lateral bins `dl` m wide;
+3. candidates: quintic transitions from the car's own lateral offset and heading to each of
+   `targets` lateral offsets over each of `transitions` metres, held, and (for each of
+   `holds`) back to 0 over the same length; sampled at the H horizon stations = the action;
+4. each candidate's executed path (the controller interpolates the H offsets linearly) sweeps
+   the car's footprint (width, front/rear from the rear axle) along s; its clearance is the
+   smallest lateral gap between the swept footprint and an occupied bin over all rows, negative
+   when a point lies inside;
+5. cost = collision (clearance below `margin_m`, so a blocked corridor still ranks candidates by
+   how little they collide) + soft clearance + mean |offset| + smoothness (second differences)
+   + consistency with the previous plan shifted by one planning step; the cheapest wins.
+
+Everything is numpy over all candidates at once (~0.2-0.4 ms per step, `python -m pwl.bench`).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pydantic
+
+from pwl.core.interfaces import Agent, StrictModel
+from pwl.core.registry import register
+
+COMPONENT_SIZES = {"pose": 2}  # lidar: lidar_beams, horizon_path: 2 * horizon
+
+
+class LatticeError(ValueError):
+    """The observation does not contain what the planner needs."""
+
+
+def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
+    """{component: slice} of the observation vector, from obs_spec (`obs_slices`, or the sizes)."""
+    if "obs_slices" in obs_spec:
+        return {k: slice(int(a), int(b)) for k, (a, b) in obs_spec["obs_slices"].items()}
+    sizes = {"lidar": int(obs_spec["lidar_beams"]), "horizon_path": 2 * int(obs_spec["horizon"]), **COMPONENT_SIZES}
+    out, start = {}, 0
+    for name in obs_spec["observation"]:
+        out[name] = slice(start, start + sizes[name])
+        start += sizes[name]
+    return out
+
+
+def quintic_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hermite quintic h0 (value 1 -> 0) and h1 (slope 1 -> 0), zero curvature at both ends, u in [0, 1]."""
+    u2, u3 = u * u, u * u * u
+    h0 = 1.0 - u3 * (10.0 - 15.0 * u + 6.0 * u2)
+    h1 = u - u3 * (6.0 - 8.0 * u + 3.0 * u2)
+    return h0, h1
+
+
+def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:
+    """op (np.minimum / np.maximum) over windows of n consecutive columns (out[:, j] covers j .. j+n-1)."""
+    out, width = x, 1
+    while width < n:
+        step = min(width, n - width)
+        out = op(out[:, :-step], out[:, step:])
+        width += step
+    return out
+
+
+class LatticeParams(StrictModel):
+    """Candidate set, collision model and cost weights of the lattice planner."""
+
+    margin_m: float = pydantic.Field(0.12, ge=0, description="clearance to obstacles below this is a collision")
+    wall_margin_m: float = pydantic.Field(0.08, description="clearance to walls below this is a collision")
+    cluster_gap_m: float = pydantic.Field(0.15, gt=0, description="hits closer than this (or 3 beam spacings) are one cluster")
+    occlusion_jump_m: float = pydantic.Field(0.1, ge=0, description="an obstacle is this much nearer than its neighbours")
+    obstacle_extent_m: float = pydantic.Field(0.8, gt=0, description="clusters of hits up to this long are obstacles")
+    soft_clearance_m: float = pydantic.Field(0.3, ge=0, description="clearance to obstacles below this costs")
+    max_lateral_m: float = pydantic.Field(0.9, gt=0, description="largest lateral target (<= max_offset)")
+    targets: int = pydantic.Field(19, ge=1, description="lateral targets in [-max_lateral, max_lateral]")
+    transitions: list[float] = [0.8, 1.4, 2.2]  # m of arc length to reach a target
+    holds: list[float] = [0.5, 1.5, 1e9]  # m held at the target before returning to 0 (1e9: no return)
+    ds: float = pydantic.Field(0.1, gt=0, description="row spacing of the grid in s [m]")
+    dl: float = pydantic.Field(0.04, gt=0, description="lateral bin width of the grid [m]")
+    lateral_range_m: float = pydantic.Field(2.0, gt=0, description="|l| beyond this is ignored")
+    join_m: float = pydantic.Field(1.2, gt=0, description="join consecutive hits closer than this")
+    w_collision: float = 1000.0
+    w_clearance: float = 4.0
+    w_offset: float = 6.0
+    w_smooth: float = 20.0
+    w_consistency: float = 0.5
+    w_switch: float = 5.0  # changing the side of a pass (target sign) costs this
+
+
+@register("agent", "lattice")
+class LatticeAgent(Agent):
+    """Sampling local planner on the lidar scan and the horizon path (see the module docstring)."""
+
+    Params = LatticeParams
+
+    def __init__(self, obs_spec: dict[str, Any], action_dim: int, seed: int = 0, **params: Any):
+        super().__init__(obs_spec, action_dim, **params)
+        names = list(obs_spec.get("observation", []))
+        missing = [n for n in ("lidar", "horizon_path") if n not in names]
+        if missing:
+            raise LatticeError(f"agent lattice needs {' and '.join(missing)} in env.observation (has {names})")
+        p = self.params
+        sl = observation_slices(obs_spec)
+        self._lidar, self._path = sl["lidar"], sl["horizon_path"]
+        self.H = int(obs_spec["horizon"])
+        if self.H != self.action_dim:
+            raise LatticeError(f"horizon {self.H} != action_dim {self.action_dim}")
+        beams, fov = int(obs_spec["lidar_beams"]), math.radians(float(obs_spec["lidar_fov_deg"]))
+        angles = np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1)
+        self._cos, self._sin = np.cos(angles), np.sin(angles)
+        self._dtheta = fov / max(beams - 1, 1)
+        self._lidar_offset = float(obs_spec.get("lidar_offset", 0.0))
+        self._range = float(obs_spec["lidar_range"])
+        veh = obs_spec["vehicle"]
+        wheelbase = float(veh["lf"]) + float(veh["lr"])
+        self.rear = 0.5 * (float(veh["length"]) - wheelbase)
+        self.front = float(veh["length"]) - self.rear
+        self.half_width = 0.5 * float(veh["width"])
+        self.max_offset = float(obs_spec["max_offset"])
+        speed, hz = obs_spec.get("speed"), float(obs_spec.get("planner_hz", 10.0))
+        self._step_m = (float(speed) if speed else 2.0) / hz  # arc length driven per planning step
+        # Candidate parameters (target d, transition L, hold) flattened.
+        lat = min(p.max_lateral_m, self.max_offset)
+        d = np.linspace(-lat, lat, p.targets) if p.targets > 1 else np.zeros(1)
+        if not np.any(np.isclose(d, 0.0)):
+            d = np.append(d, 0.0)
+        D, L, Hd = np.meshgrid(d, np.asarray(p.transitions, float), np.asarray(p.holds, float), indexing="ij")
+        keep = ~((D == 0.0) & (Hd < 1e8))  # returning from 0 to 0 is the same plan
+        self._d, self._L, self._hold = D[keep], L[keep], Hd[keep]
+        # Join points between consecutive beams (fractions strictly inside each pair).
+        self._join = np.linspace(0.0, 1.0, 6)[1:-1]
+        self.n_bins = int(round(2 * p.lateral_range_m / p.dl))
+        self._window = int(math.ceil((self.front + self.rear) / p.ds)) + 1
+        self._table = np.concatenate([[-1e3], (np.arange(self.n_bins) + 0.5) * p.dl - p.lateral_range_m, [1e3]])
+        self._cache_key: tuple | None = None
+        self._cache: tuple = ()
+        self._rows: np.ndarray | None = None
+        self.prev: np.ndarray | None = None
+        self.prev_target: float | None = None
+        self.last: dict[str, Any] = {}
+
+    @property
+    def candidates(self) -> int:
+        return len(self._d)
+
+    def reset(self) -> None:
+        self.prev = None
+        self.prev_target = None
+
+    # ---------------------------------------------------------------- perception
+
+    def points(self, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lidar hits (k, 2) in the car frame with joining points along walls, and which are obstacles.
+
+        Consecutive hits closer than `join_m` form a cluster; a cluster no longer than
+        `obstacle_extent_m` is an obstacle (a box), the rest is wall. No-return beams are dropped.
+        """
+        r = np.asarray(ranges, dtype=float)
+        x = self._lidar_offset + r * self._cos
+        y = r * self._sin
+        hit = r < self._range * 0.999
+        pts = np.column_stack([x, y])
+        a, b = pts[:-1], pts[1:]
+        step = b - a
+        joined = hit[:-1] & hit[1:] & (np.einsum("ij,ij->i", step, step) < self.params.join_m ** 2)
+        # Clusters for classification use a tighter gap: a few beam spacings at that range.
+        gap = np.maximum(self.params.cluster_gap_m, 3.0 * self._dtheta * np.minimum(r[:-1], r[1:]))
+        tight = hit[:-1] & hit[1:] & (np.einsum("ij,ij->i", step, step) < gap ** 2)
+        first = np.flatnonzero(np.concatenate([[True], ~tight]))  # clusters are runs of beams
+        last = np.concatenate([first[1:] - 1, [len(r) - 1]])
+        cluster = np.repeat(np.arange(len(first)), last - first + 1)  # cluster id of every beam
+        ext = np.hypot(pts[last, 0] - pts[first, 0], pts[last, 1] - pts[first, 1])
+        # An obstacle is short and stands in front of what the beams beside it see (both neighbours
+        # farther, or no return); wall fragments seen at grazing angles have a nearer neighbour.
+        rr = np.where(hit, r, self._range)
+        jump = self.params.occlusion_jump_m
+        before = np.concatenate([[self._range], rr])[first]  # range of beam first - 1
+        after = np.concatenate([rr, [self._range]])[last + 1]
+        occludes = (before > rr[first] + jump) & (after > rr[last] + jump) & hit[first]
+        small_beam = ((ext < self.params.obstacle_extent_m) & occludes)[cluster]
+        a, b = a[joined], b[joined]
+        extra = (a[:, None, :] + self._join[None, :, None] * (b - a)[:, None, :]).reshape(-1, 2)
+        small_extra = np.repeat((small_beam[:-1] & small_beam[1:])[joined], len(self._join))
+        return np.vstack([pts[hit], extra]), np.concatenate([small_beam[hit], small_extra])
+
+    @staticmethod
+    def frenet(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, l) of points on the polyline `path` (H, 2) (ends extended), and the stations of its points."""
+        seg = np.diff(path, axis=0)
+        seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+        u = seg / seg_len[:, None]
+        S = np.concatenate([[0.0], np.cumsum(seg_len)])
+        rel = points[:, None, :] - path[None, :-1, :]  # (P, K, 2)
+        t = rel[..., 0] * u[None, :, 0] + rel[..., 1] * u[None, :, 1]
+        lo = np.zeros(len(seg_len))
+        hi = seg_len.copy()
+        lo[0], hi[-1] = -np.inf, np.inf  # extend the first segment backwards, the last forwards
+        tc = np.clip(t, lo, hi)
+        cross = u[None, :, 0] * rel[..., 1] - u[None, :, 1] * rel[..., 0]
+        d2 = (t - tc) ** 2 + cross ** 2
+        k = np.argmin(d2, axis=1)
+        idx = np.arange(len(points))
+        return S[k] + tc[idx, k], cross[idx, k], S
+
+    # ---------------------------------------------------------------- planning
+
+    def candidate_offsets(self, S: np.ndarray, e: float, slope: float) -> np.ndarray:
+        """Offsets (C, len(S)) of every candidate at stations S, starting at lateral e with de/ds = slope."""
+        P0, P1, P2 = self._basis(S)
+        return np.clip(P0 + e * P1 + slope * P2, -self.max_offset, self.max_offset)
+
+    def _basis(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates are linear in the start state: offsets = P0 + e P1 + slope P2 (cached per stations)."""
+        key = tuple(np.round(S, 2))
+        if self._cache_key != key:
+            d, L, hold = self._d[:, None], self._L[:, None], self._hold[:, None]
+            s = np.asarray(key)[None, :]
+            h0, h1 = quintic_basis(np.clip(s / L, 0.0, 1.0))
+            ramp = s <= L + hold
+            back = quintic_basis(np.clip((s - L - hold) / L, 0.0, 1.0))[0]  # 1 -> 0
+            P0 = np.where(ramp, d * (1.0 - h0), d * back)
+            P1 = np.where(ramp, h0, 0.0) + 0.0 * d
+            P2 = np.where(ramp & (s < L), L * h1, 0.0)
+            self._cache_key, self._cache = key, (P0, P1, P2, self._grid(np.asarray(key)))
+        return self._cache[:3]
+
+    def _grid(self, S: np.ndarray) -> dict[str, Any]:
+        """Rows of the occupancy grid and the linear map from the H offsets to every row's footprint."""
+        p = self.params
+        s_lo = -self.rear - p.ds
+        G = int(math.ceil((S[-1] + self.front + p.ds - s_lo) / p.ds)) + 1
+        n_win = int(round((self.front + self.rear) / p.ds)) + 1
+        k_lo = int(math.floor((s_lo - self.front) / p.ds))
+        sig = (np.arange(G + n_win) + k_lo) * p.ds  # car (rear-axle) stations covering every row
+        M = np.zeros((len(sig), len(S)))  # offsets at car stations = M @ action (linear interpolation)
+        after = sig >= 0
+        j = np.clip(np.searchsorted(S, sig[after]) - 1, 0, len(S) - 2)
+        w = np.clip((sig[after] - S[j]) / (S[j + 1] - S[j]), 0.0, 1.0)
+        rows_after = np.nonzero(after)[0]
+        M[rows_after, j] = 1 - w
+        M[rows_after, j + 1] += w
+        s_rows = s_lo + np.arange(G) * p.ds
+        first = np.floor((s_rows - self.front - sig[0]) / p.ds + 1e-9).astype(int)
+        assert np.all(np.diff(first) == 1) and first[0] >= 0  # a sliding window over the stations
+        return {"s_lo": s_lo, "G": G, "M": M, "sig": np.minimum(sig, 0.0), "before": ~after, "first": int(first[0]),
+                "n_win": n_win}
+
+    def _clearance(self, occ: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, lo: np.ndarray,
+                   hi: np.ndarray) -> np.ndarray:
+        """Lateral gap (C, G) between each candidate's swept footprint [lo, hi] and the occupied bins of each row."""
+        NB = self.n_bins
+        ar = np.arange(NB)
+        nxt = np.minimum.accumulate(np.where(occ, ar, NB)[:, ::-1], axis=1)[:, ::-1] + 1  # (+1: table index)
+        prv = np.maximum.accumulate(np.where(occ, ar, -1), axis=1) + 1
+        T = self._table
+        rows = self._rows
+        inside = nxt[rows, lo_b] <= hi_b + 1  # an occupied bin within [lo, hi]
+        gap_up = T[nxt[rows, np.minimum(hi_b + 1, NB - 1)]] - hi
+        gap_dn = lo - T[prv[rows, np.maximum(lo_b - 1, 0)]]
+        # Inside: overlap = how far the nearest point below the footprint's centre reaches above its
+        # lower edge + the same from above (a footprint squeezed into a slot overlaps a little).
+        c_b = (lo_b + hi_b) // 2
+        below = prv[rows, c_b]  # last occupied <= centre (+1)
+        above = nxt[rows, np.minimum(c_b + 1, NB - 1)]  # first occupied > centre (+1)
+        ov_dn = np.where(below >= lo_b + 1, T[below] - lo + 0.5 * self.params.dl, 0.0)
+        ov_up = np.where(above <= hi_b + 1, hi - T[above] + 0.5 * self.params.dl, 0.0)
+        return np.where(inside, -np.maximum(ov_dn + ov_up, 1e-3), np.minimum(gap_up, gap_dn))
+
+    def plan(self, ranges: np.ndarray, path: np.ndarray) -> np.ndarray:
+        """Offsets (H,) for a scan and a car-frame horizon path (H, 2)."""
+        p = self.params
+        pts, small = self.points(ranges)
+        reach = p.lateral_range_m + self.front
+        lo_xy, hi_xy = path.min(axis=0) - reach, path.max(axis=0) + reach
+        near = np.all((pts > lo_xy) & (pts < hi_xy), axis=1)
+        pts, small = pts[near], small[near]
+        s_pts, l_pts, S = self.frenet(pts, path)
+        # The car's own lateral offset and heading relative to the path at its start.
+        t0 = path[1] - path[0]
+        t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
+        e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
+        slope = float(np.clip(math.tan(-math.atan2(t0[1], t0[0])), -1.0, 1.0))  # d e / d s
+        A = self.candidate_offsets(S, e, slope)  # (C, H): the actions
+        A = np.vstack([A, np.zeros(self.H)])  # the raceline itself: its wall clearance is trusted
+        grid = self._cache[3]
+        G, NB = grid["G"], self.n_bins
+        if self._rows is None or self._rows.shape[1] != G:
+            self._rows = np.arange(G)[None, :]
+        g_idx = np.floor((s_pts - grid["s_lo"]) / p.ds + 0.5).astype(int)
+        b_idx = np.floor((l_pts + p.lateral_range_m) / p.dl).astype(int)
+        ok = (g_idx >= 0) & (g_idx < G) & (b_idx >= 0) & (b_idx < NB)
+        walls = np.zeros((G, NB), dtype=bool)
+        boxes = np.zeros((G, NB), dtype=bool)
+        walls[g_idx[ok & ~small], b_idx[ok & ~small]] = True
+        boxes[g_idx[ok & small], b_idx[ok & small]] = True
+        # Offsets at every car station (the car's own line before 0), swept over the footprint window.
+        O = A @ grid["M"].T
+        O[:, grid["before"]] += e + slope * grid["sig"][grid["before"]]
+        c0, n_win = grid["first"], grid["n_win"]
+        lo = _sliding(O, n_win, np.minimum)[:, c0:c0 + G] - self.half_width
+        hi = _sliding(O, n_win, np.maximum)[:, c0:c0 + G] + self.half_width
+        lo_b = np.clip(((lo + p.lateral_range_m) / p.dl).astype(int), 0, NB - 1)
+        hi_b = np.clip(((hi + p.lateral_range_m) / p.dl).astype(int), 0, NB - 1)
+        cost = np.zeros(len(A))
+        clear_w = clear_b = np.full(len(A), 10.0)
+        if walls.any():
+            rows_w = self._clearance(walls, lo_b, hi_b, lo, hi)
+            # Per row, never ask for more wall clearance than the raceline itself has there (it was
+            # optimised with the walls); where the raceline row is blocked (a box seen as wall), ask it all.
+            zero = rows_w[-1]
+            need = np.where(zero >= 0.0, np.minimum(p.wall_margin_m, zero - 0.01), p.margin_m)
+            cost += p.w_collision * np.maximum(need[None, :] - rows_w, 0.0).max(axis=1)
+            clear_w = rows_w.min(axis=1)
+        if boxes.any():
+            clear_b = self._clearance(boxes, lo_b, hi_b, lo, hi).min(axis=1)
+            cost += p.w_collision * np.maximum(p.margin_m - clear_b, 0.0)
+        cost += p.w_clearance * np.maximum(p.soft_clearance_m - clear_b, 0.0)
+        cost += p.w_offset * np.abs(A).mean(axis=1)
+        d2 = A[:, 2:] - 2 * A[:, 1:-1] + A[:, :-2]
+        cost += p.w_smooth * (d2 ** 2).sum(axis=1)
+        if self.prev is not None:
+            shifted = np.interp(S + self._step_m, S, self.prev)
+            cost += p.w_consistency * np.abs(A - shifted[None, :]).mean(axis=1)
+        if self.prev_target is not None and abs(self.prev_target) >= 0.15:  # keep the side to pass on
+            cost[:-1] += p.w_switch * ((self._d * self.prev_target < 0) & (np.abs(self._d) >= 0.15))
+        best = int(np.argmin(cost[:-1]))
+        self.prev_target = float(self._d[best])
+        self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
+                     "box_clearance": float(clear_b[best]), "cost": float(cost[best]), "index": best,
+                     "target": float(self._d[best]), "transition": float(self._L[best]),
+                     "hold": float(self._hold[best])}
+        return A[best].copy()
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs, dtype=float)
+        plan = self.plan(obs[self._lidar], obs[self._path].reshape(self.H, 2))
+        self.prev = plan
+        return plan

@@ -1,0 +1,119 @@
+"""The lattice planner on synthetic scans (closed-form ray casting in a straight corridor) and in the env."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.lattice import LatticeAgent, LatticeError, observation_slices
+from pwl.core import registry
+from pwl.core.interfaces import VehicleParams
+
+BEAMS, FOV, RANGE, H, LENGTH = 108, 270.0, 30.0, 10, 4.0
+HALF = 1.0  # corridor walls at y = +-HALF
+VEH = VehicleParams()
+SPEC = {"observation": ["lidar", "horizon_path"], "lidar_beams": BEAMS, "lidar_fov_deg": FOV, "lidar_range": RANGE,
+        "lidar_offset": 0.0, "horizon": H, "predict_time": 2.0, "speed": 2.0, "max_offset": 1.0, "planner_hz": 10.0,
+        "vehicle": {"lf": VEH.lf, "lr": VEH.lr, "width": VEH.width, "length": VEH.length}}
+
+
+def ray_box(angles: np.ndarray, lo: tuple[float, float], hi: tuple[float, float]) -> np.ndarray:
+    """Distance from the origin along each angle to an axis-aligned box [lo, hi] (slab method; inf: miss)."""
+    d = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (np.array(lo)[None] - 0.0) / d
+        t2 = (np.array(hi)[None] - 0.0) / d
+    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.where((tmax >= np.maximum(tmin, 0.0)) & (tmin > 0), tmin, np.inf)
+
+
+def corridor_scan(boxes: list[tuple[float, float, float, float]] = ()) -> np.ndarray:
+    """Ranges from (0, 0) heading +x in a corridor |y| < HALF with boxes (x0, y0, x1, y1)."""
+    a = np.radians(np.linspace(-FOV / 2, FOV / 2, BEAMS))
+    s = np.sin(a)
+    with np.errstate(divide="ignore"):
+        walls = np.where(s > 1e-9, HALF / s, np.where(s < -1e-9, -HALF / s, np.inf))
+    r = walls
+    for x0, y0, x1, y1 in boxes:
+        r = np.minimum(r, ray_box(a, (x0, y0), (x1, y1)))
+    return np.minimum(r, RANGE)
+
+
+def observation(scan: np.ndarray) -> np.ndarray:
+    path = np.column_stack([np.linspace(0.0, LENGTH, H), np.zeros(H)])
+    return np.concatenate([scan, path.ravel()])
+
+
+def box(cx: float, cy: float, size: float = 0.35) -> tuple[float, float, float, float]:
+    return (cx - size / 2, cy - size / 2, cx + size / 2, cy + size / 2)
+
+
+def at(plan: np.ndarray, x: float) -> float:
+    return float(np.interp(x, np.linspace(0.0, LENGTH, H), plan))
+
+
+def test_empty_corridor_gives_zero_offsets():
+    agent = LatticeAgent(SPEC, H)
+    plan = agent.act(observation(corridor_scan()))
+    assert plan.shape == (H,)
+    np.testing.assert_allclose(plan, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_box_dead_ahead_is_passed_on_the_side_with_more_room(side):
+    """A box centred 0.2 m to one side of the path, 2.5 m ahead: the room is 1.0 - 0.375 = 0.625 m on
+    the far side and 1.0 - 0.025 = 0.975 m on the near side... of the box's *edges*: the wide side is
+    the one away from the box centre. The plan must bend that way and clear the box by the margin."""
+    cy = -0.2 * side  # box offset to the right for side = +1: more room on the left
+    agent = LatticeAgent(SPEC, H)
+    plan = agent.act(observation(corridor_scan([box(2.5, cy)])))
+    edge = cy + side * 0.175  # the box edge facing the roomy side
+    o = at(plan, 2.5)
+    assert side * o > 0
+    # The car's body (half width) clears that edge by at least the margin (grid resolution 0.04 m).
+    assert side * (o - edge) - VEH.width / 2 >= agent.params.margin_m - 0.045
+    # ... and stays inside the corridor.
+    assert np.all(np.abs(plan) + VEH.width / 2 < HALF)
+    assert agent.last["box_clearance"] >= agent.params.margin_m - 0.045
+
+
+def test_blocked_corridor_gives_the_least_bad_plan():
+    """A barrier across the corridor leaves a 0.25 m slot at the left wall (narrower than the car):
+    no plan is collision-free; the least bad one heads for the slot instead of raising."""
+    agent = LatticeAgent(SPEC, H)
+    barrier = (2.4, -HALF, 2.6, HALF - 0.25)
+    plan = agent.act(observation(corridor_scan([barrier])))
+    assert np.all(np.isfinite(plan)) and plan.shape == (H,)
+    assert agent.last["clearance"] < agent.params.margin_m  # it knows the plan collides
+    assert at(plan, 2.5) > 0.4  # towards the slot
+
+
+def test_needs_lidar_and_horizon_path():
+    with pytest.raises(LatticeError, match="lidar"):
+        LatticeAgent({**SPEC, "observation": ["horizon_path", "pose"]}, H)
+
+
+def test_observation_slices_follow_the_component_order():
+    sl = observation_slices({**SPEC, "observation": ["pose", "lidar", "horizon_path"]})
+    assert sl == {"pose": slice(0, 2), "lidar": slice(2, 2 + BEAMS), "horizon_path": slice(2 + BEAMS, 2 + BEAMS + 20)}
+
+
+def test_laps_skir_with_random_boxes():
+    """Closed loop in the env (sees only lidar + horizon path): 3 random boxes, two unseen seeds."""
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
+                           "obstacles": {"layout": "random", "count": 3}})
+    agent = registry.make("agent", "lattice", obs_spec=env.obs_spec, action_dim=H)
+    for seed in (7_777_001, 7_777_002):
+        obs, _ = env.reset(seed=seed)
+        agent.reset()
+        done = False
+        while not done:
+            obs, _, term, trunc, info = env.step(agent.act(obs))
+            done = term or trunc
+        assert info["episode_stats"]["lap_completed"], seed
+        assert info["episode_stats"]["lap_time_s"] < 1.10 * 15.59
+        assert math.isfinite(info["episode_stats"]["min_clearance_m"])
