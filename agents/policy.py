@@ -36,10 +36,34 @@ def save_policy(path: str | Path, actor: Actor, obs_spec: dict, algo: str, confi
     atomic_write_bytes(path, buf.getvalue())
 
 
+_MISSING = "(not recorded)"
+
+
+def _spec_diff(saved: Any, current: Any, key: str) -> list[str]:
+    """The differing entries of two spec values, nested dicts (e.g. vehicle) entry by entry."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        return [d for k in sorted(set(saved) | set(current))
+                for d in _spec_diff(saved.get(k, _MISSING), current.get(k, _MISSING), f"{key}.{k}")]
+    if isinstance(saved, (int, float)) and isinstance(current, (int, float)) and not isinstance(saved, bool) \
+            and not isinstance(current, bool) and abs(saved - current) <= 1e-12 * max(1.0, abs(current)):
+        return []
+    return [] if saved == current else [f"{key}: trained {_show(saved)}, env {_show(current)}"]
+
+
+def _show(v: Any) -> str:
+    return v if v is _MISSING else repr(v)
+
+
 def check_obs_spec(saved: dict, current: dict, source: str = "checkpoint") -> None:
-    """Raise CheckpointError naming every entry where the two obs specs differ."""
-    keys = sorted(set(saved) | set(current))
-    diff = [f"{k}: trained {saved.get(k)!r}, env {current.get(k)!r}" for k in keys if saved.get(k) != current.get(k)]
+    """Raise CheckpointError naming every entry where the two obs specs differ.
+
+    An entry the checkpoint does not record (it predates that entry) is a difference too: the
+    policy may have been trained with another value.
+    """
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"{source}: records no observation/action spec")
+    diff = [d for k in sorted(set(saved) | set(current))
+            for d in _spec_diff(saved.get(k, _MISSING), current.get(k, _MISSING), k)]
     if diff:
         raise CheckpointError(f"{source} does not match this env's observation/action spec ({'; '.join(diff)})")
 
@@ -56,10 +80,19 @@ def load_policy(path: str | Path, obs_spec: dict | None = None) -> tuple[Actor, 
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a pwl policy checkpoint (format {FORMAT})")
     if obs_spec is not None:
-        check_obs_spec(blob["obs_spec"], obs_spec, str(path))
-    arch = blob["arch"]
-    actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
-    actor.load_state_dict(blob["actor"])
+        check_obs_spec(blob.get("obs_spec"), obs_spec, str(path))
+    try:
+        arch = blob["arch"]
+        actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
+        actor.load_state_dict(blob["actor"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: damaged policy checkpoint ({e.__class__.__name__}: "
+                              f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    if obs_spec is not None and arch["obs_dim"] != obs_spec.get("obs_dim"):
+        raise CheckpointError(f"{path}: the actor takes {arch['obs_dim']} inputs, the env gives "
+                              f"{obs_spec.get('obs_dim')}")
+    if not all(torch.isfinite(v).all() for v in actor.state_dict().values()):
+        raise CheckpointError(f"{path}: the policy's weights contain NaN or inf")
     actor.eval()
     return actor, blob
 

@@ -22,7 +22,7 @@ class LQRParams(StrictModel):
     R: list[float] = Field([1.0], description="weight on the steering feedback")
     speed_bucket: float = Field(0.1, gt=0, description="gains are cached per bucket of speed [m/s]")
     min_gain_speed: float = Field(0.5, gt=0, description="gains below this speed use it [m/s]")
-    speed: float | None = Field(2.0, description="speed command [m/s]; None = the path's v")
+    speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
     @field_validator("Q")
     @classmethod

@@ -45,13 +45,14 @@ class MPCParams(StrictModel):
     horizon: int = Field(10, ge=1, description="prediction steps N")
     dt_mpc: float = Field(0.1, gt=0, description="prediction step [s]")
     rate_hz: float = Field(10.0, gt=0, description="solves per second (command held in between)")
-    speed: float | None = Field(2.0, ge=0, description="reference speed [m/s]; None = path's v")
+    speed: float | None = Field(None, gt=0, le=100, description="reference speed [m/s]; None = the env's speed "
+                                 "(env.speed; the path's v outside an env)")
     Q: list[float] = Field([13.5, 13.5, 5.5, 13.0], description="state weights [x, y, v, theta]")
     Q_H: list[float] = Field([13.5, 13.5, 5.5, 13.0], description="terminal state weights")
     R: list[float] = Field([0.01, 1.0], description="input weights [a, delta] (from reference)")
     R_d: list[float] = Field([0.01, 10.0], description="input-rate weights [a, delta]")
     v_min: float = 0.0
-    v_max: float = 2.0
+    v_max: float | None = Field(None, le=100, description="speed bound [m/s]; None = the reference speed")
     max_accel: float | None = Field(None, gt=0, description="|a| bound; None = vehicle's")
     max_steer: float | None = Field(None, gt=0, description="|delta| bound; None = vehicle's")
     max_steer_rate: float | None = Field(None, gt=0, description="[rad/s]; None = vehicle's")
@@ -78,8 +79,9 @@ class MPCParams(StrictModel):
 
     @model_validator(mode="after")
     def _speed_range(self):
-        if not self.v_max > self.v_min:
-            raise ValueError(f"v_max ({self.v_max}) must be > v_min ({self.v_min})")
+        v_max = self.v_max if self.v_max is not None else self.speed
+        if v_max is not None and not v_max > self.v_min:
+            raise ValueError(f"v_max ({v_max}) must be > v_min ({self.v_min})")
         return self
 
 
@@ -156,11 +158,17 @@ class KinematicMPC(Controller):
         rate = p.max_steer_rate if p.max_steer_rate is not None else veh.max_steer_rate
         self.max_dsteer = rate * p.dt_mpc
         self.max_daccel = p.max_jerk * p.dt_mpc
+        # Speed bound: v_max, else the fixed reference speed, else the path's fastest v (set_path).
+        self._v_max_fixed = p.v_max if p.v_max is not None else p.speed
+        self.v_max = self._v_max_fixed if self._v_max_fixed is not None else 2.0
         # Integer substep schedule: float time accumulates rounding and skips/doubles solves.
         self.period = max(1, round(1.0 / (p.rate_hz * self.dt)))
         self.stats = {"mpc_solves": 0, "mpc_fallbacks": 0}
         self._build_qp()
         self.reset()
+
+    def cruise_speed(self, reference: float) -> float:
+        return min(super().cruise_speed(reference), self._v_max_fixed or math.inf)
 
     def reset(self) -> None:
         super().reset()
@@ -241,7 +249,7 @@ class KinematicMPC(Controller):
         self._Ax = np.asarray(vals, dtype=float)[order]
         self._dyn_slots = slot[np.asarray(dyn)]   # (N, 12)
         # OSQP scales the problem once, at setup: give it typical dynamics, not zeros.
-        typical, _ = linearized_dynamics(np.full(N, max(p.v_max, 0.1)), np.full(N, 0.5), np.zeros(N),
+        typical, _ = linearized_dynamics(np.full(N, max(self.v_max, 0.1)), np.full(N, 0.5), np.zeros(N),
                                          np.full(N, 0.2), p.dt_mpc, self.vehicle.wheelbase)
         self._Ax[self._dyn_slots] = -typical
         A = sp.csc_matrix((self._Ax.copy(), tags.indices, tags.indptr), shape=(m, n))
@@ -273,6 +281,8 @@ class KinematicMPC(Controller):
 
     def set_path(self, path: np.ndarray) -> None:
         super().set_path(path)
+        if self._v_max_fixed is None and len(self.path):
+            self.v_max = max(float(np.max(self.path[:, 2])), self.params.v_min + 1e-3)
         self._ref_path = self._prepare_path(self.path) if len(self.path) else None
 
     def _prepare_path(self, path: np.ndarray) -> dict[str, np.ndarray]:
@@ -288,7 +298,7 @@ class KinematicMPC(Controller):
         table[:-1, :2], table[-1, :2] = xy, tail
         table[:-1, V], table[-1, V] = path[:, 2], path[-1, 2]
         table[:-1, TH], table[-1, TH] = heading, heading[-1]
-        np.clip(table[:, V], self.params.v_min, self.params.v_max, out=table[:, V])
+        np.clip(table[:, V], self.params.v_min, self.v_max, out=table[:, V])
         seg = np.diff(table[:, :2], axis=0)
         seg_len = np.hypot(seg[:, 0], seg[:, 1])
         s = np.concatenate([[0.0], np.cumsum(seg_len)])
@@ -311,7 +321,7 @@ class KinematicMPC(Controller):
         rp, p = self._ref_path, self.params
         s0 = _project(rp["segments"], float(z[X]), float(z[Y]))
         if p.speed is not None:
-            v_ref = min(max(p.speed, p.v_min), p.v_max)
+            v_ref = min(max(p.speed, p.v_min), self.v_max)
             s = s0 + v_ref * self._steps
         else:
             t0 = np.interp(s0, rp["s"], rp["time"])
@@ -360,7 +370,7 @@ class KinematicMPC(Controller):
         # so a car outside [v_min, v_max] does not make the QP infeasible.
         v_ref = ref[1:, V]
         l[self._row_v:self._row_u] = np.minimum(p.v_min, z[V] + self._v_reach) - v_ref
-        u[self._row_v:self._row_u] = np.maximum(p.v_max, z[V] - self._v_reach) - v_ref
+        u[self._row_v:self._row_u] = np.maximum(self.v_max, z[V] - self._v_reach) - v_ref
         l[self._row_u:self._row_rate] = (self._u_lo - u_ref).ravel()
         u[self._row_u:self._row_rate] = (-self._u_lo - u_ref).ravel()
         l[self._row_rate:self._row_prev] = (self._rate_lo - du_ref).ravel()
@@ -409,5 +419,5 @@ class KinematicMPC(Controller):
         self.debug["reference_path"] = ref[:, :2]
         a0, steer = float(self.plan_u[0, A_]), float(self.plan_u[0, D_])
         steer = min(max(steer, -self.max_steer), self.max_steer)
-        speed = min(max(float(z[V]) + a0 * self.params.dt_mpc, self.params.v_min), self.params.v_max)
+        speed = min(max(float(z[V]) + a0 * self.params.dt_mpc, self.params.v_min), self.v_max)
         return steer, speed

@@ -37,11 +37,11 @@ class ObstaclesConfig(StrictModel):
 
     layout: str = "none"
     file: Optional[Path] = None  # default: obstacles.yaml next to the track's map
-    count: int = pydantic.Field(0, ge=0)
-    size: float = pydantic.Field(0.35, gt=0)
-    min_spacing_m: float = pydantic.Field(3.0, gt=0)
-    start_clearance_m: float = pydantic.Field(2.0, ge=0)
-    lateral_jitter_m: float = pydantic.Field(0.0, ge=0)
+    count: int = pydantic.Field(0, ge=0, le=1000)
+    size: float = pydantic.Field(0.35, gt=0, le=10)
+    min_spacing_m: float = pydantic.Field(3.0, gt=0, le=1000)
+    start_clearance_m: float = pydantic.Field(2.0, ge=0, le=1000)
+    lateral_jitter_m: float = pydantic.Field(0.0, ge=0, le=10)
 
     @pydantic.model_validator(mode="after")
     def _count_for_random(self):
@@ -64,15 +64,15 @@ class VehicleConfig(StrictModel):
     """The car (pwl.core.interfaces.VehicleParams): used by the model, the controllers, the collision
     footprint, the raceline's clearance and the track checks."""
 
-    lf: float = pydantic.Field(VehicleParams.lf, gt=0)
-    lr: float = pydantic.Field(VehicleParams.lr, gt=0)
-    width: float = pydantic.Field(VehicleParams.width, gt=0)
-    length: float = pydantic.Field(VehicleParams.length, gt=0)
+    lf: float = pydantic.Field(VehicleParams.lf, gt=0, le=10)
+    lr: float = pydantic.Field(VehicleParams.lr, gt=0, le=10)
+    width: float = pydantic.Field(VehicleParams.width, gt=0, le=10)
+    length: float = pydantic.Field(VehicleParams.length, gt=0, le=20)
     max_steer: float = pydantic.Field(VehicleParams.max_steer, gt=0, lt=1.5)
-    max_steer_rate: float = pydantic.Field(VehicleParams.max_steer_rate, gt=0)
-    max_accel: float = pydantic.Field(VehicleParams.max_accel, gt=0)
-    v_min: float = pydantic.Field(VehicleParams.v_min, le=0)
-    v_max: float = pydantic.Field(VehicleParams.v_max, gt=0)
+    max_steer_rate: float = pydantic.Field(VehicleParams.max_steer_rate, gt=0, le=100)
+    max_accel: float = pydantic.Field(VehicleParams.max_accel, gt=0, le=100)
+    v_min: float = pydantic.Field(VehicleParams.v_min, ge=-100, le=0)
+    v_max: float = pydantic.Field(VehicleParams.v_max, gt=0, le=100)
 
     @pydantic.model_validator(mode="after")
     def _fits(self):
@@ -84,19 +84,19 @@ class VehicleConfig(StrictModel):
 class EnvConfig(StrictModel):
     """Planning loop, sensors, action bounds and episode limits."""
 
-    planner_hz: float = pydantic.Field(10.0, gt=0)
-    dt: float = pydantic.Field(0.01, gt=0)
-    horizon: int = pydantic.Field(10, ge=2)
-    predict_time: float = pydantic.Field(1.0, gt=0)
-    speed: Optional[float] = pydantic.Field(2.0, gt=0)  # None: the raceline's vx
-    lidar_beams: int = pydantic.Field(108, ge=1)
+    planner_hz: float = pydantic.Field(10.0, gt=0, le=1000)
+    dt: float = pydantic.Field(0.01, ge=1e-4, le=1)
+    horizon: int = pydantic.Field(10, ge=2, le=1000)
+    predict_time: float = pydantic.Field(1.0, gt=0, le=100)
+    speed: Optional[float] = pydantic.Field(2.0, gt=0, le=100)  # the reference speed; None: the raceline's vx
+    lidar_beams: int = pydantic.Field(108, ge=1, le=10_000)
     lidar_fov_deg: float = pydantic.Field(270.0, gt=0, le=360)
-    lidar_range: float = pydantic.Field(30.0, gt=0)
-    lidar_offset: float = 0.0  # m ahead of the rear axle
-    max_offset: float = pydantic.Field(1.0, gt=0)
-    laps: int = pydantic.Field(1, ge=1)
-    time_limit_s: Optional[float] = pydantic.Field(None, gt=0)  # None: 2x the nominal lap time + 10 s
-    start_speed: float = pydantic.Field(0.0, ge=0)
+    lidar_range: float = pydantic.Field(30.0, gt=0, le=1000)
+    lidar_offset: float = pydantic.Field(0.0, ge=-20, le=20)  # m ahead of the rear axle
+    max_offset: float = pydantic.Field(1.0, gt=0, le=10)
+    laps: int = pydantic.Field(1, ge=1, le=1000)
+    time_limit_s: Optional[float] = pydantic.Field(None, gt=0, le=1e6)  # None: 2x the nominal lap time + 10 s
+    start_speed: float = pydantic.Field(0.0, ge=0, le=100)
     random_start: bool = True
     observation: list[ObservationPart] = ["lidar", "horizon_path", "pose"]
     reward: RewardConfig = RewardConfig()
@@ -107,8 +107,13 @@ class EnvConfig(StrictModel):
         n = 1.0 / (self.planner_hz * self.dt)
         if abs(n - round(n)) > 1e-6 or round(n) < 1:
             raise ValueError(f"1 / (planner_hz * dt) must be a whole number of substeps, got {n:g}")
+        if round(n) > 10_000:
+            raise ValueError(f"1 / (planner_hz * dt) = {n:g} substeps per planning step; at most 10000")
         if not self.observation:
             raise ValueError("observation needs at least one component")
+        for key in ("speed", "start_speed"):
+            if (getattr(self, key) or 0.0) > self.vehicle.v_max:
+                raise ValueError(f"{key} {getattr(self, key)} exceeds vehicle.v_max {self.vehicle.v_max}")
         return self
 
     @property

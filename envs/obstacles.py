@@ -23,18 +23,43 @@ def load_layouts(path: str | Path) -> tuple[dict[str, np.ndarray], tuple[float, 
     path = Path(path)
     if not path.is_file():
         raise TrackError(f"obstacle file not found: {path}")
-    data = yaml.safe_load(path.read_text()) or {}
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise TrackError(f"{path}: cannot read ({e.__class__.__name__})") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise TrackError(f"{path}:{where} not valid YAML ({e.__class__.__name__})") from None
     if not isinstance(data, dict) or not isinstance(data.get("layouts"), dict):
         raise TrackError(f"{path}: expected a mapping with 'layouts: {{name: [[x, y], ...]}}'")
-    size = data.get("size", [0.35, 0.35])
-    size = (float(size), float(size)) if np.isscalar(size) else (float(size[0]), float(size[1]))
+    unknown = set(data) - {"size", "layouts"}
+    if unknown:
+        raise TrackError(f"{path}: unknown key {sorted(map(str, unknown))[0]!r}; allowed: size, layouts")
+    size = _box_size(path, data.get("size", [0.35, 0.35]))
     layouts = {}
     for name, pts in data["layouts"].items():
-        arr = np.asarray(pts if pts else np.zeros((0, 2)), dtype=float).reshape(-1, 2)
-        if not np.all(np.isfinite(arr)):
-            raise TrackError(f"{path}: layout {name!r} has non-finite positions")
-        layouts[str(name)] = arr
+        if name in ("none", "random") or not isinstance(name, str) or not name:
+            raise TrackError(f"{path}: layouts: {name!r} is not a usable layout name (reserved or not text)")
+        pts = [] if pts is None else pts
+        ok = isinstance(pts, list) and all(
+            isinstance(p, list) and len(p) == 2 and all(_is_real(v) for v in p) for p in pts)
+        if not ok:
+            raise TrackError(f"{path}: layouts.{name}: expected a list of [x, y] box centres (finite numbers)")
+        layouts[name] = np.asarray(pts, dtype=float).reshape(-1, 2)
     return layouts, size
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _box_size(path: Path, size) -> tuple[float, float]:
+    """`size: s` or `size: [w, h]`: finite, > 0 and at most 10 m."""
+    sides = [size] if not isinstance(size, list) else size
+    if len(sides) not in (1, 2) or not all(_is_real(v) and 0 < v <= 10 for v in sides):
+        raise TrackError(f"{path}: size: expected s or [w, h] in metres, each in (0, 10], got {size!r}")
+    return (float(sides[0]), float(sides[-1]))
 
 
 def random_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start_s: float,

@@ -114,10 +114,23 @@ class World:
     # ---------------------------------------------------------------- obstacles
 
     def set_obstacles(self, centres: np.ndarray, size=(0.35, 0.35)) -> None:
-        """Replace the box obstacles by axis-aligned boxes of `size` at `centres` (k, 2)."""
+        """Replace the box obstacles by axis-aligned boxes of `size` at `centres` (k, 2).
+
+        The same layout again (a fixed layout every reset) keeps its shapes; replaced shapes are
+        removed from the space *and* detached from the static body, which otherwise keeps every
+        shape ever attached to it (+46 MiB over 10,000 resets).
+        """
+        centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+        size = (float(size[0]), float(size[1]))
+        if size == self.obstacle_size and np.array_equal(centres, self.obstacles) and \
+                len(self.obstacle_shapes) == len(centres):
+            return
         if self.obstacle_shapes:
             self.space.remove(*self.obstacle_shapes)
-        self.obstacles = np.asarray(centres, dtype=float).reshape(-1, 2)
+            for shape in self.obstacle_shapes:
+                shape.body = None
+        self.obstacles = centres
+        self._obstacle_xy = [tuple(map(float, c)) for c in self.obstacles]
         self.obstacle_size = (float(size[0]), float(size[1]))
         hx, hy = self.obstacle_size[0] / 2, self.obstacle_size[1] / 2
         self.obstacle_shapes = []

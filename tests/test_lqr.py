@@ -58,7 +58,7 @@ def test_gains_are_cached_per_speed_bucket(dlqr_calls):
     assert len(dlqr_calls) == 4
     assert gains[0] == gains[1] == gains[8] and gains[5] == gains[6] == gains[7]
 
-    lap_lqr = LQR()
+    lap_lqr = LQR(speed=2.0)  # a fixed speed (the default follows the path's v outside an env)
     speeds_seen = []
     real_control = lap_lqr.control
     lap_lqr.control = lambda s: speeds_seen.append(abs(s[2])) or real_control(s)

@@ -137,7 +137,7 @@ def test_qp_solution_matches_an_independent_condensed_solve(name):
     mpc.set_path(path)
     mpc.control(z0)
     assert mpc.stats == {"mpc_solves": 1, "mpc_fallbacks": 0}
-    z_exp, u_exp = reference_solve(z0, ref, u_ref, {**mpc.params.model_dump()}, mpc.max_steer,
+    z_exp, u_exp = reference_solve(z0, ref, u_ref, {**mpc.params.model_dump(), "v_max": mpc.v_max}, mpc.max_steer,
                                    mpc.max_dsteer, mpc.max_accel, mpc.max_daccel)
     np.testing.assert_allclose(mpc.plan_u, u_exp, atol=1e-4)
     np.testing.assert_allclose(mpc.plan_z, z_exp, atol=1e-4)
@@ -154,7 +154,7 @@ def test_explicit_zero_entries_keep_the_sparsity_pattern():
         mpc.set_path(path)
         mpc.control(z0)
         ref, u_ref = straight_reference(z0, heading, 5, mpc.params.dt_mpc)
-        p = mpc.params.model_dump()
+        p = {**mpc.params.model_dump(), "v_max": mpc.v_max}
         z_exp, u_exp = reference_solve(z0, ref, u_ref, p, mpc.max_steer, mpc.max_dsteer,
                                        mpc.max_accel, mpc.max_daccel)
         np.testing.assert_allclose(mpc.plan_u, u_exp, atol=1e-4)

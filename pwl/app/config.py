@@ -23,6 +23,12 @@ class ConfigError(ValueError):
     """An experiment file is invalid; the message is one line naming the key and what is allowed."""
 
 
+MAX_EPISODES = 1_000_000  # eval.episodes cap (an absurd count is a typo, not an experiment)
+MAX_VARIANTS = 1000  # sweep size cap
+SEED_LIMIT = 2**31  # every seed a run uses stays below it
+MAX_NAME = 120  # characters of `name` (it becomes a folder name, sweep labels are appended)
+
+
 class ExperimentTrack(TrackConfig):
     """`raceline: optimize` computes a minimum-curvature raceline from the centerline (cached)."""
 
@@ -53,14 +59,14 @@ FrameSide = Annotated[int, pydantic.Field(ge=64, le=8192)]
 class EvalConfig(StrictModel):
     """Evaluation episodes and what they write."""
 
-    episodes: int = pydantic.Field(5, ge=1)
-    seed: Optional[int] = None  # default: experiment seed + 1_000_000 (never a training seed)
+    episodes: int = pydantic.Field(5, ge=1, le=MAX_EPISODES)
+    seed: Optional[int] = pydantic.Field(None, ge=0)  # default: experiment seed + 1_000_000 (never a training seed)
     deterministic: bool = True
     save_steps: bool = False
     video: bool = True
-    video_episodes: int = pydantic.Field(1, ge=0)
-    frames: int = pydantic.Field(3, ge=0)  # PNG snapshots of the first video episode
-    ppm: float = pydantic.Field(30.0, gt=0)  # render scale, pixels per metre (follow view; full view may shrink)
+    video_episodes: int = pydantic.Field(1, ge=0, le=1000)
+    frames: int = pydantic.Field(3, ge=0, le=1000)  # PNG snapshots of the first video episode
+    ppm: float = pydantic.Field(30.0, gt=0, le=1000)  # render scale, pixels per metre (follow view; full view may shrink)
     # full: whole track (fit into max_frame); follow: car-centred, north-up window + overview inset;
     # null: full if the whole track fits max_frame at >= 15 px/m, else follow (envs/render.py)
     view: Optional[Literal["full", "follow"]] = None
@@ -73,7 +79,7 @@ class Experiment(StrictModel):
     """A whole experiment: what to simulate, which stages to run, where to write."""
 
     name: str
-    seed: int = 0
+    seed: int = pydantic.Field(0, ge=0, lt=SEED_LIMIT - 2 * MAX_EPISODES)  # room for eval/BC seed offsets
     stages: list[str] = ["eval"]
     track: ExperimentTrack = pydantic.Field(default_factory=ExperimentTrack)
     obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
@@ -87,9 +93,18 @@ class Experiment(StrictModel):
     @pydantic.field_validator("name")
     @classmethod
     def _name(cls, v: str) -> str:
-        if not v or "/" in v or v.startswith("."):
-            raise ValueError("name must be a plain folder name (no '/')")
+        if not v or "/" in v or "\\" in v or v.startswith(".") or not v.isprintable():
+            raise ValueError("name must be a plain folder name (no '/', not starting with '.', printable)")
+        if len(v) > MAX_NAME:
+            raise ValueError(f"name is {len(v)} characters long; at most {MAX_NAME}")
         return v
+
+    @pydantic.model_validator(mode="after")
+    def _eval_seeds(self):
+        seed0 = self.eval.seed if self.eval.seed is not None else self.seed + 1_000_000
+        if seed0 + self.eval.episodes > SEED_LIMIT:
+            raise ValueError(f"eval.seed: seeds {seed0}..{seed0 + self.eval.episodes - 1} must stay below 2**31")
+        return self
 
     @pydantic.model_validator(mode="after")
     def _stages(self):
@@ -183,14 +198,23 @@ def load_experiments(path: str | Path, overrides: list[str] | None = None) -> li
     if not isinstance(sweep, dict) or not sweep or not all(isinstance(v, list) and v for v in sweep.values()):
         raise ConfigError(f"{path}: sweep must map dotted keys to non-empty lists of values")
     import itertools
+    import math
+    import re
 
+    n_variants = math.prod(len(v) for v in sweep.values())
+    if n_variants > MAX_VARIANTS:
+        raise ConfigError(f"{path}: sweep has {n_variants} variants; at most {MAX_VARIANTS}")
+    for key in ("name", "output"):
+        if data.get(key) is not None and not isinstance(data[key], str):
+            raise ConfigError(f"{path}: {key}: expected a string, got {data[key]!r}")
     base_out = Path(data.get("output") or Path("results") / data["name"])
     exps = []
     for combo in itertools.product(*sweep.values()):
         variant = copy.deepcopy(data)
         for key, value in zip(sweep, combo):
             apply_override(variant, f"{key}={yaml.safe_dump(value, default_flow_style=True).strip()}")
-        label = "_".join(str(v) for v in combo)
+        # A value becomes part of a folder name: keep it to safe characters.
+        label = re.sub(r"[^\w.+-]", "_", "_".join(str(v) for v in combo)).lstrip(".") or "_"
         variant["output"] = str(base_out / label)
         variant["name"] = f"{data['name']}-{label}"
         exps.append(validate(variant, source=f"{path} (sweep {label})"))
@@ -203,12 +227,14 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
         raise ConfigError(f"experiment file not found: {path}")
     try:
         data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read ({e.__class__.__name__})") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}:{where} not valid YAML") from None
     if data is None:
-        data = {}
+        raise ConfigError(f"{path}: the file is empty (an experiment needs at least one section, e.g. eval)")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of sections")
     data = copy.deepcopy(data)

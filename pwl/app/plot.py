@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from envs.world import box_corners  # noqa: E402
+from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.app.steps import load_steps, open_run  # noqa: E402
 
 X_DEFAULTS = ("samples", "global_step")
@@ -136,15 +137,17 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("-o", "--out", type=Path, default=None)
     s.add_argument("--steps", type=int, nargs="*", default=None)
     s.add_argument("--episode", type=int, default=0)
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     try:
         if args.cmd == "curves":
             path = plot_curves(args.runs, args.out, args.x, args.y, args.title, args.ci)
         else:
             path = plot_snapshots(args.run, args.out or args.run / "snapshots.png", args.steps, args.episode)
-    except (FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
+        if args.debug:
+            raise
+        return report(e)
     print(path)
     return 0
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from envs.render import VIEWS, Renderer
+from pwl.app.errors import error_types, report
 from pwl.app.steps import load_steps, open_run
 from pwl.app.video import EpisodeVideo, VideoWriter, draw_snapshots, write_gif
 
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gif", action="store_true", help="animated GIFs instead of mp4s")
     parser.add_argument("--clip", type=float, nargs=2, metavar=("START", "END"), default=None,
                         help="simulated seconds to keep (with --gif)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     fps = None if args.fps == 0 else args.fps
     try:
@@ -104,9 +106,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--max-frame must be at least 64 64, got {args.max_frame}")
         paths = render_run(args.run, args.out, args.ppm, args.view, fps, args.max_frame, args.episodes, args.gif,
                            args.clip)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
+        if args.debug:
+            raise
+        return report(e)
     for p in paths:
         print(p)
     return 0

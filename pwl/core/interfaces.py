@@ -6,6 +6,8 @@ A controller is handed a path and a vehicle state; it does not know the env. The
 from __future__ import annotations
 
 import abc
+import types
+import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -37,10 +39,44 @@ class VehicleParams:
         return 0.5 * (self.length - self.wheelbase)
 
 
-class StrictModel(pydantic.BaseModel):
-    """Base for every config model: unknown keys are errors, values are validated on assignment."""
+def _scalar_kinds(annotation: Any) -> set[str]:
+    """What an annotation accepts among {"bool", "number"}; "items:<kind>" for list/tuple items."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _scalar_kinds(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        return set().union(*(_scalar_kinds(a) for a in typing.get_args(annotation)))
+    if origin in (list, tuple):
+        return {f"items:{k}" for a in typing.get_args(annotation) for k in _scalar_kinds(a) if ":" not in k}
+    return {"bool"} if annotation is bool else ({"number"} if annotation in (int, float) else set())
 
-    model_config = pydantic.ConfigDict(extra="forbid", validate_assignment=True)
+
+def _check_scalar(value: Any, kinds: set[str]) -> None:
+    if isinstance(value, bool) and "number" in kinds and "bool" not in kinds:
+        raise ValueError(f"must be a number, got {value!r}")
+    if "bool" in kinds and "number" not in kinds and value is not None and not isinstance(value, bool):
+        raise ValueError(f"must be true or false, got {value!r}")
+
+
+class StrictModel(pydantic.BaseModel):
+    """Base for every config model: unknown keys are errors, values are validated on assignment.
+
+    Numbers must be finite (no .inf / .nan), a number is never a boolean (`laps: true` is an
+    error, not 1) and a boolean is only true/false (not 1 or "yes").
+    """
+
+    model_config = pydantic.ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @pydantic.field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_coercion(cls, value: Any, info: pydantic.ValidationInfo) -> Any:
+        kinds = _scalar_kinds(cls.model_fields[info.field_name].annotation)
+        _check_scalar(value, kinds)
+        items = {k.split(":", 1)[1] for k in kinds if k.startswith("items:")}
+        if items and isinstance(value, (list, tuple)):
+            for item in value:
+                _check_scalar(item, items)
+        return value
 
 
 class Controller(abc.ABC):
@@ -76,6 +112,11 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def control(self, state: np.ndarray) -> tuple[float, float]:
         """(steering angle [rad], speed [m/s]) for state [x, y, v, theta]; once per substep."""
+
+    def cruise_speed(self, reference: float) -> float:
+        """The speed driven on a path whose speed is `reference`: `params.speed` if set, else it."""
+        speed = getattr(self.params, "speed", None)
+        return float(reference if speed is None else speed)
 
 
 class Agent(abc.ABC):

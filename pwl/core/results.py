@@ -1,10 +1,14 @@
-"""Result files: CSV rows flushed one at a time (a crash keeps what was written), atomic writes."""
+"""Result files: CSV rows flushed one at a time (a crash keeps what was written), atomic writes,
+and the lock that keeps one run per folder."""
 from __future__ import annotations
 
 import csv
+import fcntl
 import math
 import os
-import tempfile
+import secrets
+import socket
+import time
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -58,18 +62,126 @@ class CsvLog:
         self.close()
 
 
+TMP_SUFFIX = ".tmp"  # temporary files of atomic writes: .<name>.<pid>.<random>.tmp
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, then rename (never a half-written file)."""
+    """Write to a temporary file in the same folder, then rename (never a half-written file).
+
+    The file is created with mode 0666 minus the umask (like open(); mkstemp's 0600 is not), and
+    the temporary file is removed if anything fails; one left by a killed process is removed by
+    `clean_temp_files` when the next run takes the folder.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}{TMP_SUFFIX}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def clean_temp_files(folder: str | Path) -> list[Path]:
+    """Remove the temporary files of atomic writes interrupted by a kill (call while holding the lock)."""
+    removed = []
+    for p in Path(folder).rglob(f".*{TMP_SUFFIX}"):
+        if p.is_file() and len(p.name.split(".")) >= 5:  # .<name>.<pid>.<random>.tmp
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+class FolderLockedError(RuntimeError):
+    """Another live process writes into this folder; the message names it."""
+
+
+class RunLock:
+    """An exclusive lock on a run folder: `<folder>/.lock` held with flock while the run writes.
+
+    The file records pid, host and start time. The kernel drops a flock when its process dies,
+    so a lock left by a killed run is free again: the next run takes it over (and says so).
+    """
+
+    NAME = ".lock"
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.path = self.folder / self.NAME
+        self._fd: int | None = None
+        self.previous: str = ""  # what a stale lock file said (empty if there was none)
+
+    @staticmethod
+    def holder(folder: str | Path) -> str | None:
+        """Who holds the lock on `folder` right now (None if nobody does); creates nothing."""
+        path = Path(folder) / RunLock.NAME
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return _describe_holder(os.read(fd, 4096))
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return None
+        finally:
+            os.close(fd)
+
+    def acquire(self) -> "RunLock":
+        """Create the folder if needed and lock it; FolderLockedError if a live process holds it."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for _ in range(10):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                text = os.read(fd, 4096)
+                os.close(fd)
+                raise FolderLockedError(f"{self.folder} is in use by {_describe_holder(text)}; "
+                                        "wait for it or choose another output") from None
+            # The file may have been replaced between open and flock (a run releasing it): retry.
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        else:  # pragma: no cover
+            raise FolderLockedError(f"{self.folder}: cannot take the lock (it keeps changing)")
+        self.previous = os.read(fd, 4096).decode(errors="replace").strip()
+        info = f"pid {os.getpid()} host {socket.gethostname()} started {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n"
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, info.encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)  # before unlocking: a waiting run then retries on a new file
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _describe_holder(text: bytes) -> str:
+    line = text.decode(errors="replace").strip()
+    return line if line else "another process (no details recorded yet)"
 
 
 def write_yaml(path: str | Path, data: dict) -> None:

@@ -74,32 +74,56 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
         raise TrackError(f"map file not found: {yaml_path}")
     try:
         meta = yaml.safe_load(yaml_path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise TrackError(f"{yaml_path}: cannot read ({e.__class__.__name__})") from None
     except yaml.YAMLError as e:
-        raise TrackError(f"{yaml_path}: not valid YAML ({e.__class__.__name__})") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise TrackError(f"{yaml_path}:{where} not valid YAML ({e.__class__.__name__})") from None
     if not isinstance(meta, dict):
         raise TrackError(f"{yaml_path}: expected a ROS map_server yaml mapping")
     for key in ("image", "resolution", "origin"):
         if key not in meta:
             raise TrackError(f"{yaml_path}: missing key {key!r} (ROS map_server format)")
-    resolution = float(meta["resolution"])
-    if not resolution > 0:
-        raise TrackError(f"{yaml_path}: resolution must be > 0, got {meta['resolution']}")
-    origin = [float(v) for v in meta["origin"]] + [0.0] * 3
+    resolution = _map_number(yaml_path, meta, "resolution")
+    if not 0 < resolution <= 100:
+        raise TrackError(f"{yaml_path}: resolution: must be in (0, 100] metres per pixel, got {meta['resolution']!r}")
+    raw_origin = meta["origin"]
+    if not isinstance(raw_origin, list) or len(raw_origin) not in (2, 3):
+        raise TrackError(f"{yaml_path}: origin: expected [x, y, yaw], got {raw_origin!r}")
+    origin = [_map_number(yaml_path, {"origin": v}, "origin") for v in raw_origin] + [0.0]
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1) or isinstance(negate, float):
+        raise TrackError(f"{yaml_path}: negate: expected 0 or 1, got {negate!r}")
+    thresh = {k: _map_number(yaml_path, meta, k) for k in ("occupied_thresh", "free_thresh") if k in meta}
+    if not all(0.0 <= v <= 1.0 for v in thresh.values()):
+        raise TrackError(f"{yaml_path}: occupied_thresh / free_thresh: must be in [0, 1], got {thresh}")
+    if not isinstance(meta["image"], str) or not meta["image"].strip():
+        raise TrackError(f"{yaml_path}: image: expected a file name, got {meta['image']!r}")
     image_path = Path(meta["image"])
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path
+    if not image_path.is_file():
+        raise TrackError(f"{yaml_path}: image: cannot read map image {image_path} (file not found)")
     img = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise TrackError(f"{yaml_path}: cannot read map image {image_path}")
+    if img is None or img.size == 0:
+        raise TrackError(f"{yaml_path}: image: cannot read map image {image_path} (not an image)")
     if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
         img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
     img = img.astype(float)
     if img.max() > 255:  # 16-bit images
         img = img / 257.0
-    negate = int(meta.get("negate", 0))
     occ_prob = img / 255.0 if negate else (255.0 - img) / 255.0
-    occupied = occ_prob > float(meta.get("occupied_thresh", 0.65))
+    occupied = occ_prob > thresh.get("occupied_thresh", 0.65)
     return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
+
+
+def _map_number(yaml_path: Path, meta: dict, key: str) -> float:
+    """meta[key] as a finite float, else a TrackError naming the file and the key."""
+    v = meta[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise TrackError(f"{yaml_path}: {key}: expected a finite number, got {v!r}")
+    return float(v)
 
 
 def wall_polygons(occ: OccupancyMap, tolerance_px: float = 1.0) -> list[np.ndarray]:

@@ -1,0 +1,100 @@
+"""What `pwl.run` checks before anything is written (`prepare`), beyond the schema of config.py.
+
+- the output folder: a creatable, writable folder (names within the file system's limits), not
+  locked by a live run (pwl.core.results.RunLock);
+- the env: built once (track, map yaml, obstacle files, controller), reset once at the first eval
+  seed (a random layout is drawn, a start pose clear of the obstacles found) and stepped once;
+- every checkpoint the run will load (`agent.checkpoint` for eval, `agent.init` for ppo,
+  `train.bc.dataset`): readable, and recorded with this env's observation/action spec.
+"""
+from __future__ import annotations
+
+import errno
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pwl.app.config import ConfigError, Experiment
+from pwl.core import registry
+from pwl.core.results import FolderLockedError, RunLock
+
+
+def check_output(out_dir: Path) -> None:
+    """ConfigError unless `out_dir` can be created and written; FolderLockedError if a run holds it."""
+    out = Path(os.path.abspath(out_dir))
+    if len(os.fsencode(out)) > 3800:  # PATH_MAX is 4096; files inside need room too
+        raise ConfigError(f"output: the path is {len(os.fsencode(out))} bytes long; at most 3800")
+    existing = out
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"output: {existing} is a file, not a folder")
+    try:
+        name_max = os.pathconf(existing, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in out.parts:
+        if len(os.fsencode(part)) > name_max - 40:  # room for ".<name>.<pid>.<random>.tmp"
+            raise ConfigError(f"output: folder name {part[:40]!r}... is {len(os.fsencode(part))} bytes; "
+                              f"at most {name_max - 40}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"output: cannot write into {existing} "
+                          f"({os.strerror(errno.EACCES).lower()}; choose another output)")
+    if existing == out:
+        holder = RunLock.holder(out)
+        if holder is not None:
+            raise FolderLockedError(f"{out} is in use by {holder}; wait for it or choose another output")
+
+
+def first_eval_seed(exp: Experiment) -> int:
+    return exp.eval.seed if exp.eval.seed is not None else exp.seed + 1_000_000
+
+
+def check_env(exp: Experiment, ctx) -> None:
+    """Build, reset and step the env once; then check the checkpoints the run will load against it."""
+    env = ctx.make_env(exp)
+    try:
+        obs, _ = env.reset(seed=first_eval_seed(exp))
+        obs, reward, *_ = env.step(np.zeros(env.action_space.shape))
+        if not (np.all(np.isfinite(obs)) and math.isfinite(reward)):
+            raise ConfigError("the env gives non-finite observations or rewards with these settings")
+        check_checkpoints(exp, env)
+    finally:
+        env.close()
+
+
+def check_checkpoints(exp: Experiment, env) -> None:
+    """Load every policy/dataset the stages will read and compare its spec with `env`'s."""
+    produced: set[str] = set()
+    spec = env.obs_spec
+    for stage in exp.stages:
+        if stage == "eval" and "checkpoint" not in produced and exp.agent.checkpoint is not None \
+                and getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False):
+            _load_policy(exp.agent.checkpoint, spec, "agent.checkpoint")
+        if stage == "ppo" and exp.agent.init is not None:
+            _load_policy(exp.agent.init, spec, "agent.init")
+        if stage == "bc":
+            dataset = exp.stage_params("bc").get("dataset")
+            if dataset is not None and "dataset" not in produced:
+                from agents.bc import dataset_meta, load_dataset
+                from agents.policy import CheckpointError
+
+                try:
+                    load_dataset(Path(dataset), expect=dataset_meta(exp, env))
+                except (OSError, ValueError, KeyError, EOFError) as e:
+                    if isinstance(e, CheckpointError):
+                        raise CheckpointError(f"train.bc.dataset: {e}") from None
+                    raise CheckpointError(f"train.bc.dataset: {dataset}: not a readable dataset "
+                                          f"({e.__class__.__name__})") from None
+        produced |= set(getattr(registry.get("stage", stage), "produces", ()))
+
+
+def _load_policy(path: Path, spec: dict, key: str) -> None:
+    from agents.policy import CheckpointError, load_policy
+
+    try:
+        load_policy(path, spec)
+    except CheckpointError as e:
+        raise CheckpointError(f"{key}: {e}") from None

@@ -1,0 +1,359 @@
+"""A corpus of bad inputs: each one is exit 2, one short line on stderr, no traceback, nothing written.
+
+Classes: non-finite numbers, booleans for numbers, out-of-range values, bad obstacle files, bad map
+yamls, infeasible random layouts, bad checkpoints (unreadable, damaged, another spec), a locked or
+unusable output folder. Plus what a run leaves behind: lock, temp files, file modes.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from agents.networks import Actor
+from agents.policy import save_policy
+from pwl.app.run import main
+from pwl.core.results import RunLock, atomic_write_bytes
+
+ROOT = Path(__file__).resolve().parent.parent
+SKIR = ROOT / "assets" / "tracks" / "skir"
+QUICK = {"eval": {"episodes": 1, "video": False, "progress_bar": False}, "env": {"time_limit_s": 0.5}}
+
+
+@pytest.fixture(autouse=True)
+def fresh_log_handler():
+    """pwl.run binds its log handler to the sys.stdout of the first call; pytest swaps it per test."""
+    import logging
+
+    logger = logging.getLogger("pwl")
+    saved = logger.handlers[:]
+    logger.handlers.clear()
+    yield
+    logger.handlers[:] = saved
+
+
+def experiment(tmp_path: Path, **sections) -> Path:
+    data = {"name": "bad", "output": str(tmp_path / "out"),
+            "track": {"map": str(SKIR / "skir_map.yaml"), "raceline": str(SKIR / "skir_raceline.csv")}}
+    for key, value in {**QUICK, **sections}.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        elif isinstance(value, dict) and key in QUICK:
+            data[key] = {**QUICK[key], **value}
+        else:
+            data[key] = value
+    path = tmp_path / "exp.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def assert_refused(capsys, path: Path, *overrides: str, out: Path | None = None, expect: str = "") -> str:
+    code = main([str(path), *[a for o in overrides for a in ("--set", o)]])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err and 1 <= len(err.strip().splitlines()) <= 3, err
+    assert expect in err, err
+    if out is None:
+        out = path.parent / "out"
+    assert not out.exists(), sorted(out.rglob("*"))
+    return err
+
+
+# ------------------------------------------------------------------------------------------ numbers
+
+@pytest.mark.parametrize("override, expect", [
+    ("env.predict_time=.inf", "env.predict_time"),
+    ("env.speed=.inf", "env.speed"),
+    ("env.speed=.nan", "env.speed"),
+    ("controller.speed=.nan", "controller.speed"),
+    ("env.max_offset=.inf", "env.max_offset"),
+    ("env.reward.survival=.nan", "env.reward.survival"),
+    ("obstacles.size=-.inf", "obstacles.size"),
+    ("eval.ppm=.nan", "eval.ppm"),
+    ("controller.lookahead=.inf", "controller.lookahead"),
+    ("env.vehicle.lf=.nan", "env.vehicle.lf"),
+    ("env.laps=true", "env.laps"),
+    ("env.horizon=true", "env.horizon"),
+    ("eval.episodes=true", "eval.episodes"),
+    ("seed=false", "seed"),
+    ("eval.video=1", "eval.video"),
+    ("eval.deterministic=yes-please", "eval.deterministic"),
+    ("controller.lookahead=true", "controller.lookahead"),
+    ("eval.seed=-1", "eval.seed"),
+    ("eval.seed=2147483648", "eval.seed"),
+    ("seed=-5", "seed"),
+    ("eval.episodes=1000000000", "eval.episodes"),
+    ("env.lidar_beams=1000000000", "env.lidar_beams"),
+    ("env.dt=1e-9", "env.dt"),
+    ("env.speed=50", "speed 50.0 exceeds vehicle.v_max"),
+    ("env.speed=0", "env.speed"),
+    ("controller.speed=-1", "controller.speed"),
+    ("env.time_limit_s=1e300", "env.time_limit_s"),
+    ("name=" + "n" * 300, "name"),
+    ("name=a\tb", "name"),
+])
+def test_bad_values_are_refused_in_one_line(tmp_path, capsys, override, expect):
+    assert_refused(capsys, experiment(tmp_path), override, expect=expect)
+
+
+def test_eval_seeds_stay_below_2_31(tmp_path, capsys):
+    assert_refused(capsys, experiment(tmp_path), "eval.seed=2147483000", "eval.episodes=1000", expect="below 2**31")
+
+
+def test_mpc_weights_must_be_finite(tmp_path, capsys):
+    path = experiment(tmp_path, controller={"name": "mpc", "Q": [1.0, float("nan"), 1.0, 1.0]})
+    assert_refused(capsys, path, expect="Q")
+
+
+def test_empty_experiment_file_is_an_error(tmp_path, capsys):
+    path = tmp_path / "empty.yaml"
+    path.write_text("# nothing here\n")
+    assert_refused(capsys, path, out=Path("results") / "empty", expect="empty")
+
+
+def test_unknown_set_key_is_an_error(tmp_path, capsys):
+    assert_refused(capsys, experiment(tmp_path), "env.bogus=1", expect="env.bogus: unknown key")
+
+
+# ------------------------------------------------------------------------------------ obstacle files
+
+@pytest.mark.parametrize("text, expect", [
+    ("size: [0.35, 0.35]\nlayouts:\n  a:\n    - [1.0, 2.0, 3.0]\n", "layouts.a"),
+    ("size: -0.35\nlayouts:\n  a:\n    - [1.0, 2.0]\n", "size"),
+    ("size: [0.3, .inf]\nlayouts:\n  a:\n    - [1.0, 2.0]\n", "size"),
+    ("size: 0.35\nlayouts:\n  a:\n    - [1.0, 2.0\n  b: [", "line"),
+    ("- just a list\n", "expected a mapping"),
+    ("layouts:\n  a:\n    - [one, two]\n", "layouts.a"),
+    ("layouts:\n  a:\n    - [1.0, .nan]\n", "layouts.a"),
+    ("layouts:\n  a:\n    - [true, 2.0]\n", "layouts.a"),
+    ("layouts:\n  a: [[1, 2]]\nsizes: 3\n", "unknown key"),
+])
+def test_bad_obstacle_files_name_the_file(tmp_path, capsys, text, expect):
+    obstacles = tmp_path / "obstacles.yaml"
+    obstacles.write_text(text)
+    err = assert_refused(capsys, experiment(tmp_path, obstacles={"layout": "a", "file": str(obstacles)}),
+                         expect=expect)
+    assert "obstacles.yaml" in err
+
+
+def test_obstacle_yaml_syntax_error_names_the_line(tmp_path, capsys):
+    obstacles = tmp_path / "obstacles.yaml"
+    obstacles.write_text("size: 0.35\nlayouts:\n  a: [[1, 2]\n  b: {\n")
+    err = assert_refused(capsys, experiment(tmp_path, obstacles={"layout": "a", "file": str(obstacles)}))
+    assert f"{obstacles}: line" in err
+
+
+def test_infeasible_random_layout_is_found_before_running(tmp_path, capsys):
+    path = experiment(tmp_path, obstacles={"layout": "random", "count": 200, "min_spacing_m": 3.0})
+    assert_refused(capsys, path, expect="cannot place 200 obstacles")
+
+
+# ----------------------------------------------------------------------------------------- map yamls
+
+@pytest.mark.parametrize("fields, expect", [
+    ({"origin": 5}, "origin"),
+    ({"origin": [0.0, "x", 0.0]}, "origin"),
+    ({"origin": [0.0, 0.0, 0.0, 0.0, 1.0]}, "origin"),
+    ({"image": None}, "image"),
+    ({"image": "nothere.pgm"}, "image"),
+    ({"resolution": "abc"}, "resolution"),
+    ({"resolution": -0.05}, "resolution"),
+    ({"resolution": float("inf")}, "resolution"),
+    ({"negate": 2}, "negate"),
+    ({"occupied_thresh": 3.0}, "occupied_thresh"),
+    ({"resolution": None, "_drop": "resolution"}, "missing key 'resolution'"),
+])
+def test_bad_map_yamls_name_the_file_and_key(tmp_path, capsys, fields, expect):
+    meta = yaml.safe_load((SKIR / "skir_map.yaml").read_text())
+    meta["image"] = str(SKIR / meta["image"])
+    meta.update(fields)
+    meta.pop(fields.get("_drop", "_drop"), None)
+    meta.pop("_drop", None)
+    map_yaml = tmp_path / "bad_map.yaml"
+    map_yaml.write_text(yaml.safe_dump(meta))
+    err = assert_refused(capsys, experiment(tmp_path, track={"map": str(map_yaml)}), expect=expect)
+    assert "bad_map.yaml" in err
+
+
+def test_map_image_that_is_not_an_image(tmp_path, capsys):
+    (tmp_path / "junk.pgm").write_bytes(b"not an image at all")
+    map_yaml = tmp_path / "bad_map.yaml"
+    map_yaml.write_text("image: junk.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    assert_refused(capsys, experiment(tmp_path, track={"map": str(map_yaml)}), expect="image")
+
+
+def test_map_yaml_syntax_error_names_the_line(tmp_path, capsys):
+    map_yaml = tmp_path / "bad_map.yaml"
+    map_yaml.write_text("image: skir.pgm\nresolution: [0.05\norigin: [0, 0, 0]\n")
+    assert_refused(capsys, experiment(tmp_path, track={"map": str(map_yaml)}), expect="bad_map.yaml: line")
+
+
+# --------------------------------------------------------------------------------------- checkpoints
+
+@pytest.fixture(scope="module")
+def env_spec():
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"env": {"time_limit_s": 0.5}})
+    spec = env.obs_spec
+    env.close()
+    return spec
+
+
+def policy(path: Path, spec: dict, **changes) -> Path:
+    spec = {**spec, **changes}
+    for key in [k for k, v in changes.items() if v is None]:
+        del spec[key]  # an old checkpoint that does not record this entry
+    save_policy(path, Actor(spec.get("obs_dim", 1), 10, hidden=8, layers=1), spec, "bc")
+    return path
+
+
+@pytest.mark.parametrize("changes, expect", [
+    ({"lidar_fov_deg": 180.0}, "lidar_fov_deg: trained 180.0, env 270.0"),
+    ({"lidar_range": 10.0}, "lidar_range: trained 10.0, env 30.0"),
+    ({"speed": 1.0}, "speed: trained 1.0, env 2.0"),
+    ({"lidar_offset": 0.2}, "lidar_offset"),
+    ({"planner_hz": 20.0}, "planner_hz"),
+    ({"vehicle": None}, "vehicle: trained (not recorded)"),
+    ({"lidar_fov_deg": None, "speed": None}, "speed: trained (not recorded)"),
+])
+def test_a_policy_from_another_spec_is_refused(tmp_path, capsys, env_spec, changes, expect):
+    ckpt = policy(tmp_path / "policy.pt", env_spec, **changes)
+    err = assert_refused(capsys, experiment(tmp_path, agent={"name": "bc", "checkpoint": str(ckpt)}), expect=expect)
+    for key in changes:
+        assert key in err  # every differing entry is named
+
+
+def test_vehicle_difference_names_the_entry(tmp_path, capsys, env_spec):
+    ckpt = policy(tmp_path / "policy.pt", env_spec, vehicle={**env_spec["vehicle"], "width": 0.5})
+    assert_refused(capsys, experiment(tmp_path, agent={"name": "ppo", "checkpoint": str(ckpt)}),
+                   expect="vehicle.width: trained 0.5")
+
+
+def test_a_matching_policy_is_accepted(tmp_path, capsys, env_spec):
+    ckpt = policy(tmp_path / "policy.pt", env_spec)
+    assert main([str(experiment(tmp_path, agent={"name": "bc", "checkpoint": str(ckpt)}))]) == 0
+    assert (tmp_path / "out" / "episodes.csv").is_file()
+
+
+@pytest.mark.parametrize("content", [b"garbage", b"", None])
+def test_unreadable_checkpoints(tmp_path, capsys, content):
+    ckpt = tmp_path / "policy.pt"
+    if content is None:
+        torch.save({"format": "something else"}, ckpt)
+    else:
+        ckpt.write_bytes(content)
+    assert_refused(capsys, experiment(tmp_path, agent={"name": "bc", "checkpoint": str(ckpt)}), expect="policy.pt")
+
+
+def test_damaged_checkpoint(tmp_path, capsys, env_spec):
+    ckpt = policy(tmp_path / "policy.pt", env_spec)
+    blob = torch.load(ckpt, weights_only=True)
+    blob["actor"] = {k: v[:1] for k, v in blob["actor"].items()}
+    torch.save(blob, ckpt)
+    assert_refused(capsys, experiment(tmp_path, agent={"name": "bc", "checkpoint": str(ckpt)}), expect="damaged")
+
+
+def test_ppo_init_is_checked_before_training(tmp_path, capsys, env_spec):
+    ckpt = policy(tmp_path / "bc.pt", env_spec, lidar_range=5.0)
+    path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo", "init": str(ckpt)})
+    assert_refused(capsys, path, expect="agent.init")
+
+
+# ------------------------------------------------------------------------------------ output folders
+
+def test_a_locked_folder_is_refused_and_left_intact(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "episodes.csv").write_text("first run's results\n")
+    with RunLock(out):
+        code = main([str(experiment(tmp_path))])
+        err = capsys.readouterr().err
+        assert code == 2 and "in use by pid" in err and str(os.getpid()) in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.csv"]  # nothing written, lock gone
+    assert (out / "episodes.csv").read_text() == "first run's results\n"
+
+
+def test_a_second_process_is_refused_while_a_run_holds_the_folder(tmp_path):
+    out = tmp_path / "out"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom pwl.core.results import RunLock\n"
+                               f"lock = RunLock({str(out)!r}).acquire()\nprint('locked', flush=True)\n"
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        proc = subprocess.run([sys.executable, "-m", "pwl.run", str(experiment(tmp_path))], capture_output=True,
+                              text=True, cwd=ROOT)
+        assert proc.returncode == 2 and f"pid {holder.pid}" in proc.stderr and "Traceback" not in proc.stderr
+        assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+    # The holder was killed: its lock is stale and the next run takes it over.
+    proc = subprocess.run([sys.executable, "-m", "pwl.run", str(experiment(tmp_path))], capture_output=True,
+                          text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert f"stale lock of a run that is gone (pid {holder.pid}" in proc.stdout
+    assert (out / "episodes.csv").is_file() and not (out / ".lock").exists()
+
+
+@pytest.mark.parametrize("where", ["file", "proc", "long"])
+def test_unusable_output_folders(tmp_path, capsys, where):
+    if where == "file":
+        (tmp_path / "afile").write_text("x")
+        out = tmp_path / "afile" / "out"
+    elif where == "proc":
+        out = Path("/proc/pwl-cannot-write-here")
+    else:
+        out = tmp_path / ("x" * 250)
+    assert_refused(capsys, experiment(tmp_path), f"output={out}", out=out, expect="error")
+
+
+def test_two_sweep_variants_into_one_folder(tmp_path, capsys):
+    path = experiment(tmp_path, sweep={"env.speed": [1.5, 1.5]})
+    assert_refused(capsys, path, expect="same folder")
+
+
+def test_temp_files_are_cleaned_and_modes_follow_the_umask(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    orphan = out / ".policy.pt.12345.deadbeef.tmp"  # left by a write killed mid-way
+    orphan.write_bytes(b"half a checkpoint")
+    old = os.umask(0o022)
+    try:
+        assert main([str(experiment(tmp_path))]) == 0
+        atomic_write_bytes(out / "policy.pt", b"weights")
+    finally:
+        os.umask(old)
+    assert not orphan.exists()
+    assert (out / "config.yaml").stat().st_mode & 0o777 == 0o644
+    assert (out / "policy.pt").stat().st_mode & 0o777 == 0o644
+    assert (out / "episodes.csv").stat().st_mode & 0o777 == 0o644
+
+
+def test_a_failed_atomic_write_leaves_no_temp_file(tmp_path):
+    with pytest.raises(TypeError):
+        atomic_write_bytes(tmp_path / "x.pt", object())  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pwl.run", str(experiment(tmp_path)), "--set", "env.laps=true",
+                           "--debug"], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+@pytest.mark.parametrize("tool", ["render", "analysis", "plot"])
+def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
+    bad = tmp_path / "notarun"
+    bad.mkdir()
+    (bad / "episodes.csv").write_bytes(b"\xff\xfe\x00garbage")
+    args = {"render": [str(bad)], "analysis": [str(bad)], "plot": ["snapshots", str(bad)]}[tool]
+    proc = subprocess.run([sys.executable, "-m", f"pwl.{tool}", *args], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
