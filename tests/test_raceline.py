@@ -176,6 +176,65 @@ def map_clearance(xy: np.ndarray, occ) -> np.ndarray:
     return map_coordinates(dt, [px[:, 1], px[:, 0]], order=1) * occ.resolution - 0.5 * occ.resolution
 
 
+def body_clearance(wp: np.ndarray, occ, behind: float = 0.1249, ahead: float = 0.4551,
+                   half_width: float = 0.155) -> np.ndarray:
+    """Exact distance from the car's body (rectangle around the rear axle, VehicleParams) at
+    waypoints `[x, y, v, theta, ...]` to the occupied pixels' squares (0 when they overlap):
+    polygon-to-polygon distances to every wall pixel next to free space within 0.6 m (a pose
+    whose reference point is in a wall is 0; beyond 0.25 m the result may be too large). Map
+    yaw 0."""
+    assert occ.origin[2] == 0.0
+    res = occ.resolution
+    walls = np.pad(occ.occupied, 1, constant_values=True)
+    edge = walls[1:-1, 1:-1] & ~(walls[:-2, 1:-1] & walls[2:, 1:-1] & walls[1:-1, :-2] & walls[1:-1, 2:])
+    rows, cols = np.nonzero(edge)
+    centres = np.asarray(occ.origin[:2]) + (np.column_stack([cols, rows]) + 0.5) * res
+    tree = cKDTree(centres)
+    box = np.array([[-behind, -half_width], [ahead, -half_width], [ahead, half_width],
+                    [-behind, half_width]])
+    sq = 0.5 * res * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
+
+    def seg_dist(p, a, b):  # distances from points p (..., 2) to segments a-b (..., 2)
+        d = b - a
+        t = np.clip(np.sum((p - a) * d, -1) / np.sum(d * d, -1), 0, 1)
+        return np.linalg.norm(p - a - t[..., None] * d, axis=-1)
+
+    out = np.empty(len(wp))
+    for i, (x, y, _, th) in enumerate(wp[:, :4]):
+        c, s = np.cos(th), np.sin(th)
+        rect = np.array([x, y]) + box @ np.array([[c, s], [-s, c]])
+        near = centres[tree.query_ball_point([x + 0.165 * c, y + 0.165 * s], 0.6)]
+        px = np.floor((np.array([x, y]) - occ.origin[:2]) / res).astype(int)
+        if occ.occupied[px[1], px[0]] or not len(near):
+            out[i] = 0.0 if occ.occupied[px[1], px[0]] else np.inf
+            continue
+        squares = near[:, None, :] + sq[None]                               # (k, 4, 2)
+        # rectangle corners to square edges, square corners to rectangle edges
+        d1 = seg_dist(rect[None, :, None, :], squares[:, None, :, :],
+                      np.roll(squares, -1, axis=1)[:, None, :, :]).min(axis=(1, 2))
+        d2 = seg_dist(squares[:, :, None, :], rect[None, None, :, :],
+                      np.roll(rect, -1, axis=0)[None, None, :, :]).min(axis=(1, 2))
+        local = (squares - rect[0]) @ np.array([[c, -s], [s, c]])            # in the car frame
+        lx, ly = local[..., 0], local[..., 1]
+        inside = (lx >= 0) & (lx <= behind + ahead) & (ly >= 0) & (ly <= 2 * half_width)
+        rect_in_sq = np.all(np.abs(rect[None, :, :] - near[:, None, :]) <= 0.5 * res, axis=-1)
+        overlap = inside.any(axis=1) | rect_in_sq.any(axis=1)
+        out[i] = 0.0 if overlap.any() else min(d1.min(), d2.min())
+    return out
+
+
+def ring_map(radius: float, half_width: float, resolution: float = 0.01):
+    """OccupancyMap of a circular track: free where a pixel centre lies within `half_width` of
+    the circle of `radius` about the origin."""
+    from pwl.core.track import OccupancyMap
+
+    n = int(np.ceil(2 * (radius + half_width + 0.3) / resolution))
+    origin = -0.5 * n * resolution
+    cc, rr = np.meshgrid(np.arange(n), np.arange(n))
+    r = np.hypot(origin + (cc + 0.5) * resolution, origin + (rr + 0.5) * resolution)
+    return OccupancyMap(np.abs(r - radius) > half_width, resolution, (origin, origin, 0.0))
+
+
 def assert_closed_and_c2(path: Path) -> np.ndarray:
     """The CSV repeats its first row last, and curvature runs on smoothly across the seam."""
     rows = read_raceline_csv(path)
@@ -269,14 +328,43 @@ def test_gauss_newton_jacobian_matches_finite_differences(skir_centerline):
     assert np.max(np.abs(fd - J @ direction)) < 1e-5 * np.max(np.abs(fd))
 
 
-def test_interior_point_matches_osqp():
-    corridor = rl.build_corridor(circle(4.0, 1.0, 300) * [1, 0.7, 1, 1], 0.2)  # an ellipse
-    ref = rl.make_reference(corridor, 0.3, 1.0)
-    qp, _, x0 = rl.linearised_qp(ref.pts, ref.normals, np.zeros(len(ref.pts)), ref.lo, ref.hi, 1e-4)
-    a_ipm, a_osqp = rl.solve_ipm(qp, x0), rl.solve_osqp(qp, x0)
-    at_bound = np.isclose(a_ipm, ref.lo, atol=1e-6) | np.isclose(a_ipm, ref.hi, atol=1e-6)
-    assert at_bound.any()  # the bounds bite
-    np.testing.assert_allclose(a_ipm, a_osqp, atol=2e-4)
+def small_qp():
+    """A linearised QP on an ellipse (~150 nodes) whose bounds bite."""
+    corridor = rl.build_corridor(circle(4.0, 1.0, 300) * [1, 0.7, 1, 1], 0.2)
+    ref = rl.make_reference(corridor, 0.2, 1.0)
+    alpha0 = 0.1 * np.sin(np.arange(len(ref.pts)) / 5.0)
+    return rl.linearised_qp(ref.pts, ref.normals, alpha0, ref.lo, ref.hi, 1e-4)
+
+
+def test_qp_solvers_agree_with_an_independent_bounded_least_squares():
+    # Independent: eliminate M through the spline rows (dense solve), then minimise
+    # |rho0 + J x|^2 + lam sum ds (alpha - alpha_k)^2 over the box with scipy's BVLS.
+    from scipy.optimize import lsq_linear
+
+    qp, g, x0 = small_qp()
+    n = qp.n
+    E = qp.E.toarray()
+    Ea, Em = E[:, :n], E[:, n:]
+    T = np.vstack([np.eye(n), -np.linalg.solve(Em, Ea)])       # x = T alpha + t
+    t = np.concatenate([np.zeros(n), np.linalg.solve(Em, qp.e)])
+    # Q = 2 (J'J + P), c = 2 J' rho0 - 2 P x_k: recover the least-squares form from Q and c.
+    Qr, cr = T.T @ qp.Q.toarray() @ T, T.T @ (qp.Q.toarray() @ t + qp.c)
+    L = np.linalg.cholesky(0.5 * Qr + 1e-14 * np.eye(n)).T      # 0.5 alpha'Qr alpha = |L alpha|^2
+    b = -np.linalg.solve(L.T, 0.5 * cr)
+    exact = lsq_linear(L, b, bounds=(qp.lo, qp.hi), method="bvls", tol=1e-14).x
+    at_bound = np.isclose(exact, qp.lo, atol=1e-6) | np.isclose(exact, qp.hi, atol=1e-6)
+    assert at_bound.sum() > 5 and (~at_bound).sum() > 5  # the bounds bite, not everywhere
+    for name in ("piqp", "clarabel"):
+        np.testing.assert_allclose(rl.SOLVERS[name](qp, x0), exact, atol=1e-5, err_msg=name)
+    np.testing.assert_allclose(rl.solve_osqp(qp, x0), exact, atol=5e-4)  # ADMM: slow to converge
+
+
+def test_solver_option_gives_the_same_line():
+    track = rounded_rectangle(8.0, 4.0, 1.5, 0.8, step=0.1)
+    lines = {s: rl.optimize_raceline(track, qp_solver=s).waypoints[:, :2] for s in ("piqp", "clarabel")}
+    np.testing.assert_allclose(lines["piqp"], lines["clarabel"], atol=1e-4)
+    with pytest.raises(ValueError, match="qp_solver"):
+        rl.optimize_raceline(track, qp_solver="ipm")
 
 
 def test_speed_profile_closed_forms():
@@ -417,6 +505,125 @@ def test_skir_centerline_from_map(skir_map, shipped):
     assert 0.5 * np.sum(cw[:, 0] * np.roll(cw[:, 1], -1) - np.roll(cw[:, 0], -1) * cw[:, 1]) < 0
 
 
+# --------------------------------------------------------------------------- bounds from a map
+
+
+def test_map_bounds_on_a_ring_are_the_free_width_less_the_clearance():
+    # Ring of free space 2 x 0.6 m wide around a circle of radius 2: along the radial normals
+    # of points on the circle the bounds are +-(0.6 - c) (c = 0.205), and -0.1 / +0.1 shifted
+    # for points 0.1 m off it; to within the pixels' staircase (0.7 pixel).
+    R, w, c, res = 2.0, 0.6, 0.205, 0.01
+    free = rl.FreeSpace(ring_map(R, w, res), c)
+    phi = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    for off in (0.0, 0.1):
+        pts = (R + off) * np.column_stack([np.cos(phi), np.sin(phi)])
+        normals = -np.column_stack([np.cos(phi), np.sin(phi)])       # left of a ccw circle
+        lo, hi = free.normal_bounds(pts, normals)
+        np.testing.assert_allclose(hi, w - c + off, atol=0.75 * res + 1e-3)
+        np.testing.assert_allclose(lo, -(w - c) + off, atol=0.75 * res + 1e-3)
+    # Points deep in free space: distance to the nearer wall; inside a wall: negative.
+    np.testing.assert_allclose(free.distance(np.array([[R, 0.0], [0.0, R + 0.3]])), [w, w - 0.3],
+                               atol=0.75 * res)
+    assert free.distance(np.array([[R + w + 0.1, 0.0]]))[0] < 0
+
+
+def test_map_bounds_keep_the_body_off_a_circle_s_outer_wall():
+    # On a circular track the minimum-curvature line is the largest circle that fits. With the
+    # body (rear-axle reference, 0.455 m ahead of it to the front bumper, half-width 0.155 m)
+    # and a 5 cm margin, its outer front corner sets the radius:
+    # sqrt(ahead^2 + (rho + hw)^2) = R + w - margin. The CSV widths (1 m) are wider than the
+    # free space (0.6 m) and are ignored. The outer wall is the nearest of its pixels' squares.
+    R, w, margin = 2.0, 0.6, 0.05
+    occ = ring_map(R, w, 0.02)
+    result = rl.optimize_raceline(circle(R, 1.0, 300), occ)
+    assert result.bounds == "map"
+    behind, ahead, hw = result.options.footprint()
+    rows, cols = np.nonzero(occ.occupied)
+    centres = occ.origin[0] + (np.column_stack([cols, rows]) + 0.5) * occ.resolution
+    outer = centres[np.hypot(*centres.T) > R]
+    R_out = np.hypot(*np.clip(0.0, outer - occ.resolution / 2, outer + occ.resolution / 2).T).min()
+    rho = np.sqrt((R_out - margin) ** 2 - ahead ** 2) - hw
+    r = np.hypot(*result.waypoints[:, :2].T)
+    assert r.mean() == pytest.approx(rho, abs=3e-3) and np.ptp(r) < 0.5 * occ.resolution
+    assert R + w - result.options.clearance - r.mean() > 0.02       # the corners, not the sides
+    body = body_clearance(result.waypoints, occ)
+    assert body.min() >= margin - 1e-3
+    assert result.footprint_clearance == pytest.approx(body.min(), abs=2e-3)
+
+
+@pytest.fixture(scope="module")
+def narrow_track(tmp_path_factory):
+    """A rounded rectangle whose CSV widths (1.1 m a side) are wider than its map's free space
+    (0.55-0.6 m a side), like real circuits' centerline files; as files."""
+    folder = tmp_path_factory.mktemp("narrow")
+    track = rounded_rectangle(12.0, 6.0, 1.5, 1.1, step=0.1)
+    img, origin = draw_track_map(np.column_stack([track[:, :2], np.full((len(track), 2), 0.55)]))
+    cv2.imwrite(str(folder / "narrow_map.png"), img)
+    (folder / "narrow_map.yaml").write_text(
+        f"image: narrow_map.png\nresolution: 0.05\norigin: [{origin[0]}, {origin[1]}, 0.0]\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n")
+    np.savetxt(folder / "narrow_centerline.csv", track, delimiter=",",
+               header="x_m,y_m,w_tr_right_m,w_tr_left_m")
+    return folder
+
+
+def test_map_bounds_keep_the_footprint_off_the_walls_of_a_narrow_track(narrow_track):
+    occ = load_map(narrow_track / "narrow_map.yaml")
+    track = read_centerline_csv(narrow_track / "narrow_centerline.csv")
+    trusting = rl.optimize_raceline(track, occ, bounds="csv")      # the CSV's widths: into walls
+    assert body_clearance(trusting.waypoints, occ).min() == 0.0
+    assert trusting.footprint_clearance == 0.0
+    result = rl.optimize_raceline(track, occ)
+    body = body_clearance(result.waypoints, occ)
+    print(f"\nnarrow track: body clearance {body.min():.3f} m (reported "
+          f"{result.footprint_clearance:.3f}), integral kappa^2 ds {result.cost_raceline:.3f}")
+    assert body.min() >= result.options.margin - 1e-3
+    assert result.footprint_clearance == pytest.approx(body.min(), abs=3e-3)
+    assert map_clearance(result.waypoints[:, :2], occ).min() >= result.options.clearance - 1e-3
+    assert curvature_integral(result.waypoints[:, :2]) < 0.6 * curvature_integral(track[::2, :2])
+    both = rl.optimize_raceline(track, occ, bounds="both")          # the tighter of the two
+    assert body_clearance(both.waypoints, occ).min() >= result.options.margin - 1e-3
+    with pytest.raises(ValueError, match="need a map"):
+        rl.optimize_raceline(track, bounds="map")
+
+
+def test_skir_map_bounds_beat_the_shipped_raceline(skir_centerline, skir_map, shipped):
+    # The map's free space is wider than skir_centerline.csv's widths: with it the line is
+    # smoother than the shipped one while the body keeps the margin from every wall.
+    result = rl.optimize_raceline(skir_centerline, skir_map)
+    xy = result.waypoints[:, :2]
+    ours, theirs = curvature_integral(xy), curvature_integral(shipped[:, :2])
+    body = body_clearance(result.waypoints, skir_map)
+    print(f"\nskir from the map's free space: integral kappa^2 ds {ours:.3f} (shipped "
+          f"{theirs:.3f}), body clearance {body.min():.3f} m, runtime {result.runtime:.2f} s")
+    assert ours < theirs
+    assert body.min() >= result.options.margin - 1e-3
+
+
+def test_direction_is_inferred(tmp_path, capsys):
+    ccw = circle(4.0, 0.8, 200)
+    assert rl.loop_direction(ccw) == "ccw" and rl.loop_direction(ccw[::-1]) == "cw"
+    # From the map's sibling raceline (F1TENTH folders: NAME_map.yaml next to NAME_raceline.csv).
+    for name in ("heldout_map.yaml", "heldout_map.png"):
+        (tmp_path / name).write_bytes((HELDOUT / name).read_bytes())
+    assert rl.infer_direction(tmp_path / "heldout_map.yaml")[0] == "ccw"  # nothing to go by
+    rows = read_raceline_csv(HELDOUT / "heldout_raceline.csv")[::-1]
+    np.savetxt(tmp_path / "heldout_raceline.csv", rows, delimiter=";",
+               header=";".join(("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")))
+    direction, why = rl.infer_direction(tmp_path / "heldout_map.yaml")
+    assert direction == "cw" and "heldout_raceline.csv" in why
+    assert rl.infer_direction(None, HELDOUT / "heldout_centerline.csv")[0] == "ccw"
+    # The CLI drives a centerline in its row order, and says so; --direction reverses it.
+    src = tmp_path / "loop.csv"
+    np.savetxt(src, ccw[::-1], delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
+    assert rl.main([str(src), "-o", str(tmp_path / "a.csv")]) == 0
+    assert "direction         cw (from the row order of loop.csv)" in capsys.readouterr().out
+    assert rl.loop_direction(load_waypoints(tmp_path / "a.csv")[0]) == "cw"
+    assert rl.main([str(src), "-o", str(tmp_path / "b.csv"), "--direction", "ccw"]) == 0
+    assert "reversed" in capsys.readouterr().out
+    assert rl.loop_direction(load_waypoints(tmp_path / "b.csv")[0]) == "ccw"
+
+
 # --------------------------------------------------------------------------- held-out track
 
 
@@ -504,7 +711,7 @@ def test_load_or_optimize_caches(tmp_path):
     assert json.loads(held.with_suffix(".json").read_text())["min_wall_distance_m"] >= 0.2
     from_map = rl.load_or_optimize(None, cache, map_path=SKIR / "skir_map.yaml")
     assert from_map.name.startswith("skir_map_raceline_") and len(load_waypoints(from_map)[0]) > 100
-    with pytest.raises(TrackError, match="wall"):  # widths wider than the free space
+    with pytest.raises(TrackError, match="runs through a wall"):  # not this map's centerline
         rl.load_or_optimize(src, cache, map_path=SKIR / "skir_map.yaml")
 
 

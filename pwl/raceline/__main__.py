@@ -1,3 +1,3 @@
-from pwl.raceline.optimizer import main
+from pwl.raceline.cli import main
 
 raise SystemExit(main())
