@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import logging
 import os
 import signal
 from functools import partial
@@ -350,3 +351,111 @@ def test_shipped_nudge_experiments_validate_in_a_fresh_interpreter():
     proc = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True,
                           cwd=root, timeout=120)
     assert proc.returncode == 0, proc.stderr.strip().splitlines()[-1]
+
+
+# ------------------------------------------------------------------------------------------------ pipeline
+
+
+def pipeline_yaml(tmp_path: Path, stages: str = "[collect, bc, ppo, eval]") -> Path:
+    skir = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir"
+    exp = tmp_path / "pipe.yaml"
+    exp.write_text(f"""
+name: pipe
+seed: 2
+stages: {stages}
+track: {{map: {skir / 'skir_map.yaml'}, raceline: {skir / 'skir_raceline.csv'}}}
+obstacles: {{layout: 2obs}}
+env: {{predict_time: 2.0}}
+agent: {{name: ppo}}
+train:
+  collect: {{steps: 200, progress_bar: false}}
+  bc: {{samples: 2000, eval_every: 1000, eval_episodes: 0, progress_bar: false}}
+  ppo: {{total_steps: 480, num_envs: 2, num_steps: 64, update_epochs: 1, num_minibatches: 2, checkpoint_every: 1,
+         progress_bar: false, vector: sync}}
+eval: {{episodes: 1, video: false, progress_bar: false}}
+output: {tmp_path / 'out'}
+""")
+    return exp
+
+
+class Messages(logging.Handler):
+    """The `pwl` logger's messages (it does not propagate to pytest's caplog)."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.text = ""
+
+    def emit(self, record):
+        self.text += record.getMessage() + "\n"
+
+
+def test_resumed_pipeline_skips_complete_stages_and_keeps_ppo_policy(tmp_path, monkeypatch):
+    """collect -> bc -> ppo interrupted at update 2; `--set train.ppo.resume=true` skips collect and bc,
+    continues PPO (train.csv contiguous) and never puts a BC policy in policy.pt."""
+    import pwl.app.stages as stages
+    from pwl.app.run import main
+
+    exp, out = pipeline_yaml(tmp_path), tmp_path / "out"
+    real_train = stages.train
+
+    def interrupted(*args, **kwargs):
+        def ctrl_c_at_2(update, agent):
+            if update == 2:
+                os.kill(os.getpid(), signal.SIGINT)
+        return real_train(*args, **kwargs, on_update=ctrl_c_at_2)
+
+    monkeypatch.setattr(stages, "train", interrupted)
+    assert main([str(exp)]) == 130
+    assert load_policy(out / "bc_policy.pt")[1]["algo"] == "bc"
+    assert (out / "bc_train.csv").read_text().startswith("samples,")
+    assert load_policy(out / "policy.pt")[1]["algo"] == "ppo"
+    assert [int(r["update"]) for r in rows(out / "train.csv")] == [1, 2]
+    kept = {name: (out / name).read_bytes() for name in ("demos.npz", "bc_policy.pt", "bc_train.csv")}
+
+    monkeypatch.setattr(stages, "train", real_train)
+    caplog = Messages()
+    logging.getLogger("pwl").addHandler(caplog)
+    try:
+        assert main([str(exp), "--set", "train.ppo.resume=true"]) == 0
+    finally:
+        logging.getLogger("pwl").removeHandler(caplog)
+    assert "stage collect: outputs complete" in caplog.text and "stage bc: outputs complete" in caplog.text
+    assert "ppo: resumed at update 2" in caplog.text
+    assert {name: (out / name).read_bytes() for name in kept} == kept  # collect and bc did not run again
+    log = rows(out / "train.csv")
+    assert [int(r["update"]) for r in log] == list(range(1, len(log) + 1)) and int(log[-1]["global_step"]) >= 480
+    policy = load_policy(out / "policy.pt")[1]
+    assert policy["algo"] == "ppo" and policy["init"] == str(out / "bc_policy.pt")
+    assert (out / "episodes.csv").is_file()
+
+    caplog.text = ""
+    logging.getLogger("pwl").addHandler(caplog)
+    try:  # finished: ppo is complete too, eval runs again
+        assert main([str(exp), "--set", "train.ppo.resume=true"]) == 0
+    finally:
+        logging.getLogger("pwl").removeHandler(caplog)
+    assert "stage ppo: outputs complete" in caplog.text and "stage eval done" in caplog.text
+    assert rows(out / "train.csv") == log
+
+
+def test_bc_only_run_leaves_a_loadable_policy_pt(tmp_path):
+    from pwl.app.run import main
+
+    exp, out = pipeline_yaml(tmp_path, "[collect, bc, eval]"), tmp_path / "out"
+    assert main([str(exp)]) == 0
+    assert load_policy(out / "policy.pt")[1]["algo"] == "bc"
+    assert (out / "policy.pt").read_bytes() == (out / "bc_policy.pt").read_bytes()
+    assert (out / "train.csv").read_text() == (out / "bc_train.csv").read_text()
+    assert (out / "episodes.csv").is_file()
+
+
+def test_stage_params_and_outputs_come_from_the_stage_type():
+    from pwl.app.stages import STAGES, Stage
+    from pwl.core import registry
+
+    for name, stage in STAGES.items():
+        assert isinstance(registry.get("stage", name), Stage)
+        assert registry.params_model("stage", name) is stage.params
+    assert registry.params_model("stage", "ppo") is ppo.PPOParams
+    assert STAGES["bc"].outputs == ("bc_policy.pt", "bc_train.csv") and STAGES["ppo"].produces == {"checkpoint": "policy.pt"}
+    assert not set(STAGES["bc"].outputs) & set(STAGES["ppo"].outputs)  # no stage overwrites another's files

@@ -278,7 +278,7 @@ def _check_files(exp: Experiment, source: str) -> None:
     elif exp.track.centerline is None and exp.track.map is None:
         raise ConfigError(f"{source}: track.raceline: 'optimize' needs track.centerline or track.map")
     for stage in exp.stages:
-        produced |= set(getattr(registry.get("stage", stage), "produces", ()))
+        produced |= set(registry.get("stage", stage).produces)  # a Stage: RunContext field -> file
     if "checkpoint" not in produced:
         checks.append(("agent.checkpoint", exp.agent.checkpoint))
         checks.append(("agent.init", exp.agent.init))

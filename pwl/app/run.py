@@ -17,7 +17,7 @@ import pwl
 from pwl.app.checks import check_env, check_output
 from pwl.app.config import ConfigError, Experiment, load_experiments
 from pwl.app.errors import error_types, report
-from pwl.app.stages import RunContext
+from pwl.app.stages import RunContext, resuming
 from pwl.core import registry
 from pwl.core.results import RunLock, clean_temp_files, write_yaml
 
@@ -133,11 +133,18 @@ def _run_stages(exp: Experiment, ctx: RunContext, created: bool) -> int:
     write_yaml(ctx.out_dir / "config.yaml", resolved_config(exp, ctx))
     start = time.perf_counter()
     try:
-        for stage in exp.stages:
+        skipping = resuming(exp)  # a resumed run skips the complete stages at the head of the pipeline
+        for name in exp.stages:
+            stage = registry.get("stage", name)
+            if skipping and stage.complete(ctx.out_dir, exp):
+                stage.restore(ctx)
+                log.info(f"[{exp.name}] stage {name}: outputs complete in {ctx.out_dir}, skipped (resume)")
+                continue
+            skipping = False  # a stage that runs changes the inputs of every later one
             t0 = time.perf_counter()
-            log.info(f"[{exp.name}] stage {stage}")
-            registry.get("stage", stage)(exp, ctx)
-            log.info(f"[{exp.name}] stage {stage} done in {time.perf_counter() - t0:.1f} s")
+            log.info(f"[{exp.name}] stage {name}")
+            stage(exp, ctx)
+            log.info(f"[{exp.name}] stage {name} done in {time.perf_counter() - t0:.1f} s")
     except KeyboardInterrupt:
         print(f"\n[{exp.name}] interrupted; results so far are in {ctx.out_dir}", file=sys.stderr)
         return 130

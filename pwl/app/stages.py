@@ -1,8 +1,16 @@
 """The stages an experiment can run, registered as kind "stage" (`stages: [collect, bc, ppo, eval]`).
 
-A stage is `fn(exp, ctx) -> None`; it may declare `produces = ("checkpoint",)` so that a later
-stage's checkpoint need not exist when the file is validated. The algorithms live in `agents`
-(BC, PPO) and take the env from here: agents never import `envs` (docs/design.md, layers).
+A `Stage` is a function `run(exp, ctx)` with its `train.<name>` params model, the files it writes
+in the run folder (each stage under its own names) and what it hands later stages (`produces`: a
+RunContext field -> one of its files; a later stage's checkpoint need not exist when the file is
+validated). `complete(out_dir)` says whether its outputs are all there, so a resumed run
+(`--set train.ppo.resume=true`) skips the complete stages at the head of the pipeline
+(pwl/app/run.py). The algorithms live in `agents` (BC, PPO) and take the env from here: agents
+never import `envs` (docs/design.md, layers).
+
+Files: collect -> demos.npz; bc -> bc_policy.pt, bc_train.csv; ppo -> policy.pt, train.csv,
+ppo_checkpoint.pt; eval -> episodes.csv (+ videos). `policy.pt` and `train.csv` are the run's final
+policy and its training log: PPO's, or in a run whose last training stage is bc, copies of bc's.
 """
 from __future__ import annotations
 
@@ -11,9 +19,11 @@ import logging
 import multiprocessing
 import signal
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -22,10 +32,10 @@ from agents.bc import (BCParams, CollectParams, collect, dataset_meta, load_data
                        save_dataset, train_bc)
 from agents.networks import Actor
 from agents.policy import CheckpointError, save_policy
-from agents.ppo import PPOParams, train
+from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
-from pwl.core.results import CsvLog
+from pwl.core.results import CsvLog, atomic_write_bytes
 from pwl.core.threads import limit_threads
 
 log = logging.getLogger("pwl")
@@ -58,11 +68,50 @@ def build_worker_env(env_config):
     return PathPlanningEnv(env_config)
 
 
+@dataclass(frozen=True)
+class Stage:
+    """One step of the pipeline `stages: [...]` (registered as kind "stage")."""
+
+    name: str
+    run: Callable[[Any, RunContext], None]
+    params: type[StrictModel]  # `train.<name>`, validated before anything runs
+    outputs: tuple[str, ...] = ()  # the files it writes in the run folder
+    produces: dict[str, str] = field(default_factory=dict)  # RunContext field -> the output it points to
+    done: Optional[Callable[[Any, Path], bool]] = None  # more than "the files exist" (PPO: budget reached)
+    resumable: bool = True  # False: re-run on resume whatever exists (eval: cheap, and its inputs may change)
+
+    def __call__(self, exp, ctx: RunContext) -> None:
+        self.run(exp, ctx)
+
+    def complete(self, out_dir: Path, exp=None) -> bool:
+        """Whether `out_dir` holds this stage's finished outputs (every file is written atomically)."""
+        if not self.resumable or not self.outputs:
+            return False
+        if not all((Path(out_dir) / f).is_file() for f in self.outputs):
+            return False
+        return self.done is None or self.done(exp, Path(out_dir))
+
+    def restore(self, ctx: RunContext) -> None:
+        """Point the context at the outputs of a skipped (complete) run of this stage."""
+        for attr, name in self.produces.items():
+            setattr(ctx, attr, ctx.out_dir / name)
+
+
+def resuming(exp) -> bool:
+    """A run continues the one in its folder if a stage asks to (`train.ppo.resume: true`)."""
+    return any(exp.stage_params(stage).get("resume", False) for stage in exp.stages)
+
+
+def _last_trainer(exp, stage: str) -> bool:
+    """No stage after `stage` writes a policy (so `stage`'s is the run's final policy.pt)."""
+    later = exp.stages[exp.stages.index(stage) + 1:] if stage in exp.stages else []
+    return not any("checkpoint" in STAGES[s].produces for s in later if s in STAGES)
+
+
 class EvalStageParams(StrictModel):
     """`eval` is configured by the top-level `eval:` section, not by `train.eval`."""
 
 
-@register("stage", "eval")
 def eval_stage(exp, ctx: RunContext) -> None:
     from pwl.app.evaluate import build_agent, evaluate
 
@@ -74,10 +123,7 @@ def eval_stage(exp, ctx: RunContext) -> None:
     log.info(f"eval: {laps}/{len(rows)} laps, {coll} collisions -> {ctx.out_dir / 'episodes.csv'}")
 
 
-eval_stage.Params = EvalStageParams
 
-
-@register("stage", "collect")
 def collect_stage(exp, ctx) -> None:
     params = CollectParams(**exp.stage_params("collect"))
     env = ctx.make_env(exp)
@@ -91,11 +137,7 @@ def collect_stage(exp, ctx) -> None:
           f"{time.perf_counter() - t0:.1f} s -> {path}")
 
 
-collect_stage.Params = CollectParams
-collect_stage.produces = ("dataset",)
 
-
-@register("stage", "bc")
 def bc_stage(exp, ctx) -> None:
     params = BCParams(**exp.stage_params("bc"))
     env = ctx.make_env(exp)
@@ -112,23 +154,25 @@ def bc_stage(exp, ctx) -> None:
     torch.manual_seed(exp.seed)
     generator = torch.Generator().manual_seed(exp.seed)
     actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
-    with CsvLog(ctx.out_dir / "train.csv", ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
-                                           "eval_mean_cte_m", "wall_time_s"]) as log:
-        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=log)
-    path = ctx.out_dir / "policy.pt"
+    with CsvLog(ctx.out_dir / BC_CSV, ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
+                                           "eval_mean_cte_m", "wall_time_s"]) as train_log:
+        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=train_log)
+    path = ctx.out_dir / BC_POLICY
     save_policy(path, actor, env.obs_spec, "bc", exp.model_dump(mode="json"),
                 target=params.target, dataset_meta=json.dumps(meta))
     ctx.checkpoint = path
+    if _last_trainer(exp, "bc"):  # the run's final policy and log, under the names eval and the plots read
+        for src, dst in ((BC_POLICY, POLICY_NAME), (BC_CSV, CSV_NAME)):
+            atomic_write_bytes(ctx.out_dir / dst, (ctx.out_dir / src).read_bytes())
     last = rows[-1]
     log.info(f"bc: {last['samples']} samples, loss {last['loss']:.4f}, val {last['val_loss']:.4f}, "
           f"lap rate {last.get('eval_lap_rate', float('nan')):.2f} in {last['wall_time_s']:.1f} s -> {path}")
 
 
-bc_stage.Params = BCParams
-bc_stage.produces = ("checkpoint",)
+def _bc_done(exp, out_dir: Path) -> bool:
+    return not _last_trainer(exp, "bc") or all((out_dir / f).is_file() for f in (POLICY_NAME, CSV_NAME))
 
 
-@register("stage", "ppo")
 def ppo_stage(exp, ctx) -> None:
     """Train PPO (from `agent.init`, or the checkpoint of an earlier stage such as `bc`); eval sees policy.pt."""
     params = PPOParams(**exp.stage_params("ppo"))
@@ -138,5 +182,15 @@ def ppo_stage(exp, ctx) -> None:
     log.info(f"ppo: policy -> {ctx.checkpoint}")
 
 
-ppo_stage.Params = PPOParams
-ppo_stage.produces = ("checkpoint",)
+BC_POLICY, BC_CSV = "bc_policy.pt", "bc_train.csv"
+STAGES = {stage.name: stage for stage in (
+    Stage("collect", collect_stage, CollectParams, outputs=("demos.npz",), produces={"dataset": "demos.npz"}),
+    Stage("bc", bc_stage, BCParams, outputs=(BC_POLICY, BC_CSV), produces={"checkpoint": BC_POLICY},
+          done=_bc_done),
+    Stage("ppo", ppo_stage, PPOParams, outputs=(POLICY_NAME, CSV_NAME, CHECKPOINT_NAME),
+          produces={"checkpoint": POLICY_NAME},
+          done=lambda exp, out: is_finished(out, exp.stage_params("ppo")["total_steps"])),
+    Stage("eval", eval_stage, EvalStageParams, outputs=("episodes.csv",), resumable=False),
+)}
+for _stage in STAGES.values():
+    register("stage", _stage.name)(_stage)

@@ -49,8 +49,13 @@ def get(kind: str, name: str) -> Callable[..., Any]:
 
 
 def params_model(kind: str, name: str) -> type[pydantic.BaseModel] | None:
-    """The pydantic `Params` model of a registered entry, if it declares one."""
-    return getattr(get(kind, name), "Params", None)
+    """The pydantic params model of a registered entry, if it declares one: a class's `Params`,
+    or the `params` field of an entry object such as a pipeline stage (pwl.app.stages.Stage)."""
+    entry = get(kind, name)
+    model = getattr(entry, "params", None)
+    if isinstance(model, type) and issubclass(model, pydantic.BaseModel):
+        return model
+    return getattr(entry, "Params", None)
 
 
 class ParamsError(ValueError):
