@@ -527,6 +527,16 @@ def test_map_bounds_on_a_ring_are_the_free_width_less_the_clearance():
     assert free.distance(np.array([[R + w + 0.1, 0.0]]))[0] < 0
 
 
+def test_rasterised_track_has_the_free_width_asked_for():
+    # A circle of radius 3 rasterised with 0.95 m of free space a side: at its points the
+    # distance to the walls is 0.95 m, to within the pixels' staircase.
+    phi = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    xy = 3.0 * np.column_stack([np.cos(phi), np.sin(phi)])
+    occ = rl.rasterise_track(xy, 0.95)
+    np.testing.assert_allclose(map_clearance(xy, occ), 0.95, atol=0.75 * occ.resolution)
+    assert map_clearance(np.array([[0.0, 0.0]]), occ)[0] < 0  # the island is wall
+
+
 def test_map_bounds_keep_the_body_off_a_circle_s_outer_wall():
     # On a circular track the minimum-curvature line is the largest circle that fits. With the
     # body (rear-axle reference, 0.455 m ahead of it to the front bumper, half-width 0.155 m)
@@ -685,7 +695,7 @@ def test_heldout_raceline():
 
 def test_runtime_300m_track():
     t0 = time.perf_counter()
-    bench = rl.bench_raceline()
+    bench = rl.bench_raceline(map_length=None)
     wall = time.perf_counter() - t0
     print(f"\n300 m synthetic track: {bench['raceline_300m_nodes']} nodes at 0.2 m, "
           f"{bench['raceline_300m_s']:.2f} s ({bench['raceline_300m_qps']} QPs), "

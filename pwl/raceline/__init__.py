@@ -7,7 +7,8 @@ OSQP), `optimise` (reference line, Gauss-Newton loop), `speed` (speed profile), 
 (`optimize_raceline`), `from_map` (centerline from a map, driving direction), `cache`
 (`load_or_optimize`), `bench`, `cli`. See docs/raceline.md.
 """
-from pwl.raceline.bench import bench_raceline, synthetic_centerline
+from pwl.raceline.bench import (bench_raceline, circuit_centerline, rasterise_track,
+                                 synthetic_centerline, write_track_files)
 from pwl.raceline.cache import load_or_optimize
 from pwl.raceline.cli import main, plot_raceline
 from pwl.raceline.corridor import Corridor, build_corridor, check_width, validate_centerline
@@ -24,10 +25,10 @@ from pwl.raceline.spline import NodeGeometry, node_geometry, residual_jacobians,
 __all__ = [
     "ALGORITHM_VERSION", "SOLVERS", "BoxQP", "ClosedCurve", "Corridor", "Footprint", "FreeSpace",
     "NodeGeometry", "RacelineOptions", "RacelineResult", "Reference", "bench_raceline",
-    "build_corridor", "centerline_from_map", "check_width", "direction_of_file",
+    "build_corridor", "centerline_from_map", "check_width", "circuit_centerline", "direction_of_file",
     "footprint_clearance", "infer_direction", "linearised_qp", "load_or_optimize", "loop_direction",
     "main", "make_reference", "min_curvature_alpha", "min_wall_distance", "node_geometry",
-    "optimize_raceline", "plot_raceline", "residual_jacobians", "segment_excess", "smooth_closed",
+    "optimize_raceline", "plot_raceline", "rasterise_track", "residual_jacobians", "segment_excess", "smooth_closed",
     "solve_clarabel", "solve_osqp", "solve_piqp", "speed_profile", "spline_system",
-    "synthetic_centerline", "validate_centerline", "write_raceline",
+    "synthetic_centerline", "validate_centerline", "write_raceline", "write_track_files",
 ]

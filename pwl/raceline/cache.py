@@ -27,7 +27,7 @@ def check_walls(result: RacelineResult, source: str, map_name: str) -> None:
     x, y = result.waypoints[result.footprint_at, :2]
     where = f"at ({x:.2f}, {y:.2f}) m"
     if clear <= 0.0:
-        hint = ("the centerline widths exceed the map's free space (use bounds: map)"
+        hint = ("the centerline widths exceed the map's free space (bounds from the map: --bounds map)"
                 if result.bounds == "csv" else "the map's free space is too narrow for the car")
         raise TrackError(f"{source}: the raceline puts the car's body into a wall of {map_name} "
                          f"{where}: {hint}")

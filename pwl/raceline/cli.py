@@ -27,8 +27,9 @@ def plot_raceline(result: RacelineResult, path: str | Path, occ: OccupancyMap | 
         x0, y0, x1, y1 = occ.extent
         ax.imshow(occ.occupied, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", alpha=0.5)
     left, right = result.corridor.edges()
-    for edge, label in ((left, "track edges"), (right, None)):
-        ax.plot(*np.vstack([edge, edge[:1]]).T, color="k", lw=0.8, label=label)
+    if result.bounds != "map":  # with map bounds the walls are the edges
+        for edge, label in ((left, "centerline widths"), (right, None)):
+            ax.plot(*np.vstack([edge, edge[:1]]).T, color="k", lw=0.8, label=label)
     base = result.corridor.base.pts
     ax.plot(*np.vstack([base, base[:1]]).T, "--", color="0.5", lw=0.8, label="centerline")
     wp = np.vstack([result.waypoints, result.waypoints[:1]])

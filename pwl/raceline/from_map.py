@@ -1,16 +1,14 @@
 """Centerline and widths from a ROS map's free space, and the driving direction of a loop."""
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import numpy as np
 
-from pwl.core.track import OccupancyMap, TrackError, read_centerline_csv, read_raceline_csv
+from pwl.core.track import (OccupancyMap, TrackError, read_centerline_csv, read_raceline_csv,
+                            waypoint_format)
 from pwl.raceline.geometry import ClosedCurve, smooth_closed
 from pwl.raceline.mapbounds import distance_transform
-
-log = logging.getLogger("pwl")
 
 
 def loop_direction(xy: np.ndarray) -> str:
@@ -22,11 +20,9 @@ def loop_direction(xy: np.ndarray) -> str:
 
 def direction_of_file(path: str | Path) -> str:
     """Driving direction of a centerline CSV (x, y, ...) or raceline CSV (s; x; y; ...)."""
-    path = Path(path)
-    try:
+    if waypoint_format(path) == "centerline":
         return loop_direction(read_centerline_csv(path)[:, :2])
-    except TrackError:
-        return loop_direction(read_raceline_csv(path)[:, 1:3])
+    return loop_direction(read_raceline_csv(path)[:, 1:3])
 
 
 def infer_direction(map_path: str | Path | None = None, like: str | Path | None = None
