@@ -32,12 +32,25 @@ class TrackConfig(StrictModel):
         return self
 
 
+class CountRange(StrictModel):
+    """`count: {min: 2, max: 4}`: a uniform draw from min..max (inclusive) per episode."""
+
+    min: int = pydantic.Field(ge=0, le=1000)
+    max: int = pydantic.Field(ge=0, le=1000)
+
+
 class ObstaclesConfig(StrictModel):
-    """Box obstacles: `layout: none | <name in file> | random` (random: `count` boxes per episode)."""
+    """Box obstacles: `layout: none | <name in file> | random` (random: `count` boxes per episode).
+
+    `count`: an int, a range `[lo, hi]` / `{min: lo, max: hi}` (inclusive), or `{choices: [a, b, ...]}`
+    (also a list of 3 or more: `[2, 3, 5]`), drawn per episode from the env's generator. Random
+    layouts leave a lane of car width + 2 `passage_margin_m` beside every box (redrawn otherwise).
+    """
 
     layout: str = "none"
     file: Optional[Path] = None  # default: obstacles.yaml next to the track's map
-    count: int = pydantic.Field(0, ge=0, le=1000)
+    count: int | list[int] | CountRange | dict[Literal["choices"], list[int]] = 0
+    passage_margin_m: float = pydantic.Field(0.1, ge=0, le=10)
     size: float = pydantic.Field(0.35, gt=0, le=10)
     min_spacing_m: float = pydantic.Field(3.0, gt=0, le=1000)
     start_clearance_m: float = pydantic.Field(2.0, ge=0, le=1000)
@@ -45,9 +58,26 @@ class ObstaclesConfig(StrictModel):
 
     @pydantic.model_validator(mode="after")
     def _count_for_random(self):
-        if self.layout == "random" and self.count < 1:
+        choices = self.count_choices
+        if not choices:
+            raise ValueError(f"obstacles.count: empty range {self.count!r} (needs lo <= hi)")
+        if any(not 0 <= c <= 1000 for c in choices):
+            raise ValueError(f"obstacles.count: every count must be in 0..1000, got {self.count!r}")
+        if self.layout == "random" and min(choices) < 1:
             raise ValueError("layout 'random' needs obstacles.count >= 1")
         return self
+
+    @property
+    def count_choices(self) -> list[int]:
+        """The counts an episode may draw from (uniformly); one entry for a fixed count."""
+        c = self.count
+        if isinstance(c, int):
+            return [c]
+        if isinstance(c, CountRange):
+            return list(range(c.min, c.max + 1))
+        if isinstance(c, dict):
+            return list(c["choices"])
+        return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
 
 
 class RewardConfig(StrictModel):
@@ -58,6 +88,7 @@ class RewardConfig(StrictModel):
     offset_l1: float = 0.0  # times -||o||_1 (1.0 in the nudging experiments)
     collision: float = 1000.0  # paid once, on collision
     progress: float = 0.0  # per metre of raceline progress (off in the paper)
+    smoothness: float = 0.0  # times -sum |o[i+1] - 2 o[i] + o[i-1]| (zig-zag of the plan; issue 9)
 
 
 class VehicleConfig(StrictModel):

@@ -64,13 +64,32 @@ def _box_size(path: Path, size) -> tuple[float, float]:
 
 def random_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start_s: float,
                   min_spacing: float = 3.0, start_clearance: float = 2.0,
-                  lateral_jitter: float = 0.0) -> np.ndarray:
-    """`count` box centres on the raceline at random arc lengths.
+                  lateral_jitter: float = 0.0, walls: list[np.ndarray] | None = None,
+                  size: tuple[float, float] = (0.35, 0.35), lane: tuple[float, float] | None = None,
+                  tries: int = 200) -> np.ndarray:
+    """`count` box centres on the raceline at random arc lengths, passable if `walls` and `lane` are given.
 
     Boxes keep `min_spacing` metres of arc length between each other and stay out of
     [start_s - 1, start_s + start_clearance] so the car neither starts inside one nor faces one
     it cannot steer around. `lateral_jitter` moves each box up to that far along the normal.
+    With `walls` (polygons) and `lane = (width, length)` (car width + 2 margins, car length), a
+    layout is redrawn (same generator) until it is `passable`; TrackError after `tries` draws.
     """
+    if walls is None or lane is None or count <= 0:
+        return _draw_layout(ref, count, rng, start_s, min_spacing, start_clearance, lateral_jitter)
+    segments = wall_segments(walls)
+    for _ in range(tries):
+        centres = _draw_layout(ref, count, rng, start_s, min_spacing, start_clearance, lateral_jitter)
+        if passable(ref, segments, centres, size, lane[0], lane[1]).all():
+            return centres
+    raise TrackError(f"no passable layout of {count} random obstacles in {tries} draws (a gap of "
+                     f"{lane[0]:.2f} m beside every box); lower obstacles.count, lateral_jitter_m or "
+                     f"passage_margin_m")
+
+
+def _draw_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start_s: float,
+                 min_spacing: float, start_clearance: float, lateral_jitter: float) -> np.ndarray:
+    """One draw of `random_layout` (no passability check)."""
     if count <= 0:
         return np.zeros((0, 2))
     free = ref.length - start_clearance - 1.0
@@ -97,3 +116,99 @@ def start_is_clear(ref: ReferencePath, start_s: float, obstacles: np.ndarray,
         if -1.0 <= ahead <= start_clearance:
             return False
     return True
+
+
+# --------------------------------------------------------------------------- passability
+
+
+def wall_segments(walls: list[np.ndarray]) -> np.ndarray:
+    """All edges (k, 2, 2) of the closed wall polygons."""
+    segs = [np.stack([w, np.roll(w, -1, axis=0)], axis=1) for w in walls if len(w) >= 2]
+    return np.concatenate(segs) if segs else np.zeros((0, 2, 2))
+
+
+def side_lanes(ref: ReferencePath, centre: np.ndarray, size: tuple[float, float], width: float,
+               length: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two lanes (4, 2) beside a box, left then right of the raceline's direction at the box.
+
+    A lane is `width` wide from the box's edge outwards along the raceline's normal and
+    (box extent + `length`) long along its tangent, centred on the box.
+    """
+    s, _, _ = ref.project(centre)
+    theta = ref.sample(np.array([s]))[0, 3]
+    t = np.array([np.cos(theta), np.sin(theta)])
+    n = np.array([-t[1], t[0]])
+    hx, hy = 0.5 * size[0], 0.5 * size[1]
+    ext_n = hx * abs(n[0]) + hy * abs(n[1])  # the axis-aligned box's half extent along n (and t)
+    half_len = 0.5 * (2 * (hx * abs(t[0]) + hy * abs(t[1])) + length)
+    lanes = []
+    for side in (1.0, -1.0):
+        v0, v1 = side * ext_n, side * (ext_n + width)
+        corners = [(u, v) for u, v in ((-half_len, v0), (half_len, v0), (half_len, v1), (-half_len, v1))]
+        lanes.append(np.array([centre + u * t + v * n for u, v in corners]))
+    return lanes[0], lanes[1]
+
+
+def _segments_hit_rect(segs: np.ndarray, origin: np.ndarray, t: np.ndarray, n: np.ndarray,
+                       u_lim: tuple[float, float], v_lim: tuple[float, float]) -> bool:
+    """Any segment (k, 2, 2) meets the rectangle u in u_lim, v in v_lim of the frame (origin, t, n)."""
+    if len(segs) == 0:
+        return False
+    rel = segs - origin
+    u, v = rel @ t, rel @ n  # (k, 2) endpoint coordinates
+    # Liang-Barsky clipping of every segment against the rectangle, vectorised.
+    t0, t1 = np.zeros(len(segs)), np.ones(len(segs))
+    for p0, d, lo, hi in ((u[:, 0], u[:, 1] - u[:, 0], *u_lim), (v[:, 0], v[:, 1] - v[:, 0], *v_lim)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (lo - p0) / d, (hi - p0) / d
+        parallel = np.abs(d) < 1e-12
+        inside = (p0 >= lo) & (p0 <= hi)
+        enter = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(a, b))
+        leave = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(a, b))
+        t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
+    return bool(np.any(t0 <= t1))
+
+
+def _boxes_hit_rect(others: np.ndarray, size: tuple[float, float], origin: np.ndarray, t: np.ndarray,
+                    n: np.ndarray, u_lim: tuple[float, float], v_lim: tuple[float, float]) -> bool:
+    """Any axis-aligned box (centres (k, 2)) overlaps the rectangle (separating axis test, 4 axes)."""
+    if len(others) == 0:
+        return False
+    hx, hy = 0.5 * size[0], 0.5 * size[1]
+    rect = np.array([origin + u * t + v * n for u in u_lim for v in v_lim])  # (4, 2)
+    for axis in (t, n):  # the rectangle's axes: box projection vs the rectangle's interval
+        c = (others - origin) @ axis
+        r = hx * abs(axis[0]) + hy * abs(axis[1])
+        lim = u_lim if axis is t else v_lim
+        apart = (c + r < lim[0]) | (c - r > lim[1])
+        others = others[~apart]
+        if len(others) == 0:
+            return False
+    for k, h in ((0, hx), (1, hy)):  # the boxes' axes x, y
+        lo, hi = rect[:, k].min(), rect[:, k].max()
+        apart = (others[:, k] + h < lo) | (others[:, k] - h > hi)
+        others = others[~apart]
+        if len(others) == 0:
+            return False
+    return True
+
+
+def passable(ref: ReferencePath, segments: np.ndarray, centres: np.ndarray, size: tuple[float, float],
+             width: float, length: float) -> np.ndarray:
+    """Per box (k,): a lane `width` wide and (box + `length`) long beside it on at least one side is
+    free of walls and of the other boxes (so boxes closer than `length` are passed as one)."""
+    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+    ok = np.zeros(len(centres), dtype=bool)
+    for i, c in enumerate(centres):
+        others = np.delete(centres, i, axis=0)
+        for lane in side_lanes(ref, c, size, width, length):
+            origin = lane[0]
+            t = (lane[1] - lane[0]) / np.linalg.norm(lane[1] - lane[0])
+            n = (lane[3] - lane[0]) / np.linalg.norm(lane[3] - lane[0])
+            u_lim = (0.0, float(np.linalg.norm(lane[1] - lane[0])))
+            v_lim = (0.0, float(np.linalg.norm(lane[3] - lane[0])))
+            if not (_segments_hit_rect(segments, origin, t, n, u_lim, v_lim)
+                    or _boxes_hit_rect(others, size, origin, t, n, u_lim, v_lim)):
+                ok[i] = True
+                break
+    return ok

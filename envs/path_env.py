@@ -102,8 +102,12 @@ class PathPlanningEnv(gym.Env):
         rng = self.np_random
         start_s = float(rng.uniform(0.0, self.ref.length)) if cfg.random_start else 0.0
         if oc.layout == "random":
-            obstacles = random_layout(self.ref, oc.count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
-                                      oc.lateral_jitter_m)
+            choices = oc.count_choices  # a fixed count draws nothing (same streams as before)
+            count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+            lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
+            obstacles = random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
+                                      oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size,
+                                      lane=lane)
         elif oc.layout == "none":
             obstacles = np.zeros((0, 2))
         else:
@@ -127,6 +131,7 @@ class PathPlanningEnv(gym.Env):
         self._steps = 0
         self._lap_time = math.nan
         self._stats = {"cte_sum": abs(lateral), "cte_max": abs(lateral), "cte_n": 1, "abs_offset_sum": 0.0,
+                       "offset_d2_sum": 0.0,
                        "min_clearance": self.world.obstacle_clearance(near=math.inf) if len(obstacles) else math.inf}
         obs = self._observe()
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
@@ -187,11 +192,14 @@ class PathPlanningEnv(gym.Env):
         st["cte_max"] = max(st["cte_max"], abs(lateral))
         st["cte_n"] += 1
         st["abs_offset_sum"] += float(np.mean(np.abs(o)))
+        d2 = np.abs(o[2:] - 2.0 * o[1:-1] + o[:-2])  # zig-zag of the plan along the horizon
+        st["offset_d2_sum"] += float(d2.mean()) if len(d2) else 0.0
 
         terms = {
             "survival": rew.survival * survived * cfg.dt,
             "offset_l2": -rew.offset_l2 * float(np.sqrt(o @ o)),
             "offset_l1": -rew.offset_l1 * float(np.abs(o).sum()),
+            "smoothness": -rew.smoothness * float(d2.sum()),
             "collision": -rew.collision if collided else 0.0,
             "progress": rew.progress * ds,
         }
@@ -216,6 +224,7 @@ class PathPlanningEnv(gym.Env):
             "mean_cte_m": st["cte_sum"] / st["cte_n"],
             "max_cte_m": st["cte_max"],
             "mean_abs_offset_m": st["abs_offset_sum"] / max(self._steps, 1),
+            "mean_offset_d2_m": st["offset_d2_sum"] / max(self._steps, 1),
             "min_clearance_m": st["min_clearance"] if math.isfinite(st["min_clearance"]) else math.nan,
             "steps": self._steps,
             "sim_time_s": self._time,

@@ -117,3 +117,18 @@ def test_laps_skir_with_random_boxes():
         assert info["episode_stats"]["lap_completed"], seed
         assert info["episode_stats"]["lap_time_s"] < 1.10 * 15.59
         assert math.isfinite(info["episode_stats"]["min_clearance_m"])
+
+
+def test_smoothness_figure_and_reward_term():
+    """A zig-zag plan +-a: every second difference is +-4a, so the figure is 4a and the term -c * 8 * 4a."""
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"env": {"reward": {"smoothness": 2.0}}})
+    env.reset(seed=0)
+    a = 0.05
+    zigzag = a * (-1.0) ** np.arange(H)
+    _, _, _, _, info = env.step(zigzag)
+    assert info["reward_terms"]["smoothness"] == pytest.approx(-2.0 * (H - 2) * 4 * a)
+    _, _, _, _, info = env.step(np.linspace(0.0, 0.3, H))  # a straight ramp has no second difference
+    assert info["reward_terms"]["smoothness"] == pytest.approx(0.0, abs=1e-12)
+    assert env.episode_stats(False, False)["mean_offset_d2_m"] == pytest.approx(4 * a / 2)

@@ -22,7 +22,7 @@ from pwl.app.video import EpisodeVideo, VideoWriter, draw_snapshots
 
 EPISODE_COLUMNS = ["episode", "seed", "track", "controller", "agent", "obstacles", "lap_completed", "collided",
                    "lap_time_s", "progress", "mean_cte_m", "max_cte_m", "mean_abs_offset_m", "min_clearance_m",
-                   "steps", "sim_time_s", "return"]
+                   "steps", "sim_time_s", "return", "mean_offset_d2_m"]
 
 
 def run_episode(env: PathPlanningEnv, agent: Agent, seed: int, deterministic: bool = True,
@@ -105,7 +105,8 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
                 draw_snapshots(renderer, recorder.frames, env.world.obstacle_corners(), env.vehicle,
                                out_dir / "frames", f"ep{ep:03d}", ev.frames)
             row = {"episode": ep, "seed": seed, "track": env.track.name, "controller": exp.controller.name,
-                   "agent": exp.agent.name, "obstacles": layout, **stats}
+                   "agent": exp.agent.name, "obstacles": layout if exp.obstacles.layout != "random"
+                   else f"random{len(reset_info['obstacles'])}", **stats}
             if log.columns is None:
                 log.columns = EPISODE_COLUMNS + [k for k in row if k not in EPISODE_COLUMNS]
             log.write({k: v for k, v in row.items() if k in log.columns})

@@ -1,0 +1,106 @@
+"""Random obstacle layouts: passable (checked independently with pymunk shape queries), counts drawn per episode."""
+from __future__ import annotations
+
+import numpy as np
+import pymunk
+import pytest
+
+from envs.config import ObstaclesConfig
+from envs.obstacles import passable, wall_segments
+from envs.path_env import PathPlanningEnv
+from envs.world import WORLD_FILTER
+from pwl.core.track import TrackError
+
+SIZE = 0.35
+
+
+def lane_is_free(env: PathPlanningEnv, centre: np.ndarray, side: float, width: float, length: float) -> bool:
+    """pymunk: a lane `width` wide beside the box (along the raceline normal at its projection) and
+    (box extent + length) long overlaps no wall and no other box. Shrunk by 2 mm against ties."""
+    s, _, _ = env.ref.project(centre)
+    th = env.ref.sample(np.array([s]))[0, 3]
+    t, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+    h = SIZE / 2
+    ext_n, ext_t = h * (abs(n[0]) + abs(n[1])), h * (abs(t[0]) + abs(t[1]))
+    u = ext_t + length / 2 - 0.002
+    v0, v1 = side * (ext_n + 0.002), side * (ext_n + width - 0.002)
+    corners = [tuple(centre + a * t + b * n) for a, b in ((-u, v0), (u, v0), (u, v1), (-u, v1))]
+    probe = pymunk.Poly(env.world.space.static_body, corners)
+    probe.filter = pymunk.ShapeFilter(mask=WORLD_FILTER.categories)
+    return not env.world.space.shape_query(probe)
+
+
+def test_random_layouts_leave_a_lane_beside_every_box():
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 4, "lateral_jitter_m": 0.8}})
+    width = env.vehicle.width + 2 * env.cfg.obstacles.passage_margin_m
+    checked = 0
+    for seed in range(60):
+        _, info = env.reset(seed=10_000 + seed)
+        for c in info["obstacles"]:
+            assert lane_is_free(env, c, 1.0, width, env.vehicle.length) or \
+                lane_is_free(env, c, -1.0, width, env.vehicle.length), (seed, c)
+            checked += 1
+    assert checked == 240
+
+
+def test_the_check_has_teeth():
+    """Without the check, boxes up to 0.8 m off the raceline sometimes leave no 1.2 m lane (skir is wide):
+    the analytic check finds those, and whatever it accepts is free by pymunk's geometry."""
+    from envs.obstacles import _draw_layout
+
+    env = PathPlanningEnv()
+    segs = wall_segments(env.track.walls)
+    rng = np.random.default_rng(0)
+    blocked = agree = 0
+    for _ in range(60):
+        c = _draw_layout(env.ref, 4, rng, float(rng.uniform(0, env.ref.length)), 3.0, 2.0, 0.8)
+        ok = passable(env.ref, segs, c, (SIZE, SIZE), 1.2, 0.58)
+        env.world.set_obstacles(c, (SIZE, SIZE))
+        for i in range(len(c)):  # the analytic check agrees with pymunk's
+            free = lane_is_free(env, c[i], 1.0, 1.2, 0.58) or lane_is_free(env, c[i], -1.0, 1.2, 0.58)
+            assert free or not ok[i]  # what the generator accepts is free by pymunk's geometry
+            agree += int(free == ok[i])
+        blocked += int((~ok).sum())
+    assert blocked > 0
+    assert agree >= 0.98 * 240
+
+
+def test_two_boxes_side_by_side_with_a_narrow_gap_are_passed_as_one():
+    env = PathPlanningEnv()
+    segs = wall_segments(env.track.walls)
+    p = env.ref.sample(np.array([5.0]))[0]
+    n = np.array([-np.sin(p[3]), np.cos(p[3])])
+    narrow = np.array([p[:2] + 0.3 * n, p[:2] - 0.3 * n])  # 0.25 m between them: no lane in between
+    ok = passable(env.ref, segs, narrow, (SIZE, SIZE), 0.51, 0.58)
+    env.world.set_obstacles(narrow, (SIZE, SIZE))
+    assert not lane_is_free(env, narrow[0], -1.0, 0.51, 0.58) and not lane_is_free(env, narrow[1], 1.0, 0.51, 0.58)
+    expect = [lane_is_free(env, narrow[0], 1.0, 0.51, 0.58), lane_is_free(env, narrow[1], -1.0, 0.51, 0.58)]
+    assert list(ok) == expect
+
+
+def test_impossible_layouts_are_a_clear_error():
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3, "passage_margin_m": 3.0}})
+    with pytest.raises(TrackError, match="no passable layout"):
+        env.reset(seed=0)
+
+
+@pytest.mark.parametrize("count, expect", [([2, 4], {2, 3, 4}), ({"min": 1, "max": 2}, {1, 2}),
+                                           ({"choices": [2, 4]}, {2, 4}), ([1, 3, 5], {1, 3, 5})])
+def test_count_is_drawn_per_episode(count, expect):
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": count}})
+    seen = {len(env.reset(seed=k)[1]["obstacles"]) for k in range(40)}
+    assert seen == expect
+
+
+def test_a_fixed_count_draws_the_same_layouts_as_before():
+    """An int count draws no extra random number: layouts depend on the seed as they did."""
+    a = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3}})
+    b = PathPlanningEnv({"obstacles": {"layout": "random", "count": {"choices": [3]}}})
+    for k in range(3):
+        np.testing.assert_array_equal(a.reset(seed=k)[1]["obstacles"], b.reset(seed=k)[1]["obstacles"])
+
+
+@pytest.mark.parametrize("count", [[4, 2], 0, [-1, 2]])
+def test_bad_counts_are_rejected(count):
+    with pytest.raises(ValueError):
+        ObstaclesConfig(layout="random", count=count)
