@@ -1,6 +1,8 @@
 """The base of the geometric controllers (Pure Pursuit, Stanley, LQR): the path as a `Polyline`."""
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from pwl.core.geometry import Polyline
@@ -8,7 +10,12 @@ from pwl.core.interfaces import Controller
 
 
 class PolylineController(Controller):
-    """The path as a plain-float `Polyline`, rebuilt once per planning step (pwl/core/geometry.py)."""
+    """The path as a plain-float `Polyline` (pwl/core/geometry.py), rebuilt once per planning step.
+
+    `control` unpacks the state, asks the subclass's `steer` for a steering angle and the path
+    point it aimed from, clips the steering to the vehicle's limit and commands `params.speed`
+    (the path's speed at that point when it is None).
+    """
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -21,3 +28,17 @@ class PolylineController(Controller):
     def set_path(self, path: np.ndarray) -> None:
         super().set_path(path)
         self._line = Polyline(self.path) if len(self.path) else None
+
+    def control(self, state) -> tuple[float, float]:
+        x, y, v, th = (float(s) for s in state[:4])
+        line = self._line
+        if line is None:
+            return 0.0, 0.0
+        steer, i, t = self.steer(line, x, y, v, th)
+        speed = self.params.speed if self.params.speed is not None else line.interp(line.v, i, t)
+        limit = self.vehicle.max_steer
+        return min(max(steer, -limit), limit), float(speed)
+
+    @abc.abstractmethod
+    def steer(self, line: Polyline, x: float, y: float, v: float, th: float) -> tuple[float, int, float]:
+        """(steering angle before clipping, segment i, parameter t of the path point whose speed is commanded)."""

@@ -69,17 +69,10 @@ class LQR(PolylineController):
         K, _, _ = control.dlqr(plant.A, plant.B, np.diag(self.params.Q), np.diag(self.params.R))
         return float(K[0, 0]), float(K[0, 1])
 
-    def control(self, state) -> tuple[float, float]:
-        x, y, v, th = (float(s) for s in state[:4])
-        line = self._line
-        if line is None:
-            return 0.0, 0.0
+    def steer(self, line, x, y, v, th):
         i, t, _ = line.project(x, y)
         e = line.lateral_error(i, x, y)
         theta_e = wrap(th - line.interp(line.heading, i, t))
         k_e, k_th = self.gains(v)
         feedforward = math.atan(self.vehicle.wheelbase * line.interp(line.kappa, i, t))
-        steer = feedforward - k_e * e - k_th * theta_e
-        limit = self.vehicle.max_steer
-        speed = self.params.speed if self.params.speed is not None else line.interp(line.v, i, t)
-        return min(max(steer, -limit), limit), float(speed)
+        return feedforward - k_e * e - k_th * theta_e, i, t

@@ -22,11 +22,7 @@ class PurePursuit(PolylineController):
 
     Params = PurePursuitParams
 
-    def control(self, state) -> tuple[float, float]:
-        x, y, v, th = (float(s) for s in state[:4])
-        line = self._line
-        if line is None:
-            return 0.0, 0.0
+    def steer(self, line, x, y, v, th):
         i, t, d2 = line.project(x, y)
         lookahead = self.params.lookahead
         if d2 >= lookahead * lookahead:
@@ -35,9 +31,7 @@ class PurePursuit(PolylineController):
         else:
             lx, ly = line.circle_exit(i, t, x, y, lookahead)
         self.debug["lookahead_point"] = np.array([lx, ly])
-        steer = self.steering_to(x, y, th, lx, ly)
-        speed = self.params.speed if self.params.speed is not None else line.interp(line.v, i, t)
-        return steer, float(speed)
+        return self.steering_to(x, y, th, lx, ly), i, t
 
     def steering_to(self, x: float, y: float, th: float, lx: float, ly: float) -> float:
         """Eq. 7: curvature 2 y_c / d^2 of the arc from the rear axle through (lx, ly)."""

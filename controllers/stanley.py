@@ -27,11 +27,7 @@ class Stanley(PolylineController):
 
     Params = StanleyParams
 
-    def control(self, state) -> tuple[float, float]:
-        x, y, v, th = (float(s) for s in state[:4])
-        line = self._line
-        if line is None:
-            return 0.0, 0.0
+    def steer(self, line, x, y, v, th):
         # The law is stated at the front axle: there the heading term alone already turns the
         # car onto a curved path, without the rear-axle corner cutting.
         fx = x + self.vehicle.wheelbase * math.cos(th)
@@ -43,6 +39,4 @@ class Stanley(PolylineController):
         steer = heading_error - math.atan(p.gain * e / (p.softening + abs(v)))
         nx, ny = -line.dy[i] / line.seg_len[i], line.dx[i] / line.seg_len[i]  # left normal
         self.debug["front_axle_target"] = np.array([fx - e * nx, fy - e * ny])
-        limit = self.vehicle.max_steer
-        speed = p.speed if p.speed is not None else line.interp(line.v, i, t)
-        return min(max(steer, -limit), limit), float(speed)
+        return steer, i, t
