@@ -263,3 +263,20 @@ def test_run_refuses_a_line_in_a_wall_in_one_line_writing_nothing(tmp_path, caps
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "inside a wall" in err and "pwl.raceline" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_experiment_track_pool_and_centerline_sections(tmp_path, skir):
+    import yaml
+
+    from pwl.app.config import load_experiment
+
+    exp_file = tmp_path / "e.yaml"
+    exp_file.write_text(yaml.safe_dump({"name": "t", "track": {"map": str(skir / "skir_map.yaml"),
+                                                               "centerline": str(skir / "skir_centerline.csv")}}))
+    track = load_experiment(exp_file).env_config().track
+    assert track.raceline is None and track.centerline == skir / "skir_centerline.csv"  # not skir's raceline
+    exp_file.write_text(yaml.safe_dump({"name": "t", "track": ["tracks/*", "skir"]}))
+    pool = load_experiment(exp_file).env_config().track.pool
+    assert pool == [tmp_path / "tracks/*", tmp_path / "skir"]  # relative to the YAML's folder
+    exp_file.write_text(yaml.safe_dump({"name": "t", "track": {"generate": {"count": 3, "seed": 1}}}))
+    assert load_experiment(exp_file).track.generate == {"count": 3, "seed": 1}

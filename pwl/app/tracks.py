@@ -350,7 +350,7 @@ def plot_tracks(folders: list[Path], path: str | Path, columns: int = 4) -> None
         ax.set_title(f"{track.name}: {track.length:.0f} m, {meta.get('width_m', float('nan')):.2f} m, "
                      f"{meta.get('direction', '')}", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=60)
     plt.close(fig)
 
 
@@ -394,7 +394,9 @@ def main(argv: list[str] | None = None) -> int:
                            min_radius=args.min_radius)
         folders = generate(args.out, p)
     except pydantic.ValidationError as e:
-        print(f"pwl.tracks: error: {e.errors()[0]['loc'][0]}: {e.errors()[0]['msg']}", file=sys.stderr)
+        err = e.errors()[0]
+        where = ".".join(str(k) for k in err["loc"]) or "options"
+        print(f"pwl.tracks: error: {where}: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
         return 2
     except (TrackError, ValueError, OSError) as e:
         print(f"pwl.tracks: error: {str(e).splitlines()[0]}", file=sys.stderr)

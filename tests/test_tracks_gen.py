@@ -1,0 +1,100 @@
+"""Generated tracks (pwl.tracks) and track pools: every track passes the checks and is lapped,
+pools switch tracks at reset (seeded), start poses never lie in a wall, bad input exits 2."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from envs.path_env import PathPlanningEnv
+from envs.world import box_corners
+from pwl.app.tracks import GenerateParams, generate_one, main, pure_pursuit_lap
+from pwl.core.track import load_map, load_track_folder, load_waypoints, read_centerline_csv, track_files
+from pwl.core.trackcheck import check_track
+
+SMALL = GenerateParams(count=3, seed=5, length=(70.0, 90.0))
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen")
+    return [generate_one(out, SMALL.seed, i, SMALL) for i in range(3)]
+
+
+def test_generated_tracks_are_distinct_valid_and_lapped(generated):
+    tracks = [load_track_folder(f) for f in generated]
+    assert len({round(t.length, 3) for t in tracks}) == 3
+    metas = [json.loads((f / "meta.json").read_text()) for f in generated]
+    # directions alternate, psi conventions alternate in pairs (what the files really hold)
+    assert [m["direction"] for m in metas][:2] in (["ccw", "cw"], ["cw", "ccw"])
+    convs = [load_waypoints(track_files(f)["raceline"])[1]["psi_convention"] for f in generated]
+    assert convs == [m["psi_convention"] for m in metas] and set(convs) == {"north", "x"}
+    for f, t, m in zip(generated, tracks, metas):
+        assert 70.0 <= read_centerline_length(f) <= 90.5
+        area = np.sum(t.waypoints[:, 0] * np.roll(t.waypoints[:, 1], -1) - np.roll(t.waypoints[:, 0], -1) * t.waypoints[:, 1])
+        assert (area > 0) == (m["direction"] == "ccw")  # the raceline drives the stated direction
+        assert check_track(t).clearance.min() >= 0.02
+        lap = pure_pursuit_lap(f)  # an independent run of the env, zero offsets from s = 0
+        assert lap["pp_lap"] and not lap["pp_collided"]
+
+
+def read_centerline_length(folder):
+    xy = read_centerline_csv(track_files(folder)["centerline"])[:, :2]
+    return float(np.sum(np.hypot(*(np.roll(xy, -1, axis=0) - xy).T)))
+
+
+def test_map_free_space_matches_the_centerline_widths(generated):
+    # distance transform of the free space at the centerline points ~ the nearer width (within a pixel)
+    files = track_files(generated[0])
+    occ = load_map(files["map"])
+    cl = read_centerline_csv(files["centerline"])
+    dt = cv2.distanceTransform((~occ.occupied).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    cr = np.floor(occ.world_to_pixel(cl[:, :2])).astype(int)
+    d = dt[cr[:, 1], cr[:, 0]] * occ.resolution
+    np.testing.assert_allclose(d, np.minimum(cl[:, 2], cl[:, 3]), atol=2.5 * occ.resolution)
+
+
+def test_generation_is_seeded_and_independent_of_count(generated, tmp_path):
+    again = generate_one(tmp_path, SMALL.seed, 1, SMALL)
+    for name in ("centerline", "raceline"):
+        assert track_files(again)[name].read_bytes() == track_files(generated[1])[name].read_bytes()
+    other = generate_one(tmp_path / "o", SMALL.seed + 1, 1, SMALL)
+    assert track_files(other)["centerline"].read_bytes() != track_files(generated[1])[name].read_bytes()
+
+
+def test_pool_switches_tracks_at_reset_seeded_with_fixed_spaces(generated):
+    cfg = {"track": [str(f) for f in generated], "env": {"observation": ["lidar", "horizon_path"]}}
+    env = PathPlanningEnv(cfg)
+    seq = [env.reset(seed=s)[1]["track"] for s in range(12)]
+    assert set(seq) == {f.name for f in generated}
+    env2 = PathPlanningEnv(cfg)
+    assert [env2.reset(seed=s)[1]["track"] for s in range(12)] == seq
+    assert env.observation_space == env2.observation_space
+    obs, info = env.reset(seed=0, options={"track": 2})
+    assert info["track"] == generated[2].name and env.observation_space.contains(obs)
+    assert env.ref.length == pytest.approx(env.track.length)
+
+
+def test_no_start_pose_in_a_wall_over_200_resets(generated):
+    env = PathPlanningEnv({"track": [str(f) for f in generated] + ["assets/tracks/heldout"],
+                           "env": {"observation": ["horizon_path"]}})
+    v = env.vehicle
+    for seed in range(200):
+        env.reset(seed=seed)
+        m = env.model
+        # independent: corners and edge midpoints of the footprint on free cells of the map image
+        c = box_corners(m.x, m.y, m.theta, v.length - v.rear_overhang, v.rear_overhang, v.width / 2)
+        pts = np.vstack([c, 0.5 * (c + np.roll(c, 1, axis=0)), [[m.x, m.y]]])
+        occ = env.track.occupancy
+        cr = np.floor(occ.world_to_pixel(pts)).astype(int)
+        assert not occ.occupied[cr[:, 1], cr[:, 0]].any()
+        assert not env.world.car_collides()
+
+
+def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    assert main(["generate", str(tmp_path / "out"), "--count", "2", "--width", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "width" in err
+    assert not (tmp_path / "out").exists()
+    assert main(["generate", str(tmp_path / "out"), "--length", "90,40"]) == 2
+    assert not (tmp_path / "out").exists()
