@@ -18,17 +18,45 @@ ObservationPart = Literal["lidar", "horizon_path", "pose"]
 
 
 class TrackConfig(StrictModel):
-    """Where the track comes from: a ROS map (walls) and a raceline or centerline CSV."""
+    """Where the track comes from: a ROS map (walls) and a raceline or centerline CSV, or a pool.
+
+    The skir defaults apply only when `track` is absent: a section naming a map, a centerline or a
+    pool gets no default raceline (`{map: X, centerline: Y}` drives Y on X). A pool is a list of
+    track folders or glob patterns (`track: [a, b]`, `track: "gen/*"` or `track: {pool: [...]}`);
+    each episode draws one of its tracks (env seed).
+    """
 
     map: Optional[Path] = SKIR / "skir_map.yaml"
     raceline: Optional[Path] = SKIR / "skir_raceline.csv"
     centerline: Optional[Path] = None
     name: Optional[str] = None
+    pool: Optional[list[Path]] = None
+    order: Literal["random", "cycle"] = "random"  # a pool's track per episode: seeded draw, or each in turn
+    clearance_margin: float = pydantic.Field(0.02, ge=0)  # m, car body to wall along the line (track check)
+
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _defaults_only_when_absent(cls, data):
+        if isinstance(data, (str, Path)):
+            data = [data]
+        if isinstance(data, (list, tuple)):
+            data = {"pool": list(data)}
+        if isinstance(data, dict) and any(k in data for k in ("map", "centerline", "pool", "generate")):
+            data = dict(data)
+            data.setdefault("raceline", None)
+            if "pool" in data or "generate" in data:
+                data.setdefault("map", None)
+        return data
 
     @pydantic.model_validator(mode="after")
     def _needs_waypoints(self):
-        if self.raceline is None and self.centerline is None:
-            raise ValueError("track needs a raceline or a centerline")
+        if self.pool is not None:
+            if not self.pool:
+                raise ValueError("track.pool is empty")
+            if self.map is not None or self.raceline is not None or self.centerline is not None:
+                raise ValueError("track.pool names whole track folders: drop track.map/raceline/centerline")
+        elif self.raceline is None and self.centerline is None and getattr(self, "generate", None) is None:
+            raise ValueError("track needs a raceline or a centerline (or raceline: optimize)")
         return self
 
 

@@ -68,12 +68,15 @@ class Pose(Component):
     name = "pose"
 
     def bounds(self):
-        env = self.env
-        if env.track.occupancy is not None:
-            xmin, ymin, xmax, ymax = env.track.occupancy.extent
-        else:
-            (xmin, ymin), (xmax, ymax) = env.track.waypoints[:, :2].min(0) - 10, env.track.waypoints[:, :2].max(0) + 10
-        return np.array([xmin - 5.0, ymin - 5.0]), np.array([xmax + 5.0, ymax + 5.0])
+        boxes = []
+        for track in getattr(self.env, "tracks", [self.env.track]):  # a pool: the union of its tracks
+            if track.occupancy is not None:
+                boxes.append(track.occupancy.extent)
+            else:
+                wp = track.waypoints[:, :2]
+                boxes.append((*(wp.min(0) - 10), *(wp.max(0) + 10)))
+        lo, hi = np.min(boxes, axis=0)[:2], np.max(boxes, axis=0)[2:]
+        return lo - 5.0, hi + 5.0
 
     def value(self):
         return np.array([self.env.model.x, self.env.model.y])

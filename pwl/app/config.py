@@ -30,9 +30,29 @@ MAX_NAME = 120  # characters of `name` (it becomes a folder name, sweep labels a
 
 
 class ExperimentTrack(TrackConfig):
-    """`raceline: optimize` computes a minimum-curvature raceline from the centerline (cached)."""
+    """`raceline: optimize` computes a minimum-curvature raceline from the centerline (cached);
+    `generate: {count, seed, ...}` is a pool of tracks made by `pwl.tracks` (cached, see docs/tracks.md)."""
 
     raceline: Optional[Union[Literal["optimize"], Path]] = TrackConfig.model_fields["raceline"].default
+    generate: Optional[dict[str, Any]] = None
+
+    @pydantic.field_validator("generate")
+    @classmethod
+    def _generate(cls, v):
+        if v is not None:
+            from pwl.app.tracks import GenerateParams
+
+            GenerateParams(**v)
+        return v
+
+    def env_track(self, raceline: Path | None = None) -> dict:
+        """The env's `track` section (`raceline` replaces `optimize`; a generated pool must be
+        materialised into `pool` first, see pwl.app.run.prepare)."""
+        track = self.model_dump()
+        track.pop("generate")
+        if track["raceline"] == "optimize":
+            track["raceline"] = raceline
+        return track
 
 
 class AgentConfig(pydantic.BaseModel):
@@ -73,6 +93,8 @@ class EvalConfig(StrictModel):
     max_frame: tuple[FrameSide, FrameSide] = (1280, 720)  # frame size cap [width, height] in pixels
     fps: Optional[float] = pydantic.Field(30.0, gt=0, le=1000)  # video frame rate; null: one per planning step
     progress_bar: bool = True
+    # More track sets to evaluate on, each into <output>/eval_<name>/ (e.g. unseen generated tracks).
+    tracks: dict[str, ExperimentTrack] = {}
 
 
 class Experiment(StrictModel):
@@ -129,10 +151,7 @@ class Experiment(StrictModel):
 
     def env_config(self, raceline: Path | None = None) -> PathEnvConfig:
         """The env-facing sections (`raceline` replaces `optimize` once it is computed)."""
-        track = self.track.model_dump()
-        if track["raceline"] == "optimize":
-            track["raceline"] = raceline
-        return PathEnvConfig(track=track, obstacles=self.obstacles, env=self.env,
+        return PathEnvConfig(track=self.track.env_track(raceline), obstacles=self.obstacles, env=self.env,
                              controller=self.controller.model_dump())
 
 
@@ -163,8 +182,29 @@ def apply_override(data: dict, assignment: str) -> None:
     node[parts[-1]] = value
 
 
+def _resolve_track(track: Any, base: Path) -> Any:
+    """A track section's paths against `base`: map/raceline/centerline and pool entries (globs too)."""
+    if isinstance(track, (str, list)):
+        track = {"pool": track if isinstance(track, list) else [track]}
+    if not isinstance(track, dict):
+        return track
+    for key in ("map", "raceline", "centerline"):
+        v = track.get(key)
+        if isinstance(v, str) and v != "optimize":
+            p = Path(v).expanduser()
+            track[key] = str(p if p.is_absolute() else (base / p).resolve())
+    if isinstance(track.get("pool"), list):
+        track["pool"] = [str(Path(v).expanduser() if Path(v).expanduser().is_absolute() else base / v)
+                         if isinstance(v, str) else v for v in track["pool"]]
+    return track
+
+
 def _resolve_paths(data: dict, base: Path) -> None:
-    for keys in PATH_KEYS:
+    if "track" in data:
+        data["track"] = _resolve_track(data["track"], base)
+    if isinstance(data.get("eval"), dict) and isinstance(data["eval"].get("tracks"), dict):
+        data["eval"]["tracks"] = {k: _resolve_track(v, base) for k, v in data["eval"]["tracks"].items()}
+    for keys in PATH_KEYS[3:]:
         node = data
         for k in keys[:-1]:
             node = node.get(k) if isinstance(node, dict) else None

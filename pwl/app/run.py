@@ -47,6 +47,9 @@ def prepare(exp: Experiment) -> RunContext:
 
             ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
                                             map_path=exp.track.map)
+        from pwl.app.tracks import materialise_pools
+
+        materialise_pools(exp)  # track pools `generate:` (cached) -> folders; eval.tracks checked
         check_env(exp, ctx)  # builds the env, resets and steps it once, loads the checkpoints
     except ValueError as e:
         if isinstance(e, error_types()):

@@ -121,6 +121,10 @@ def eval_stage(exp, ctx: RunContext) -> None:
     laps = sum(r["lap_completed"] for r in rows)
     coll = sum(r["collided"] for r in rows)
     log.info(f"eval: {laps}/{len(rows)} laps, {coll} collisions -> {ctx.out_dir / 'episodes.csv'}")
+    if exp.eval.tracks:  # more track sets (e.g. unseen tracks): <output>/eval_<name>/
+        from pwl.app.tracks import eval_track_sets
+
+        eval_track_sets(exp, ctx, agent)
 
 
 

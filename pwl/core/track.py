@@ -397,7 +397,54 @@ class Track:
             name = Path(map).stem.removesuffix("_map") if map is not None else Path(source).stem
         return cls(name, waypoints, walls, occupancy, meta)
 
-    def closest_index(self, xy) -> int:
-        """Index of the waypoint nearest to `xy` (global search)."""
-        d = self.waypoints[:, 0:2] - np.asarray(xy, dtype=float)[:2]
-        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+
+# --------------------------------------------------------------------------- track folders and pools
+
+
+def track_files(folder: str | Path) -> dict[str, Path | None]:
+    """The map yaml and the raceline / centerline CSV of a track folder (e.g. assets/tracks/skir).
+
+    The map is `*_map.yaml` (else the one yaml with an `image:` key); the reference line is
+    `*_raceline.csv` if there is one, else `*_centerline.csv` (`Track.load` drives the raceline
+    when both are given).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise TrackError(f"track folder not found: {folder}")
+    maps = sorted(folder.glob("*_map.yaml")) or [p for p in sorted(folder.glob("*.yaml"))
+                                                  if "image:" in p.read_text(errors="replace")]
+    racelines, centerlines = sorted(folder.glob("*_raceline.csv")), sorted(folder.glob("*_centerline.csv"))
+    if len(maps) > 1 or len(racelines) > 1 or (not racelines and len(centerlines) > 1):
+        raise TrackError(f"{folder}: more than one map or line in the folder; name the files in the config")
+    if not racelines and not centerlines:
+        raise TrackError(f"{folder}: no *_raceline.csv or *_centerline.csv in the track folder")
+    return {"map": maps[0] if maps else None, "raceline": racelines[0] if racelines else None,
+            "centerline": centerlines[0] if len(centerlines) == 1 else None}
+
+
+def expand_pool(entries: list[str | Path]) -> list[Path]:
+    """Track folders of a pool: folders as given, glob patterns expanded (sorted), no duplicates."""
+    import glob
+
+    out: list[Path] = []
+    for entry in entries:
+        text = str(entry)
+        if any(ch in text for ch in "*?["):
+            found = [Path(p) for p in sorted(glob.glob(text)) if Path(p).is_dir()]
+            if not found:
+                raise TrackError(f"track pool: {text!r} matches no track folder")
+        else:
+            found = [Path(text)]
+            if not found[0].is_dir():
+                raise TrackError(f"track pool: track folder not found: {text}")
+        out.extend(p for p in found if p not in out)
+    if not out:
+        raise TrackError("track pool is empty")
+    return out
+
+
+def load_track_folder(folder: str | Path, speed: float | None = None) -> Track:
+    """`Track.load` of a folder's files (see `track_files`), named after the folder."""
+    files = track_files(folder)
+    return Track.load(map=files["map"], raceline=files["raceline"], centerline=files["centerline"],
+                      name=Path(folder).name, speed=speed)
