@@ -81,13 +81,32 @@ class Lidar:
         return np.column_stack([self.offset + ranges * np.cos(self.angles), ranges * np.sin(self.angles)])
 
 
+class _SolidGrid:
+    """Point lookups in an occupancy grid (pwl.core.track.OccupancyMap): occupied or off the map."""
+
+    def __init__(self, occ):
+        self.rows, self.cols = occ.occupied.shape
+        self.cells = np.ascontiguousarray(occ.occupied, dtype=np.uint8).tobytes()  # row-major, fast indexing
+        self.ox, self.oy, yaw = occ.origin
+        self.c, self.s, self.inv_res = math.cos(yaw), math.sin(yaw), 1.0 / occ.resolution
+
+    def occupied(self, x: float, y: float) -> bool:
+        dx, dy = x - self.ox, y - self.oy
+        col = int((self.c * dx + self.s * dy) * self.inv_res + 1e6) - 1_000_000  # floor, also below 0
+        row = int((self.c * dy - self.s * dx) * self.inv_res + 1e6) - 1_000_000
+        if 0 <= row < self.rows and 0 <= col < self.cols:
+            return self.cells[row * self.cols + col] != 0
+        return True
+
+
 class World:
     """pymunk Space holding the track walls, box obstacles and the car."""
 
     def __init__(self, walls: list[np.ndarray], vehicle: VehicleParams = VehicleParams(),
                  lidar_beams: int = 108, lidar_fov: float = math.radians(270.0),
-                 lidar_range: float = 30.0, lidar_offset: float = 0.0):
+                 lidar_range: float = 30.0, lidar_offset: float = 0.0, occupancy=None):
         self.vehicle = vehicle
+        self._solid = _SolidGrid(occupancy) if occupancy is not None else None
         self.space = pymunk.Space()
         self.walls = [np.asarray(w, dtype=float) for w in walls]
         wall_shapes = []
@@ -155,7 +174,17 @@ class World:
         self.car_body.angle = theta
 
     def car_collides(self) -> bool:
-        """True if the car footprint overlaps a wall or an obstacle (at the body's current pose)."""
+        """True if the car footprint overlaps a wall or an obstacle (at the body's current pose).
+
+        Walls are zero-width segments, so a car wholly inside a wall crosses none of them: with an
+        occupancy grid, a rear axle on an occupied cell (or off the map) is a collision too."""
+        return self.car_touches() or self.car_in_solid()
+
+    def car_touches(self) -> bool:
+        """True if the car's outline crosses a wall segment or overlaps a box (pymunk shape query).
+
+        The env calls this every substep and `car_in_solid` once per planning step: a moving car
+        cannot get inside a wall without crossing its outline first (it moves < 0.2 m a substep)."""
         return bool(self.space.shape_query(self.car_shape))
 
     def car_corners(self, x: float, y: float, theta: float) -> np.ndarray:
@@ -171,6 +200,10 @@ class World:
         best = math.inf
         cx, cy = self.car_body.position
         car_verts = None
+    def car_in_solid(self) -> bool:
+        """True if the rear axle lies on an occupied cell of the occupancy grid or off the map."""
+        return self._solid is not None and self._solid.occupied(self._pose[0], self._pose[1])
+
         for (ox, oy), shape in zip(self.obstacles, self.obstacle_shapes):
             if (ox - cx) ** 2 + (oy - cy) ** 2 > (near + 1.0) ** 2:
                 continue
