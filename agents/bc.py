@@ -77,7 +77,7 @@ class CollectParams(StrictModel):
 
 def dataset_meta(exp, env) -> dict[str, Any]:
     """What a dataset was collected with; `bc` refuses a dataset that does not fit its env."""
-    return {"format": DATASET_FORMAT, "controller": exp.controller.name, "track": env.track.name,
+    return {"format": DATASET_FORMAT, "controller": exp.controller.name, "track": getattr(env, "track_set", env.track.name),
             "predict_time": exp.env.predict_time, "horizon": exp.env.horizon, "seed": exp.seed,
             "obs_spec": env.obs_spec}
 
