@@ -72,6 +72,9 @@ class CollectParams(StrictModel):
     steer_noise: float = pydantic.Field(0.05, ge=0, description="DART steering noise std [rad]")
     noise_fraction: float = pydantic.Field(0.8, ge=0, le=1, description="share of episodes with noise")
     max_episode_steps: Optional[int] = pydantic.Field(None, ge=1, description="cut episodes (default: a lap)")
+    expert: Optional[str] = pydantic.Field(None, description="an agent that plans the offsets (e.g. lattice); "
+                                           "labels `expert` = its offsets. None: zero offsets")
+    expert_params: dict[str, Any] = {}
     progress_bar: bool = True
 
 
@@ -90,19 +93,28 @@ def collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]
     env.record_trajectory = True
     H = env.horizon_points
     future = int(round(exp.env.predict_time * exp.env.planner_hz))  # planning steps in predict_time
-    obs_all, lab_all, ok_all = [], [], []
+    obs_all, lab_all, ok_all, act_all = [], [], [], []
+    planner = None
+    if params.expert is not None:  # the expert plans offsets from the observation (the policy's view)
+        from pwl.core import registry
+
+        planner = registry.make("agent", params.expert, obs_spec=env.obs_spec, action_dim=H, **params.expert_params)
     bar = tqdm(total=params.steps, desc="collect", unit="step", disable=not params.progress_bar, dynamic_ncols=True)
     episode = 0
     try:
         while sum(len(o) for o in obs_all) < params.steps:
             env.controller = noisy if rng.random() < params.noise_fraction else expert
             obs, _ = env.reset(seed=int(rng.integers(2**31)))
-            obs_ep, horizons, traj = [], [], [[(env.model.x, env.model.y)]]
+            if planner is not None:
+                planner.reset()
+            obs_ep, horizons, traj, acts = [], [], [[(env.model.x, env.model.y)]], []
             done, k = False, 0
             while not done:
                 obs_ep.append(obs)
                 horizons.append(env.horizon_path.copy())
-                obs, _, term, trunc, _ = env.step(np.zeros(H))
+                action = planner.act(obs) if planner is not None else np.zeros(H)
+                acts.append(action)
+                obs, _, term, trunc, _ = env.step(action)
                 traj.append(env.trajectory)
                 k += 1
                 done = term or trunc or (params.max_episode_steps is not None and k >= params.max_episode_steps)
@@ -110,6 +122,7 @@ def collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]
             obs_all.append(np.asarray(obs_ep, dtype=np.float32))
             lab_all.append(labels.astype(np.float32))
             ok_all.append(valid)
+            act_all.append(np.asarray(acts, dtype=np.float32))
             bar.update(len(obs_ep))
             episode += 1
     finally:
@@ -117,8 +130,11 @@ def collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]
         env.record_trajectory = False
         bar.close()
     n = params.steps
-    return {"obs": np.concatenate(obs_all)[:n], "expert_path": np.concatenate(lab_all)[:n],
+    data = {"obs": np.concatenate(obs_all)[:n], "expert_path": np.concatenate(lab_all)[:n],
             "expert_path_valid": np.concatenate(ok_all)[:n], "episodes": np.array(episode)}
+    if planner is not None:
+        data["expert"] = np.concatenate(act_all)[:n]  # the planner's offsets (its intention; DART noise acts on steering)
+    return data
 
 
 def expert_path_labels(horizons: list[np.ndarray], traj: list[list[tuple[float, float]]],
@@ -177,7 +193,7 @@ class BCParams(StrictModel):
     """Stage `bc`: supervised training of the actor on demonstrations."""
 
     samples: int = pydantic.Field(1_000_000, ge=1, description="training samples (the paper's timesteps)")
-    target: Literal["zero", "expert_path"] = "zero"
+    target: Literal["zero", "expert_path", "expert"] = "zero"  # expert: a planner's offsets (collect.expert)
     loss: Literal["l1", "l2"] = "l1"
     lr: float = pydantic.Field(3e-4, gt=0)
     lr_anneal: bool = pydantic.Field(True, description="decay the learning rate linearly to 0")

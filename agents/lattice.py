@@ -157,7 +157,8 @@ class LatticeAgent(Agent):
 
     # ---------------------------------------------------------------- perception
 
-    def points(self, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def points(self, ranges: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Lidar hits (k, 2) in the car frame with joining points along walls, and which are obstacles.
 
         Consecutive hits closer than `join_m` form a cluster; a cluster no longer than
@@ -186,10 +187,15 @@ class LatticeAgent(Agent):
         after = np.concatenate([rr, [self._range]])[last + 1]
         occludes = (before > rr[first] + jump) & (after > rr[last] + jump) & hit[first]
         small_beam = ((ext < self.params.obstacle_extent_m) & occludes)[cluster]
+        keep = hit
+        if box is not None:  # only what is near the horizon path (pairs: if either end is near)
+            near = np.all((pts > box[0] - self.params.join_m) & (pts < box[1] + self.params.join_m), axis=1)
+            keep = hit & near
+            joined = joined & near[:-1] & near[1:]
         a, b = a[joined], b[joined]
         extra = (a[:, None, :] + self._join[None, :, None] * (b - a)[:, None, :]).reshape(-1, 2)
         small_extra = np.repeat((small_beam[:-1] & small_beam[1:])[joined], len(self._join))
-        return np.vstack([pts[hit], extra]), np.concatenate([small_beam[hit], small_extra])
+        return np.vstack([pts[keep], extra]), np.concatenate([small_beam[keep], small_extra])
 
     @staticmethod
     def frenet(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -253,35 +259,32 @@ class LatticeAgent(Agent):
         return {"s_lo": s_lo, "G": G, "M": M, "sig": np.minimum(sig, 0.0), "before": ~after, "first": int(first[0]),
                 "n_win": n_win}
 
-    def _clearance(self, occ: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, lo: np.ndarray,
-                   hi: np.ndarray) -> np.ndarray:
-        """Lateral gap (C, G) between each candidate's swept footprint [lo, hi] and the occupied bins of each row."""
+    def _clearance(self, occ: np.ndarray, idx: dict[str, np.ndarray], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Lateral gap (C, G) between each candidate's swept footprint [lo, hi] and the occupied bins of each row.
+
+        Negative when a bin lies inside: minus the overlap of the nearest points below and above
+        the footprint's centre (a footprint squeezed into a slot overlaps a little, one inside a
+        wall a lot). `idx` holds flat (row, bin) indices of the footprint's edges and centre."""
         NB = self.n_bins
-        ar = np.arange(NB)
-        nxt = np.minimum.accumulate(np.where(occ, ar, NB)[:, ::-1], axis=1)[:, ::-1] + 1  # (+1: table index)
-        prv = np.maximum.accumulate(np.where(occ, ar, -1), axis=1) + 1
         T = self._table
-        rows = self._rows
-        inside = nxt[rows, lo_b] <= hi_b + 1  # an occupied bin within [lo, hi]
-        gap_up = T[nxt[rows, np.minimum(hi_b + 1, NB - 1)]] - hi
-        gap_dn = lo - T[prv[rows, np.maximum(lo_b - 1, 0)]]
-        # Inside: overlap = how far the nearest point below the footprint's centre reaches above its
-        # lower edge + the same from above (a footprint squeezed into a slot overlaps a little).
-        c_b = (lo_b + hi_b) // 2
-        below = prv[rows, c_b]  # last occupied <= centre (+1)
-        above = nxt[rows, np.minimum(c_b + 1, NB - 1)]  # first occupied > centre (+1)
-        ov_dn = np.where(below >= lo_b + 1, T[below] - lo + 0.5 * self.params.dl, 0.0)
-        ov_up = np.where(above <= hi_b + 1, hi - T[above] + 0.5 * self.params.dl, 0.0)
-        return np.where(inside, -np.maximum(ov_dn + ov_up, 1e-3), np.minimum(gap_up, gap_dn))
+        ar = np.arange(NB)
+        # Lateral position of the first occupied bin at/above each bin, of the last at/below (+-1e3: none).
+        up = T[np.minimum.accumulate(np.where(occ, ar, NB)[:, ::-1], axis=1)[:, ::-1] + 1].ravel()
+        dn = T[np.maximum.accumulate(np.where(occ, ar, -1), axis=1) + 1].ravel()
+        first_up = up.take(idx["lo"])
+        inside = first_up <= hi
+        gap = np.minimum(up.take(idx["hi1"]) - hi, lo - dn.take(idx["lo1"]))
+        half = 0.5 * self.params.dl
+        below = dn.take(idx["c"])
+        above = up.take(idx["c1"])
+        overlap = np.where(below >= lo, below - lo + half, 0.0) + np.where(above <= hi, hi - above + half, 0.0)
+        return np.where(inside, -np.maximum(overlap, 1e-3), gap)
 
     def plan(self, ranges: np.ndarray, path: np.ndarray) -> np.ndarray:
         """Offsets (H,) for a scan and a car-frame horizon path (H, 2)."""
         p = self.params
-        pts, small = self.points(ranges)
         reach = p.lateral_range_m + self.front
-        lo_xy, hi_xy = path.min(axis=0) - reach, path.max(axis=0) + reach
-        near = np.all((pts > lo_xy) & (pts < hi_xy), axis=1)
-        pts, small = pts[near], small[near]
+        pts, small = self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
         s_pts, l_pts, S = self.frenet(pts, path)
         # The car's own lateral offset and heading relative to the path at its start.
         t0 = path[1] - path[0]
@@ -307,12 +310,16 @@ class LatticeAgent(Agent):
         c0, n_win = grid["first"], grid["n_win"]
         lo = _sliding(O, n_win, np.minimum)[:, c0:c0 + G] - self.half_width
         hi = _sliding(O, n_win, np.maximum)[:, c0:c0 + G] + self.half_width
-        lo_b = np.clip(((lo + p.lateral_range_m) / p.dl).astype(int), 0, NB - 1)
-        hi_b = np.clip(((hi + p.lateral_range_m) / p.dl).astype(int), 0, NB - 1)
+        lo_b = np.minimum(np.maximum(((lo + p.lateral_range_m) / p.dl).astype(int), 0), NB - 1)
+        hi_b = np.minimum(np.maximum(((hi + p.lateral_range_m) / p.dl).astype(int), 0), NB - 1)
+        base = (np.arange(G) * NB)[None, :]
+        c_b = (lo_b + hi_b) // 2
+        idx = {"lo": base + lo_b, "hi1": base + np.minimum(hi_b + 1, NB - 1), "lo1": base + np.maximum(lo_b - 1, 0),
+               "c": base + c_b, "c1": base + np.minimum(c_b + 1, NB - 1)}
         cost = np.zeros(len(A))
         clear_w = clear_b = np.full(len(A), 10.0)
         if walls.any():
-            rows_w = self._clearance(walls, lo_b, hi_b, lo, hi)
+            rows_w = self._clearance(walls, idx, lo, hi)
             # Per row, never ask for more wall clearance than the raceline itself has there (it was
             # optimised with the walls); where the raceline row is blocked (a box seen as wall), ask it all.
             zero = rows_w[-1]
@@ -320,7 +327,7 @@ class LatticeAgent(Agent):
             cost += p.w_collision * np.maximum(need[None, :] - rows_w, 0.0).max(axis=1)
             clear_w = rows_w.min(axis=1)
         if boxes.any():
-            clear_b = self._clearance(boxes, lo_b, hi_b, lo, hi).min(axis=1)
+            clear_b = self._clearance(boxes, idx, lo, hi).min(axis=1)
             cost += p.w_collision * np.maximum(p.margin_m - clear_b, 0.0)
         cost += p.w_clearance * np.maximum(p.soft_clearance_m - clear_b, 0.0)
         cost += p.w_offset * np.abs(A).mean(axis=1)

@@ -132,3 +132,47 @@ def test_smoothness_figure_and_reward_term():
     _, _, _, _, info = env.step(np.linspace(0.0, 0.3, H))  # a straight ramp has no second difference
     assert info["reward_terms"]["smoothness"] == pytest.approx(0.0, abs=1e-12)
     assert env.episode_stats(False, False)["mean_offset_d2_m"] == pytest.approx(4 * a / 2)
+
+
+def _nudge_exp(tmp_path, **collect):
+    from pwl.app.config import load_experiment
+
+    sets = [f"output={tmp_path}", "obstacles.count=3", "train.collect.progress_bar=false",
+            "train.bc.progress_bar=false"] + [f"train.collect.{k}={v}" for k, v in collect.items()]
+    return load_experiment("assets/experiments/nudge_random.yaml", sets)
+
+
+def test_collect_labels_are_the_experts_offsets(tmp_path):
+    """Noise off, one episode: a fresh lattice planner fed the stored observations in order gives the
+    stored labels exactly, and the car was driven by them (the labels bend around the boxes)."""
+    from agents.bc import CollectParams, collect
+    from envs.path_env import PathPlanningEnv
+
+    exp = _nudge_exp(tmp_path)
+    env = PathPlanningEnv(exp.env_config())
+    params = CollectParams(steps=120, steer_noise=0.0, max_episode_steps=120, expert="lattice", progress_bar=False)
+    data = collect(exp, env, params, seed=3)
+    assert data["expert"].shape == (120, H) and int(data["episodes"]) == 1
+    replay = LatticeAgent(env.obs_spec, H)
+    np.testing.assert_allclose(np.array([replay.act(o) for o in data["obs"]]), data["expert"], atol=1e-5)
+    assert np.abs(data["expert"]).max() > 0.3  # it nudged
+
+
+def test_bc_learns_the_lattice_labels(tmp_path):
+    """Small budget, real threshold: BC's validation L1 on held-out lattice labels drops below a
+    half of the labels' own mean |offset| (predicting zero scores 1.0 of it)."""
+    from agents.bc import BCParams, CollectParams, collect, train_bc
+    from agents.networks import Actor
+    from envs.path_env import PathPlanningEnv
+    import torch
+
+    exp = _nudge_exp(tmp_path)
+    env = PathPlanningEnv(exp.env_config())
+    data = collect(exp, env, CollectParams(steps=2500, expert="lattice", progress_bar=False), seed=1)
+    torch.manual_seed(0)
+    actor = Actor(data["obs"].shape[1], H)
+    rows = train_bc(actor, data["obs"], data["expert"], BCParams(samples=150_000, target="expert", eval_episodes=0,
+                                                                 eval_every=150_000, progress_bar=False),
+                    torch.Generator().manual_seed(0))
+    scale = float(np.abs(data["expert"]).mean())
+    assert rows[-1]["val_loss"] < scale / 2, (rows[-1]["val_loss"], scale)

@@ -1,7 +1,10 @@
-# Generalisation: PPO bootstrapped by BC on random layouts of 3 boxes on the raceline, re-drawn per episode;
-# evaluated on layouts from seeds never used in training (eval seeds start at seed + 1,000,000).
-# collect (expert demos) -> bc (2 s prediction, Pure Pursuit, 1M samples, eq. 5b) -> ppo (eq. 6, reward
-# eq. 10 + L1 term) -> eval (50 random starts). python -m pwl.run assets/experiments/nudge_random.yaml
+# Obstacle nudging that has to read the lidar (issue 9): 2-4 random boxes on skir, re-drawn every
+# episode (passable layouts), observation WITHOUT pose ([lidar, horizon_path]: with the pose a policy
+# can memorise where fixed boxes are; here it cannot, docs/nudging.md). The lattice planner
+# (agents/lattice.py, the same inputs) is the BC teacher:
+# collect (lattice + DART steering noise, labels = its offsets) -> bc (L1 onto them) -> ppo (fine-tune,
+# reward eq. 10 + L1) -> eval on layouts from seeds never used in training (seed + 1,000,000 + k).
+# python -m pwl.run assets/experiments/nudge_random.yaml
 name: nudge_random
 seed: 0
 stages: [collect, bc, ppo, eval]
@@ -10,9 +13,10 @@ track:
   raceline: ../tracks/skir/skir_raceline.csv
 obstacles:
   layout: random
-  count: 3
+  count: [2, 4]
 env:
   predict_time: 2.0
+  observation: [lidar, horizon_path]
   reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0}
 controller:
   name: pure_pursuit
@@ -20,22 +24,23 @@ agent:
   name: ppo
 train:
   collect:
-    steps: 20000
+    steps: 40000
     steer_noise: 0.05
+    expert: lattice
   bc:
-    samples: 1000000
-    target: zero
+    samples: 2000000
+    target: expert
     loss: l1
-    eval_every: 250000
-    eval_episodes: 2
+    eval_every: 500000
+    eval_episodes: 4
   ppo:
-    total_steps: 600000
+    total_steps: 300000
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
     update_epochs: 10
-    log_std_init: -1.6
-    critic_warmup: 2
+    log_std_init: -2.3
+    critic_warmup: 4
 eval:
   episodes: 50
   video: true

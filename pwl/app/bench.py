@@ -20,6 +20,7 @@ import pwl  # noqa: F401  (thread env vars before numpy does heavy work)
 from envs.path_env import PathPlanningEnv
 from envs.world import World
 from pwl.app.bench_controllers import bench_controllers
+from pwl.app.bench_planners import bench_planners
 from pwl.raceline import bench_raceline
 from pwl.app.video import bench_render
 
@@ -102,6 +103,7 @@ def run(quick: bool = False) -> dict:
     results.update(bench_env_nudging(1.0 if quick else 3.0))
     results.update(bench_lidar())
     results.update(bench_controllers())
+    results.update(bench_planners(3 if quick else 5))  # lattice planner vs the learned policy, per planning step
     results.update(bench_raceline())
     results.update(bench_render(150 if quick else 300))  # draw + H.264, follow view, one core
     return results

@@ -135,7 +135,7 @@ def collect_stage(exp, ctx) -> None:
     data = collect(exp, env, params, seed=exp.seed)
     path = ctx.out_dir / "demos.npz"
     save_dataset(path, data, {**dataset_meta(exp, env), "steer_noise": params.steer_noise,
-                              "noise_fraction": params.noise_fraction})
+                              "noise_fraction": params.noise_fraction, "expert": params.expert})
     ctx.dataset = path
     log.info(f"collect: {len(data['obs'])} samples from {int(data['episodes'])} episodes in "
           f"{time.perf_counter() - t0:.1f} s -> {path}")
@@ -152,6 +152,11 @@ def bc_stage(exp, ctx) -> None:
     obs = data["obs"]
     if params.target == "zero":
         labels = np.zeros((len(obs), env.action_space.shape[0]), dtype=np.float32)
+    elif params.target == "expert":
+        if "expert" not in data:
+            raise CheckpointError(f"train.bc.target expert: {dataset} has no expert offsets "
+                                  "(collect it with train.collect.expert, e.g. lattice)")
+        labels = data["expert"]
     else:
         keep = data["expert_path_valid"]
         obs, labels = obs[keep], data["expert_path"][keep]

@@ -1,0 +1,69 @@
+"""Per-planning-step cost of the planners (part of `python -m pwl.bench`): the lattice planner
+(agents/lattice.py) and the learned policy (the 4 x 256 tanh actor) on one observation each.
+
+Observations are recorded from one lattice-driven lap of skir with 3 random boxes and the
+nudging observation `[lidar, horizon_path]` (predict_time 2 s), so both planners see the same
+inputs as in nudge_random.yaml. Single-threaded (torch 1 thread), like an env worker.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from agents.lattice import LatticeAgent
+from agents.networks import Actor
+from envs.path_env import PathPlanningEnv
+
+NUDGE_ENV = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
+             "obstacles": {"layout": "random", "count": 3}}
+
+
+def _per_call_us(fn, items, rounds: int) -> float:
+    """Median over `rounds` passes of the mean µs per call of fn(item)."""
+    for item in items[:5]:
+        fn(item)
+    out = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for item in items:
+            fn(item)
+        out.append((time.perf_counter() - t) / len(items) * 1e6)
+    return statistics.median(out)
+
+
+def record_observations(steps: int = 150, seed: int = 3) -> tuple[list[np.ndarray], dict]:
+    env = PathPlanningEnv(NUDGE_ENV)
+    agent = LatticeAgent(env.obs_spec, env.action_space.shape[0])
+    obs, _ = env.reset(seed=seed)
+    seen = []
+    for _ in range(steps):
+        seen.append(obs)
+        obs, _, term, trunc, _ = env.step(agent.act(obs))
+        if term or trunc:
+            obs, _ = env.reset()
+            agent.reset()
+    return seen, env.obs_spec
+
+
+def bench_planners(rounds: int = 5) -> dict:
+    """`lattice_plan_us` and `policy_act_us` per planning step, and how many times cheaper the policy is."""
+    observations, spec = record_observations()
+    lattice = LatticeAgent(spec, spec["horizon"])
+    lattice_us = _per_call_us(lattice.act, observations, rounds)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        actor = Actor(spec["obs_dim"], spec["horizon"]).eval()
+
+        @torch.no_grad()
+        def act(obs):
+            return actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0].numpy()
+
+        policy_us = _per_call_us(act, observations, rounds)
+    finally:
+        torch.set_num_threads(threads)
+    return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
+            "lattice_vs_policy_cost": lattice_us / policy_us}
