@@ -63,15 +63,24 @@ def test_workers_1_and_2_give_byte_identical_results(tmp_path, capsys):
     same_results(w1, w2)  # also the mp4, the frames and config.yaml
 
 
-def test_a_failing_variant_does_not_stop_the_others(tmp_path, capsys):
+def test_a_failing_variant_does_not_stop_the_others(tmp_path, capsys, monkeypatch):
+    import pwl.app.evaluate
+
+    real = pwl.app.evaluate.evaluate
+
+    def evaluate(exp, *args, **kwargs):  # a runtime failure of one variant (forked workers inherit it)
+        if exp.controller.name == "stanley":
+            raise RuntimeError("boom")
+        return real(exp, *args, **kwargs)
+
+    monkeypatch.setattr(pwl.app.evaluate, "evaluate", evaluate)
     path = sweep_file(tmp_path, "f", controllers=("pure_pursuit", "stanley", "lqr"), video=False)
-    (tmp_path / "f").mkdir()
-    (tmp_path / "f" / "stanley").write_text("a file where the variant's folder should be")
     assert main([str(path), "--workers", "2"]) == 1
     err = capsys.readouterr().err
-    assert "1 of 3 variant(s) failed: sw-stanley" in err and "Traceback" not in err
+    assert "1 of 3 variant(s) failed: sw-stanley (RuntimeError: boom)" in err and "Traceback" not in err
     assert (tmp_path / "f" / "pure_pursuit" / "episodes.csv").is_file()
     assert (tmp_path / "f" / "lqr" / "episodes.csv").is_file()
+    assert "RuntimeError: boom" in (tmp_path / "f" / "stanley" / "run.log").read_text()  # the traceback
 
 
 def test_bad_workers_and_missing_ray_are_usage_errors(tmp_path, capsys, monkeypatch):
@@ -97,7 +106,7 @@ def test_ray_executor_gives_the_same_results(tmp_path):
     import ray
 
     assert main([str(sweep_file(tmp_path, "local")), "--workers", "1"]) == 0
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)  # never a running cluster
     try:
         assert main([str(sweep_file(tmp_path, "ray")), "--executor", "ray"]) == 0
     finally:

@@ -164,9 +164,9 @@ def connect_ray(address: str | None, workers: int | None):
     root = str(Path(__file__).resolve().parents[2])  # this checkout, ahead of any installed pwl
     env = {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    kwargs = {} if address else {"num_cpus": workers}
+    kwargs = {} if address else {"num_cpus": workers}  # no address: a Ray instance of our own
     try:
-        ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False, logging_level=logging.ERROR,
+        ray.init(address=address or "local", runtime_env={"env_vars": env}, log_to_driver=False, logging_level=logging.ERROR,
                  **kwargs)
     except Exception as e:
         where = f" at {address}" if address else ""
