@@ -83,6 +83,8 @@ class LatticeParams(StrictModel):
     targets: int = pydantic.Field(19, ge=1, description="lateral targets in [-max_lateral, max_lateral]")
     transitions: list[float] = [0.8, 1.4, 2.2]  # m of arc length to reach a target
     holds: list[float] = [0.5, 1.5, 1e9]  # m held at the target before returning to 0 (1e9: no return)
+    tracking_lookahead_m: float = pydantic.Field(0.8, ge=0, description="clearance of where a Pure Pursuit car "
+                                                 "with this lookahead drives (0: of the plan itself)")
     ds: float = pydantic.Field(0.1, gt=0, description="row spacing of the grid in s [m]")
     dl: float = pydantic.Field(0.04, gt=0, description="lateral bin width of the grid [m]")
     lateral_range_m: float = pydantic.Field(2.0, gt=0, description="|l| beyond this is ignored")
@@ -246,18 +248,52 @@ class LatticeAgent(Agent):
         n_win = int(round((self.front + self.rear) / p.ds)) + 1
         k_lo = int(math.floor((s_lo - self.front) / p.ds))
         sig = (np.arange(G + n_win) + k_lo) * p.ds  # car (rear-axle) stations covering every row
-        M = np.zeros((len(sig), len(S)))  # offsets at car stations = M @ action (linear interpolation)
         after = sig >= 0
-        j = np.clip(np.searchsorted(S, sig[after]) - 1, 0, len(S) - 2)
-        w = np.clip((sig[after] - S[j]) / (S[j + 1] - S[j]), 0.0, 1.0)
         rows_after = np.nonzero(after)[0]
-        M[rows_after, j] = 1 - w
-        M[rows_after, j + 1] += w
+        M = np.zeros((len(sig), len(S)))  # the car's lateral at its stations = M @ action + e me + slope ms
+        me, ms = np.zeros(len(sig)), np.zeros(len(sig))
+        if p.tracking_lookahead_m > 0:
+            M[rows_after], me[rows_after], ms[rows_after] = self._tracking(S, sig[after])
+        else:  # the car on the plan: linear interpolation between the H points
+            j = np.clip(np.searchsorted(S, sig[after]) - 1, 0, len(S) - 2)
+            w = np.clip((sig[after] - S[j]) / (S[j + 1] - S[j]), 0.0, 1.0)
+            M[rows_after, j] = 1 - w
+            M[rows_after, j + 1] += w
         s_rows = s_lo + np.arange(G) * p.ds
         first = np.floor((s_rows - self.front - sig[0]) / p.ds + 1e-9).astype(int)
         assert np.all(np.diff(first) == 1) and first[0] >= 0  # a sliding window over the stations
-        return {"s_lo": s_lo, "G": G, "M": M, "sig": np.minimum(sig, 0.0), "before": ~after, "first": int(first[0]),
-                "n_win": n_win}
+        return {"s_lo": s_lo, "G": G, "M": M, "me": me, "ms": ms, "sig": np.minimum(sig, 0.0), "before": ~after,
+                "first": int(first[0]), "n_win": n_win}
+
+    def _tracking(self, S: np.ndarray, stations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where a Pure Pursuit car (lookahead Ld) drives, linear in the plan and its start state.
+
+        Small-angle pure pursuit: curvature 2 (o(s + Ld) - y - Ld y') / Ld^2, i.e.
+        y'' + (2 / Ld) y' + (2 / Ld^2) y = (2 / Ld^2) o(s + Ld), damping 1/sqrt(2); o is the plan
+        interpolated linearly between the H stations (held past the last). Integrated once per
+        set of stations for unit plans and unit start states (superposition)."""
+        L = self.params.tracking_lookahead_m
+        H = len(S)
+        h = self.params.ds / 4
+        n = int(math.ceil(stations.max() / h)) + 1
+        s = np.arange(n) * h
+        q = np.clip(s + L, S[0], S[-1])
+        j = np.clip(np.searchsorted(S, q) - 1, 0, H - 2)
+        w = (q - S[j]) / (S[j + 1] - S[j])
+        U = np.zeros((n, H + 2))  # inputs of the H unit plans; the start states have none
+        U[np.arange(n), j] = 1 - w
+        U[np.arange(n), j + 1] += w
+        y, v = np.zeros(H + 2), np.zeros(H + 2)
+        y[H], v[H + 1] = 1.0, 1.0  # unit start offset, unit start slope
+        out = np.empty((n, H + 2))
+        k2, k1 = 2.0 / L ** 2, 2.0 / L
+        for i in range(n):
+            out[i] = y
+            v = v + h * (k2 * (U[i] - y) - k1 * v)
+            y = y + h * v
+        at = np.minimum(np.round(stations / h).astype(int), n - 1)
+        rec = out[at]
+        return rec[:, :H], rec[:, H], rec[:, H + 1]
 
     def _clearance(self, occ: np.ndarray, idx: dict[str, np.ndarray], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Lateral gap (C, G) between each candidate's swept footprint [lo, hi] and the occupied bins of each row.
@@ -305,7 +341,7 @@ class LatticeAgent(Agent):
         walls[g_idx[ok & ~small], b_idx[ok & ~small]] = True
         boxes[g_idx[ok & small], b_idx[ok & small]] = True
         # Offsets at every car station (the car's own line before 0), swept over the footprint window.
-        O = A @ grid["M"].T
+        O = A @ grid["M"].T + (e * grid["me"] + slope * grid["ms"])[None, :]
         O[:, grid["before"]] += e + slope * grid["sig"][grid["before"]]
         c0, n_win = grid["first"], grid["n_win"]
         lo = _sliding(O, n_win, np.minimum)[:, c0:c0 + G] - self.half_width

@@ -2,12 +2,13 @@
 # episode (passable layouts), observation WITHOUT pose ([lidar, horizon_path]: with the pose a policy
 # can memorise where fixed boxes are; here it cannot, docs/nudging.md). The lattice planner
 # (agents/lattice.py, the same inputs) is the BC teacher:
-# collect (lattice + DART steering noise, labels = its offsets) -> bc (L1 onto them) -> ppo (fine-tune,
-# reward eq. 10 + L1) -> eval on layouts from seeds never used in training (seed + 1,000,000 + k).
+# collect (lattice + DART steering noise, labels = its offsets) -> bc (L1 onto them) -> dagger (the BC
+# policy drives, the lattice labels what it sees, 3 rounds) -> ppo (fine-tune, reward eq. 10 + L1 +
+# smoothness) -> eval on layouts from seeds never used in training (seed + 1,000,000 + k).
 # python -m pwl.run assets/experiments/nudge_random.yaml
 name: nudge_random
 seed: 0
-stages: [collect, bc, ppo, eval]
+stages: [collect, bc, dagger, ppo, eval]
 track:
   map: ../tracks/skir/skir_map.yaml
   raceline: ../tracks/skir/skir_raceline.csv
@@ -17,7 +18,7 @@ obstacles:
 env:
   predict_time: 2.0
   observation: [lidar, horizon_path]
-  reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0}
+  reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0, smoothness: 2.0}
 controller:
   name: pure_pursuit
 agent:
@@ -33,6 +34,10 @@ train:
     loss: l1
     eval_every: 500000
     eval_episodes: 4
+  dagger:
+    rounds: 3
+    steps: 15000
+    samples: 1000000
   ppo:
     total_steps: 300000
     num_envs: 8

@@ -13,7 +13,7 @@ obstacles:
 env:
   predict_time: 2.0
   observation: [lidar, horizon_path]
-  reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0}
+  reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0, smoothness: 2.0}
 controller:
   name: pure_pursuit
 agent:

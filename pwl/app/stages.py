@@ -201,5 +201,9 @@ STAGES = {stage.name: stage for stage in (
           done=lambda exp, out: is_finished(out, exp.stage_params("ppo")["total_steps"])),
     Stage("eval", eval_stage, EvalStageParams, outputs=("episodes.csv",), resumable=False),
 )}
+from pwl.app.stage_dagger import DAGGER_CSV, DAGGER_POLICY, DaggerParams, dagger_stage  # noqa: E402
+
+STAGES["dagger"] = Stage("dagger", dagger_stage, DaggerParams, outputs=(DAGGER_POLICY, DAGGER_CSV),
+                         produces={"checkpoint": DAGGER_POLICY})
 for _stage in STAGES.values():
     register("stage", _stage.name)(_stage)

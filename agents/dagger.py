@@ -1,0 +1,96 @@
+"""DAgger (Ross et al. 2011) on top of BC: the policy drives, a planner labels what it sees.
+
+Behavioural cloning of the lattice planner compounds its errors: the demonstrations only show
+states the planner itself reaches. Each DAgger round rolls out the current BC policy (the mean
+offsets; with probability `beta` per step the expert's offsets are executed instead), labels every
+visited observation with the expert's offsets (the expert plans alongside, keeping its own plan
+memory), adds them to the data set and continues training the same actor on the union. The env
+is handed in by the app (agents never import envs).
+"""
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import pydantic
+import torch
+
+from agents.bc import BCParams, train_bc
+from agents.networks import Actor
+from pwl.core.interfaces import Agent, StrictModel
+
+
+class DaggerParams(StrictModel):
+    """Stage `dagger`: rounds of policy rollouts labelled by the expert, then BC on the union."""
+
+    rounds: int = pydantic.Field(3, ge=1, le=100)
+    steps: int = pydantic.Field(15_000, ge=10, description="planning steps rolled out per round")
+    samples: int = pydantic.Field(1_000_000, ge=1, description="BC training samples per round")
+    beta: float = pydantic.Field(0.0, ge=0, le=1, description="per-step chance of executing the expert's offsets")
+    expert: str = "lattice"
+    expert_params: dict[str, Any] = {}
+    loss: Literal["l1", "l2"] = "l1"
+    lr: float = pydantic.Field(1e-4, gt=0)
+    batch_size: int = pydantic.Field(256, ge=1)
+    eval_episodes: int = pydantic.Field(0, ge=0, description="closed-loop episodes after each round")
+    progress_bar: bool = True
+
+
+def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generator, beta: float
+            ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """`steps` planning steps of the policy (expert with prob. beta); observations, expert labels, lap stats."""
+    obs_l, lab_l = [], []
+    laps = episodes = collisions = 0
+    actor.eval()
+    with torch.no_grad():
+        while len(obs_l) < steps:
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            expert.reset()
+            done = False
+            while not done and len(obs_l) < steps:
+                label = expert.act(obs)
+                obs_l.append(np.asarray(obs, dtype=np.float32))
+                lab_l.append(np.asarray(label, dtype=np.float32))
+                action = label if rng.random() < beta else actor(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+                obs, _, term, trunc, info = env.step(action)
+                done = term or trunc
+            if done:
+                episodes += 1
+                laps += int(info["episode_stats"]["lap_completed"])
+                collisions += int(info["episode_stats"]["collided"])
+    actor.train()
+    return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "lap_rate": laps / max(episodes, 1),
+                                                  "collision_rate": collisions / max(episodes, 1)}
+
+
+class _RoundLog:
+    """Adds the round and its rollout figures to every row train_bc logs."""
+
+    def __init__(self, log, extra: dict[str, Any]):
+        self.log, self.extra = log, extra
+
+    def write(self, row: dict[str, Any]) -> None:
+        if self.log is not None:
+            self.log.write({**self.extra, **row})
+
+
+def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent, params: DaggerParams,
+           seed: int, eval_seed: int, log=None) -> list[dict[str, Any]]:
+    """Run the rounds in place on `actor`; returns one summary row per round."""
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    X, Y = [obs], [labels]
+    summary = []
+    for r in range(params.rounds):
+        new_obs, new_lab, stats = rollout(env, actor, expert, params.steps, rng, params.beta)
+        X.append(new_obs)
+        Y.append(new_lab)
+        bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
+                      batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,
+                      progress_bar=params.progress_bar)
+        extra = {"round": r + 1, "rollout_lap_rate": stats["lap_rate"], "rollout_collision_rate": stats["collision_rate"],
+                 "rollout_episodes": stats["episodes"], "dataset": int(sum(len(x) for x in X))}
+        rows = train_bc(actor, np.concatenate(X), np.concatenate(Y), bc, generator, env if params.eval_episodes else None,
+                        eval_seed=eval_seed, log=_RoundLog(log, extra))
+        summary.append({**extra, **rows[-1]})
+    return summary
