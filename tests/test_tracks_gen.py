@@ -98,3 +98,25 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     assert main(["generate", str(tmp_path / "out"), "--length", "90,40"]) == 2
     assert not (tmp_path / "out").exists()
+
+
+def test_run_on_a_pool_with_eval_track_sets(generated, tmp_path, monkeypatch):
+    import pandas as pd
+    import yaml
+
+    from pwl.app.run import main as run
+
+    monkeypatch.chdir(tmp_path)  # the generated pool is cached under ./results/.cache/tracks
+    exp = {"name": "pool", "stages": ["eval"], "track": [str(f) for f in generated[:2]],
+           "env": {"observation": ["lidar", "horizon_path"]}, "output": str(tmp_path / "out"),
+           "eval": {"episodes": 2, "video": False, "progress_bar": False,
+                    "tracks": {"other": {"pool": [str(generated[2])]},
+                               "gen": {"generate": {"count": 1, "seed": 7, "length": [70, 90]}}}}}
+    (tmp_path / "e.yaml").write_text(yaml.safe_dump(exp))
+    assert run([str(tmp_path / "e.yaml")]) == 0
+    assert set(pd.read_csv(tmp_path / "out" / "episodes.csv").track) <= {f.name for f in generated[:2]}
+    assert set(pd.read_csv(tmp_path / "out" / "eval_other" / "episodes.csv").track) == {generated[2].name}
+    gen = pd.read_csv(tmp_path / "out" / "eval_gen" / "episodes.csv")
+    assert set(gen.track) == {"gen7_000"} and gen.lap_completed.all()
+    resolved = yaml.safe_load((tmp_path / "out" / "config.yaml").read_text())
+    assert len(resolved["eval"]["tracks"]["gen"]["pool"]) == 1  # the generated folders are recorded
