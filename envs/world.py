@@ -136,8 +136,8 @@ class World:
         """Replace the box obstacles by axis-aligned boxes of `size` at `centres` (k, 2).
 
         The same layout again (a fixed layout every reset) keeps its shapes; replaced shapes are
-        removed from the space *and* detached from the static body, which otherwise keeps every
-        shape ever attached to it (+46 MiB over 10,000 resets).
+        removed from the space, detached from the static body and dropped from pymunk's list of
+        removed shapes: either would otherwise keep every shape ever made (+46 MiB over 10,000 resets).
         """
         centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         size = (float(size[0]), float(size[1]))
@@ -148,6 +148,11 @@ class World:
             self.space.remove(*self.obstacle_shapes)
             for shape in self.obstacle_shapes:
                 shape.body = None
+            # pymunk keeps removed shapes alive until the next Space.step (for its callbacks);
+            # this space is only queried, never stepped, so that list would grow forever.
+            removed = getattr(self.space, "_removed_shapes", None)
+            if isinstance(removed, dict):
+                removed.clear()
         self.obstacles = centres
         self._obstacle_xy = [tuple(map(float, c)) for c in self.obstacles]
         self.obstacle_size = (float(size[0]), float(size[1]))

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from agents.networks import Actor
 from agents.policy import save_policy
@@ -357,3 +359,103 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     proc = subprocess.run([sys.executable, "-m", f"pwl.{tool}", *args], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+# ----------------------------------------------------------------------------- property-based test
+
+BAD = st.sampled_from([float("nan"), float("inf"), -float("inf"), True, False, "x", -1, 0, 1e12, None, [1]])
+
+
+def pick(valid, invalid=BAD):
+    """Mostly valid (1 in 12 draws invalid): most examples run, each key is still often bad."""
+    return st.integers(0, 11).flatmap(lambda i: invalid if i == 0 else valid)
+
+
+SCHEMA = {
+    "seed": pick(st.integers(0, 1000), st.sampled_from([-1, 2**31, True, 1.5])),
+    "name": pick(st.sampled_from(["ok", "ünï", "a-b_c"]), st.sampled_from(["", "a/b", ".hidden", "x" * 200, "t\tb"])),
+    "env.speed": pick(st.floats(0.5, 4.0)),
+    "env.horizon": pick(st.integers(2, 30), st.sampled_from([1, 3000, True, 2.5])),
+    "env.lidar_beams": pick(st.integers(1, 300), st.sampled_from([0, 10**6, True])),
+    "env.lidar_fov_deg": pick(st.floats(10.0, 360.0), st.sampled_from([361.0, float("nan"), True])),
+    "env.lidar_range": pick(st.floats(1.0, 50.0)),
+    "env.lidar_offset": pick(st.floats(-0.3, 0.5)),
+    "env.predict_time": pick(st.floats(0.2, 3.0)),
+    "env.max_offset": pick(st.floats(0.1, 2.0)),
+    "env.planner_hz": pick(st.sampled_from([10, 5, 20, 4]), st.sampled_from([3, 0, float("nan"), True])),
+    "env.laps": pick(st.integers(1, 2), st.sampled_from([0, True, 1.5])),
+    "env.time_limit_s": pick(st.sampled_from([0.3, 0.5])),
+    "env.start_speed": pick(st.floats(0.0, 3.0)),
+    "env.random_start": pick(st.booleans(), st.sampled_from([1, "yes", None])),
+    "env.reward.collision": pick(st.floats(0.0, 2000.0)),
+    "env.vehicle.width": pick(st.floats(0.1, 0.5)),
+    "obstacles.layout": pick(st.sampled_from(["none", "random", "2obs", "4obs"]), st.sampled_from(["bogus", 3])),
+    "obstacles.count": pick(st.integers(1, 6), st.sampled_from([-1, 500, True])),
+    "obstacles.size": pick(st.floats(0.1, 0.6)),
+    "obstacles.min_spacing_m": pick(st.floats(0.5, 5.0)),
+    "controller.name": pick(st.sampled_from(["pure_pursuit", "stanley", "lqr", "mpc"]), st.just("nope")),
+    "controller.speed": pick(st.floats(0.5, 4.0)),
+    "eval.seed": pick(st.one_of(st.none(), st.integers(0, 10**6)), st.sampled_from([-1, 2**31, True])),
+    "eval.deterministic": pick(st.booleans(), st.sampled_from([0, "no"])),
+}
+FINITE_COLUMNS = ["progress", "mean_cte_m", "max_cte_m", "mean_abs_offset_m", "steps", "sim_time_s", "return"]
+
+
+def nested(flat: dict) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        node = out
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    return out
+
+
+# PWL_HYPOTHESIS_EXAMPLES=500 for a deeper search than the suite's 30 (a few seconds).
+@settings(max_examples=int(os.environ.get("PWL_HYPOTHESIS_EXAMPLES", 30)), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.fixed_dictionaries({}, optional=SCHEMA))
+def test_any_config_is_refused_in_one_line_or_runs_finite(flat):
+    import contextlib
+    import io
+    import math
+    import tempfile
+
+    import pandas as pd
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        base = {"name": "prop", "output": str(tmp / "out"), "env": {"time_limit_s": 0.3},
+                "eval": {"episodes": 1, "video": False, "progress_bar": False}}
+        data = nested(flat)
+        for section, value in data.items():
+            base[section] = {**base[section], **value} if isinstance(value, dict) and isinstance(
+                base.get(section), dict) else value
+        path = tmp / "exp.yaml"
+        path.write_text(yaml.safe_dump(base, allow_unicode=True))
+        err, out = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            code = main([str(path)])
+        err_text = err.getvalue()
+        assert "Traceback" not in err_text
+        if code == 2:
+            assert len(err_text.strip().splitlines()) == 1, err_text
+            assert not (tmp / "out").exists()
+        else:
+            assert code == 0, err_text
+            df = pd.read_csv(tmp / "out" / "episodes.csv")
+            assert len(df) == 1
+            for col in FINITE_COLUMNS:
+                assert math.isfinite(float(df[col][0])), (col, df[col][0])
+
+
+def test_a_damaged_ppo_checkpoint_is_refused_before_resuming(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "ppo_checkpoint.pt").write_bytes(b"killed mid-write")
+    path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo"}, train={"ppo": {"resume": True}})
+    code = main([str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "train.ppo.resume" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["ppo_checkpoint.pt"]

@@ -139,3 +139,53 @@ def test_set_paths_are_relative_to_the_working_directory(tmp_path, monkeypatch):
     exp = load_experiment(QUICK, ["output=here/out", "eval.episodes=2"])
     assert exp.output == (tmp_path / "here" / "out").resolve()
     assert exp.eval.episodes == 2 and exp.eval.video is True  # the rest of the section is kept
+
+
+# ------------------------------------------------------------------------------- no leaks, one speed
+
+def test_resets_do_not_leak_obstacle_shapes():
+    import gc
+    import weakref
+
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 4}})
+    env.reset(seed=0)
+    space = env.world.space
+    n_space, n_static = len(space.shapes), len(space.static_body.shapes)
+    first = [weakref.ref(s) for s in env.world.obstacle_shapes]
+    assert len(first) == 4
+    for seed in range(1, 1001):
+        env.reset(seed=seed)
+        assert len(space.shapes) == n_space and len(space.static_body.shapes) == n_static
+    gc.collect()
+    assert all(r() is None for r in first)  # the first layout's shapes are gone, not just detached
+    fixed = PathPlanningEnv({"obstacles": {"layout": "4obs"}})
+    fixed.reset(seed=0)
+    shapes = list(fixed.world.obstacle_shapes)
+    for seed in range(1, 50):
+        fixed.reset(seed=seed)
+    assert fixed.world.obstacle_shapes == shapes  # a fixed layout keeps its shapes
+
+
+@pytest.mark.parametrize("controller, env_speed, drives", [
+    ({"name": "pure_pursuit"}, 3.0, 3.0),
+    ({"name": "stanley"}, 1.5, 1.5),
+    ({"name": "lqr"}, 2.5, 2.5),
+    ({"name": "mpc"}, 3.0, 3.0),
+    ({"name": "pure_pursuit", "speed": 1.5}, 3.0, 1.5),  # its own speed, set explicitly, wins
+])
+def test_the_car_drives_env_speed_and_the_time_limit_follows(controller, env_speed, drives):
+    import numpy as np
+
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"env": {"speed": env_speed, "random_start": False, "start_speed": drives},
+                           "controller": controller})
+    assert env.time_limit == pytest.approx(2.0 * env.ref.length / drives + 10.0)
+    env.reset(seed=0)
+    speeds = []
+    for _ in range(30):
+        env.step(np.zeros(env.action_space.shape))
+        speeds.append(env.model.v)
+    assert np.mean(speeds[10:]) == pytest.approx(drives, abs=0.05)

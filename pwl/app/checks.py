@@ -4,8 +4,9 @@
   locked by a live run (pwl.core.results.RunLock);
 - the env: built once (track, map yaml, obstacle files, controller), reset once at the first eval
   seed (a random layout is drawn, a start pose clear of the obstacles found) and stepped once;
-- every checkpoint the run will load (`agent.checkpoint` for eval, `agent.init` for ppo,
-  `train.bc.dataset`): readable, and recorded with this env's observation/action spec.
+- every checkpoint the run will load (`agent.checkpoint` for eval, `agent.init` for ppo, the PPO
+  checkpoint `train.ppo.resume` continues from, `train.bc.dataset`): readable, and recorded with
+  this env's observation/action spec.
 """
 from __future__ import annotations
 
@@ -75,6 +76,8 @@ def check_checkpoints(exp: Experiment, env) -> None:
             _load_policy(exp.agent.checkpoint, spec, "agent.checkpoint")
         if stage == "ppo" and exp.agent.init is not None:
             _load_policy(exp.agent.init, spec, "agent.init")
+        if stage == "ppo" and exp.stage_params("ppo").get("resume"):
+            _check_ppo_resume(Path(exp.output_dir), spec)
         if stage == "bc":
             dataset = exp.stage_params("bc").get("dataset")
             if dataset is not None and "dataset" not in produced:
@@ -89,6 +92,22 @@ def check_checkpoints(exp: Experiment, env) -> None:
                     raise CheckpointError(f"train.bc.dataset: {dataset}: not a readable dataset "
                                           f"({e.__class__.__name__})") from None
         produced |= set(getattr(registry.get("stage", stage), "produces", ()))
+
+
+def _check_ppo_resume(out_dir: Path, spec: dict) -> None:
+    """`train.ppo.resume`: the training checkpoint (if there is one yet) must load and fit this env."""
+    from agents import ppo
+    from agents.policy import CheckpointError
+
+    path = out_dir / ppo.CHECKPOINT_NAME
+    if not path.is_file():
+        return
+    try:
+        ppo.agent_from_checkpoint(ppo.load_checkpoint(path), spec)
+    except CheckpointError as e:
+        raise CheckpointError(f"train.ppo.resume: {e}") from None
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"train.ppo.resume: {path}: damaged PPO checkpoint ({e.__class__.__name__})") from None
 
 
 def _load_policy(path: Path, spec: dict, key: str) -> None:
