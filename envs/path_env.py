@@ -135,7 +135,11 @@ class PathPlanningEnv(gym.Env):
                        "min_clearance": self.world.obstacle_clearance(near=math.inf) if len(obstacles) else math.inf}
         obs = self._observe()
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
-        return obs, {"s": self._s, "start_s": start_s, "obstacles": obstacles.copy()}
+        # A count drawn per episode gives layouts of different sizes: a tuple of (2,) rows then, so that
+        # vector envs can batch the info (an object array) where they stack fixed-shape arrays.
+        varying = oc.layout == "random" and len(oc.count_choices) > 1
+        return obs, {"s": self._s, "start_s": start_s,
+                     "obstacles": tuple(obstacles.copy()) if varying else obstacles.copy()}
 
     def step(self, action):
         cfg, rew = self.cfg.env, self.cfg.env.reward
