@@ -26,6 +26,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -41,7 +42,7 @@ from agents.networks import Actor, Critic
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
 from agents.train_log import TrainLog, check_backends
-from agents.vector import make_vector_env
+from agents.vector import BatchedVectorEnv, make_vector_env
 from pwl.core.interfaces import StrictModel
 from pwl.core.results import atomic_write_bytes
 
@@ -93,7 +94,8 @@ class PPOParams(StrictModel):
     log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True
     torch_threads: int = pydantic.Field(1, ge=1)  # rollout inference (env workers have one core each)
-    update_threads: Optional[int] = pydantic.Field(None, ge=1)  # the update (default: torch_threads)
+    # the update's actor and critic passes in two threads (None: when the envs run batched, i.e. cores are free)
+    parallel_update: Optional[bool] = None
 
     @pydantic.field_validator("log")
     @classmethod
@@ -219,9 +221,49 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
+def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool) -> tuple:
+    """Clipped surrogate (paper eq. 6) - entropy bonus on one minibatch; backward unless `backward` is False."""
+    dist = agent.dist(batch.obs[mb])
+    newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
+    logratio = newlogprob - batch.logprobs[mb]
+    ratio = logratio.exp()
+    with torch.no_grad():
+        kl = float(((ratio - 1) - logratio).mean())  # the k3 estimator (CleanRL)
+        clipfrac = float(((ratio - 1.0).abs() > p.clip_coef).float().mean())
+    mb_adv = batch.advantages[mb]
+    if p.norm_adv and len(mb) > 1:
+        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
+    entropy_loss = entropy.mean()
+    if backward:
+        (pg_loss - p.ent_coef * entropy_loss).backward()
+    return pg_loss.item(), entropy_loss.item(), kl, clipfrac
+
+
+def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor) -> float:
+    """Clipped value loss on one minibatch, backward (x vf_coef)."""
+    newvalue = agent.critic(batch.obs[mb])
+    returns, old_values = batch.returns[mb], batch.values[mb]
+    if p.clip_vloss:
+        v_unclipped = (newvalue - returns) ** 2
+        v_clipped = old_values + torch.clamp(newvalue - old_values, -p.clip_coef, p.clip_coef)
+        v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
+    (v_loss * p.vf_coef).backward()
+    return v_loss.item()
+
+
 def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
-               shuffler: np.random.Generator, critic_only: bool = False) -> dict:
-    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up)."""
+               shuffler: np.random.Generator, critic_only: bool = False,
+               pool: ThreadPoolExecutor | None = None) -> dict:
+    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up).
+
+    Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
+    actor's terms in the actor and of the value term in the critic: the two backward passes are done
+    apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
+    clipped step over all gradients, as CleanRL's joint loss.
+    """
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
     pg_losses, v_losses, entropies, kls, clipfracs = [], [], [], [], []
@@ -230,41 +272,17 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
         order = shuffler.permutation(n)
         for start in range(0, n - mb_size + 1, mb_size):
             mb = torch.as_tensor(order[start:start + mb_size])
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(batch.obs[mb], batch.actions[mb])
-            logratio = newlogprob - batch.logprobs[mb]
-            ratio = logratio.exp()
-            with torch.no_grad():
-                kls.append(float(((ratio - 1) - logratio).mean()))  # the k3 estimator (CleanRL)
-                clipfracs.append(float(((ratio - 1.0).abs() > p.clip_coef).float().mean()))
-
-            mb_adv = batch.advantages[mb]
-            if p.norm_adv and len(mb) > 1:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-
-            # clipped surrogate (paper eq. 6)
-            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
-
-            # clipped value loss
-            returns, old_values = batch.returns[mb], batch.values[mb]
-            if p.clip_vloss:
-                v_unclipped = (newvalue - returns) ** 2
-                v_clipped = old_values + torch.clamp(newvalue - old_values, -p.clip_coef, p.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - returns) ** 2).mean()
-            else:
-                v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
-
-            entropy_loss = entropy.mean()
-            loss = v_loss * p.vf_coef if critic_only else pg_loss - p.ent_coef * entropy_loss + v_loss * p.vf_coef
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
+            pg_loss, entropy, kl, clipfrac = _actor_loss(agent, p, batch, mb, backward=not critic_only)
+            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
             nn.utils.clip_grad_norm_(params, p.max_grad_norm)
-            if critic_only:
-                for q in agent.actor.parameters():
-                    q.grad = None  # Adam skips them: the actor (and its moments) stay untouched
-            optimizer.step()
-            pg_losses.append(pg_loss.item())
-            v_losses.append(v_loss.item())
-            entropies.append(entropy_loss.item())
+            optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
+            pg_losses.append(pg_loss)
+            v_losses.append(v_loss)
+            entropies.append(entropy)
+            kls.append(kl)
+            clipfracs.append(clipfrac)
         if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
             break
     return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
@@ -498,6 +516,8 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(p.torch_threads)
     envs = make_vector_env(env_fns, p.vector, p.workers)
+    parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
+    pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-critic") if parallel else None
     try:
         run = start(exp, ctx, p, envs, out)
         # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
@@ -524,10 +544,8 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                         next_value = run.agent.get_value(torch.as_tensor(run.next_obs, dtype=torch.float32))
                     buffer.compute_returns_and_advantage(next_value.numpy(), p.gamma, p.gae_lambda)
                     batch = buffer.batch()  # the valid transitions (reset steps dropped)
-                    torch.set_num_threads(p.update_threads or p.torch_threads)
                     warmup = run.update < p.critic_warmup
-                    stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup)
-                    torch.set_num_threads(p.torch_threads)
+                    stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup, pool=pool)
                     run.update += 1
 
                     times = {"start": t_start, "rollout": t_rollout - t_start, "env": env_s,
@@ -559,3 +577,5 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
         return out / POLICY_NAME
     finally:
         envs.close()
+        if pool is not None:
+            pool.shutdown()

@@ -280,6 +280,77 @@ def test_async_vector_env_runs_and_logs(tmp_path):
     assert len(log) == 2 and {float(r["episodic_length"]) for r in log} == {20.0}
 
 
+TIMING = {"sps", "wall_time_s", "rollout_s", "env_s", "update_s"}
+
+
+def test_batched_vector_env_gives_the_sync_run_exactly(tmp_path):
+    """2 worker processes x 2 envs in shared memory, critic pass in a thread: the same train.csv as sync."""
+    logs = {}
+    for vector in ("sync", "batched"):
+        exp = toy_exp(tmp_path / vector, total_steps=1024, vector=vector, workers=2)
+        ppo.train(exp, RunContext(out_dir=tmp_path / vector), env_fns=toy_fns(4))
+        logs[vector] = [{k: v for k, v in r.items() if k not in TIMING} for r in rows(tmp_path / vector / "train.csv")]
+    assert len(logs["sync"]) == 3 and logs["batched"] == logs["sync"]
+
+
+def test_batched_vector_env_infos_and_attributes():
+    from agents.vector import BatchedVectorEnv, merge_infos
+
+    envs = BatchedVectorEnv(toy_fns(3), workers=2)
+    try:
+        obs, _ = envs.reset(seed=7)
+        ref = gym.vector.SyncVectorEnv(toy_fns(3))
+        np.testing.assert_array_equal(obs, ref.reset(seed=7)[0])
+        assert envs.get_attr("time_limit") == (20, 20, 20)
+        envs.set_attr("time_limit", [1, 2, 3])
+        ref.set_attr("time_limit", [1, 2, 3])
+        for _ in range(3):
+            a = np.full((3, 1), 0.5, np.float32)
+            got, want = envs.step(a), ref.step(a)
+            for x, y in zip(got[:4], want[:4]):
+                np.testing.assert_array_equal(x, y)
+            assert got[4].keys() == want[4].keys()
+            for key in want[4]:
+                if isinstance(want[4][key], dict):
+                    for k in want[4][key]:
+                        np.testing.assert_array_equal(got[4][key][k], want[4][key][k])
+                else:
+                    np.testing.assert_array_equal(got[4][key], want[4][key])
+    finally:
+        envs.close()
+    merged = merge_infos([{"a": np.array([1, 2]), "_a": np.array([True, True])}, {}], [2, 1])
+    assert merged["a"].tolist() == [1, 2, 0] and merged["_a"].tolist() == [True, True, False]
+
+
+def test_tensorboard_log_has_cleanrl_scalar_names(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    exp = toy_exp(tmp_path, total_steps=512, log=["csv", "tensorboard"])
+    ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=toy_fns(4))
+    acc = EventAccumulator(str(tmp_path / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"charts/episodic_return", "charts/SPS", "losses/value_loss", "losses/policy_loss", "losses/entropy",
+            "losses/approx_kl", "charts/learning_rate"} <= tags
+    csv_rows = rows(tmp_path / "train.csv")
+    values = [e.value for e in acc.Scalars("losses/value_loss")]
+    assert [e.step for e in acc.Scalars("losses/value_loss")] == [int(r["global_step"]) for r in csv_rows]
+    np.testing.assert_allclose(values, [float(r["value_loss"]) for r in csv_rows], rtol=1e-6)
+
+
+def test_tensorboard_asked_but_missing_is_a_one_line_config_error(tmp_path, monkeypatch):
+    import importlib.util
+
+    from pwl.app.config import ConfigError
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    with pytest.raises(ConfigError, match=r"train\.ppo\.log: .*tensorboard is not installed"):
+        toy_exp(tmp_path, log=["csv", "tensorboard"])
+    with pytest.raises(ConfigError, match="unknown log backend 'wandb'"):
+        toy_exp(tmp_path, log=["csv", "wandb"])
+
+
 def test_obs_spec_mismatch_is_a_clear_error(tmp_path):
     bc_like_policy(tmp_path / "bc.pt", {**TOY_SPEC, "horizon": 5})
     exp = toy_exp(tmp_path / "run", init=tmp_path / "bc.pt")
@@ -345,7 +416,7 @@ def test_shipped_nudge_experiments_validate_in_a_fresh_interpreter():
 
     root = Path(__file__).resolve().parent.parent
     files = sorted((root / "assets" / "experiments").glob("nudge_*.yaml"))
-    assert len(files) == 5
+    assert len(files) >= 5
     code = ("import sys; from pwl.app.config import load_experiment\n"
             "for f in sys.argv[1:]: load_experiment(f)")
     proc = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True,

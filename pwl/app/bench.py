@@ -84,6 +84,34 @@ def bench_env_nudging(seconds: float = 3.0) -> dict:
     return {"env_steps_per_s_nudging": sps}
 
 
+def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
+    """PPO training planning steps/s on the nudging workload (`nudge_4obs.yaml`'s PPO settings, fresh
+    actor): the median over `updates` updates of train.csv's `sps`, and where an update's time goes."""
+    import tempfile
+    from functools import partial
+    from pathlib import Path
+
+    import pandas as pd
+
+    from agents.ppo import train
+    from pwl.app.config import load_experiment
+    from pwl.app.stages import RunContext, build_worker_env
+
+    yaml_file = Path(__file__).resolve().parents[2] / "assets" / "experiments" / "nudge_4obs.yaml"
+    with tempfile.TemporaryDirectory() as tmp:
+        exp = load_experiment(yaml_file, ["stages=[ppo]", f"output={tmp}", "train.ppo.progress_bar=false",
+                                          "train.ppo.obs_norm_steps=0", f"train.ppo.vector={vector}",
+                                          "train.ppo.checkpoint_every=1000",
+                                          f"train.ppo.total_steps={updates * 2048 - 100}"])
+        fns = [partial(build_worker_env, exp.env_config()) for _ in range(exp.stage_params("ppo")["num_envs"])]
+        train(exp, RunContext(out_dir=Path(tmp)), env_fns=fns)
+        rows = pd.read_csv(Path(tmp) / "train.csv")
+    med = rows.median(numeric_only=True)
+    return {"ppo_sps": float(med["sps"]),
+            "ppo_update_split_s": {"env_step": float(med["env_s"]), "inference_and_storage": float(
+                med["rollout_s"] - med["env_s"]), "gae_and_update": float(med["update_s"])}}
+
+
 def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
     """µs per scan, averaged over poses spread along the raceline (ray lengths vary a lot)."""
     pts = env.ref.sample(np.linspace(0.0, env.ref.length, poses, endpoint=False))
@@ -101,6 +129,8 @@ def run(quick: bool = False) -> dict:
                           f"Python {platform.python_version()}"}
     results.update(bench_env(1.0 if quick else 3.0))
     results.update(bench_env_nudging(1.0 if quick else 3.0))
+    results.update(bench_ppo(3 if quick else 5))  # the same workload through PPO, every free core
+    results["ppo_sps_ratio"] = results["ppo_sps"] / results["env_steps_per_s_nudging"]
     results.update(bench_lidar())
     results.update(bench_controllers())
     results.update(bench_planners(3 if quick else 5))  # lattice planner vs the learned policy, per planning step
