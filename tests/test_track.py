@@ -279,4 +279,5 @@ def test_experiment_track_pool_and_centerline_sections(tmp_path, skir):
     pool = load_experiment(exp_file).env_config().track.pool
     assert pool == [tmp_path / "tracks/*", tmp_path / "skir"]  # relative to the YAML's folder
     exp_file.write_text(yaml.safe_dump({"name": "t", "track": {"generate": {"count": 3, "seed": 1}}}))
-    assert load_experiment(exp_file).track.generate == {"count": 3, "seed": 1}
+    gen = load_experiment(exp_file).track.generate
+    assert (gen.count, gen.seed) == (3, 1)

@@ -15,6 +15,7 @@ import pydantic
 import yaml
 
 from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvConfig, TrackConfig
+from pwl.app.tracks import GenerateParams
 from pwl.core import registry
 from pwl.core.interfaces import StrictModel
 
@@ -34,16 +35,7 @@ class ExperimentTrack(TrackConfig):
     `generate: {count, seed, ...}` is a pool of tracks made by `pwl.tracks` (cached, see docs/tracks.md)."""
 
     raceline: Optional[Union[Literal["optimize"], Path]] = TrackConfig.model_fields["raceline"].default
-    generate: Optional[dict[str, Any]] = None
-
-    @pydantic.field_validator("generate")
-    @classmethod
-    def _generate(cls, v):
-        if v is not None:
-            from pwl.app.tracks import GenerateParams
-
-            GenerateParams(**v)
-        return v
+    generate: Optional[GenerateParams] = None
 
     def env_track(self, raceline: Path | None = None) -> dict:
         """The env's `track` section (`raceline` replaces `optimize`; a generated pool must be

@@ -7,7 +7,7 @@ work starts, so a typo is a one-line error naming the key.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, get_args
 
 import pydantic
 
@@ -91,6 +91,8 @@ def _describe(err: dict, model: type[pydantic.BaseModel]) -> tuple[str, str]:
         for part in err["loc"][:-1]:
             field = getattr(parent, "model_fields", {}).get(part)
             ann = getattr(field, "annotation", None)
+            inner = [a for a in get_args(ann) if a is not type(None)]  # Optional[Model] -> Model
+            ann = inner[0] if len(inner) == 1 else ann
             parent = ann if isinstance(ann, type) and issubclass(ann, pydantic.BaseModel) else None
             if parent is None:
                 break
