@@ -42,9 +42,9 @@ def _diagonal_weights(values: list[float], size: int, name: str, positive: bool 
 
 
 class MPCParams(StrictModel):
-    horizon: int = Field(10, ge=1, description="prediction steps N")
-    dt_mpc: float = Field(0.1, gt=0, description="prediction step [s]")
-    rate_hz: float = Field(10.0, gt=0, description="solves per second (command held in between)")
+    horizon: int = Field(10, ge=1, le=200, description="prediction steps N")
+    dt_mpc: float = Field(0.1, gt=0, le=10, description="prediction step [s]")
+    rate_hz: float = Field(10.0, gt=0, le=1000, description="solves per second (command held in between)")
     speed: float | None = Field(None, gt=0, le=100, description="reference speed [m/s]; None = the env's speed "
                                  "(env.speed; the path's v outside an env)")
     Q: list[float] = Field([13.5, 13.5, 5.5, 13.0], description="state weights [x, y, v, theta]")
@@ -57,7 +57,7 @@ class MPCParams(StrictModel):
     max_steer: float | None = Field(None, gt=0, description="|delta| bound; None = vehicle's")
     max_steer_rate: float | None = Field(None, gt=0, description="[rad/s]; None = vehicle's")
     max_jerk: float = Field(50.0, gt=0, description="|a_{t+1} - a_t| / dt_mpc bound [m/s^3]")
-    max_iter: int = Field(200, ge=1, description="OSQP iteration cap (hitting it = fallback)")
+    max_iter: int = Field(200, ge=1, le=10_000_000, description="OSQP iteration cap (hitting it = fallback)")
     eps_abs: float = Field(1e-4, gt=0)
     eps_rel: float = Field(1e-4, ge=0)
     polish: bool = False

@@ -12,7 +12,7 @@ from pwl.core.registry import register
 
 
 class PurePursuitParams(StrictModel):
-    lookahead: float = Field(0.8, gt=0, description="lookahead distance L [m]")
+    lookahead: float = Field(0.8, gt=0, le=100, description="lookahead distance L [m]")
     speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
 

@@ -16,8 +16,8 @@ from pwl.core.registry import register
 
 
 class StanleyParams(StrictModel):
-    gain: float = Field(2.0, gt=0, description="cross-track gain k [1/s]")
-    softening: float = Field(1.0, gt=0, description="speed softening k_s [m/s]; keeps v=0 finite")
+    gain: float = Field(2.0, gt=0, le=1000, description="cross-track gain k [1/s]")
+    softening: float = Field(1.0, gt=0, le=1000, description="speed softening k_s [m/s]; keeps v=0 finite")
     speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from pwl.core.results import read_yaml
 from pwl.core.track import TrackError
 from pwl.core.planning import ReferencePath, left_normals
 
@@ -23,14 +23,7 @@ def load_layouts(path: str | Path) -> tuple[dict[str, np.ndarray], tuple[float, 
     path = Path(path)
     if not path.is_file():
         raise TrackError(f"obstacle file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise TrackError(f"{path}: cannot read ({e.__class__.__name__})") from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise TrackError(f"{path}:{where} not valid YAML ({e.__class__.__name__})") from None
+    data = read_yaml(path, TrackError)
     if not isinstance(data, dict) or not isinstance(data.get("layouts"), dict):
         raise TrackError(f"{path}: expected a mapping with 'layouts: {{name: [[x, y], ...]}}'")
     unknown = set(data) - {"size", "layouts"}

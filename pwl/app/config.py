@@ -18,6 +18,7 @@ from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvCon
 from pwl.app.tracks import GenerateParams
 from pwl.core import registry
 from pwl.core.interfaces import StrictModel
+from pwl.core.results import read_yaml
 
 
 class ConfigError(ValueError):
@@ -257,14 +258,7 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"experiment file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read ({e.__class__.__name__})") from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}:{where} not valid YAML") from None
+    data = read_yaml(path, ConfigError)
     if data is None:
         raise ConfigError(f"{path}: the file is empty (an experiment needs at least one section, e.g. eval)")
     if not isinstance(data, dict):

@@ -184,5 +184,17 @@ def _describe_holder(text: bytes) -> str:
     return line if line else "another process (no details recorded yet)"
 
 
+def read_yaml(path: str | Path, error: type[Exception] = ValueError) -> Any:
+    """A YAML file's content; `error` naming the file (and the line of a syntax error) if it cannot be read."""
+    try:
+        return yaml.safe_load(Path(path).read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{path}: cannot read ({e.__class__.__name__})") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}:" if mark is not None else ""
+        raise error(f"{path}:{where} not valid YAML ({e.__class__.__name__})") from None
+
+
 def write_yaml(path: str | Path, data: dict) -> None:
     atomic_write_bytes(path, yaml.safe_dump(data, sort_keys=False).encode())

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
 from pwl.core.geometry import loop_heading_curvature, wrap_angle
+from pwl.core.results import read_yaml
 
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -72,14 +72,7 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     yaml_path = Path(yaml_path)
     if not yaml_path.is_file():
         raise TrackError(f"map file not found: {yaml_path}")
-    try:
-        meta = yaml.safe_load(yaml_path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise TrackError(f"{yaml_path}: cannot read ({e.__class__.__name__})") from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise TrackError(f"{yaml_path}:{where} not valid YAML ({e.__class__.__name__})") from None
+    meta = read_yaml(yaml_path, TrackError)
     if not isinstance(meta, dict):
         raise TrackError(f"{yaml_path}: expected a ROS map_server yaml mapping")
     for key in ("image", "resolution", "origin"):
