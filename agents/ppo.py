@@ -518,6 +518,9 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     envs = make_vector_env(env_fns, p.vector, p.workers)
     parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
     pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-critic") if parallel else None
+    workers = len(envs._slices) if isinstance(envs, BatchedVectorEnv) else 1
+    log.info(f"ppo: {p.num_envs} envs, {type(envs).__name__} ({workers} process{'es' * (workers > 1)}), "
+             f"{'parallel' if parallel else 'serial'} actor/critic update")
     try:
         run = start(exp, ctx, p, envs, out)
         # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
