@@ -85,7 +85,7 @@ class LatticeParams(StrictModel):
     holds: list[float] = [0.5, 1.5, 1e9]  # m held at the target before returning to 0 (1e9: no return)
     tracking_lookahead_m: float = pydantic.Field(0.8, ge=0, description="clearance of where a Pure Pursuit car "
                                                  "with this lookahead drives (0: of the plan itself)")
-    ds: float = pydantic.Field(0.1, gt=0, description="row spacing of the grid in s [m]")
+    ds: float = pydantic.Field(0.15, gt=0, description="row spacing of the grid in s [m]")
     dl: float = pydantic.Field(0.04, gt=0, description="lateral bin width of the grid [m]")
     lateral_range_m: float = pydantic.Field(2.0, gt=0, description="|l| beyond this is ignored")
     join_m: float = pydantic.Field(1.2, gt=0, description="join consecutive hits closer than this")
@@ -138,10 +138,15 @@ class LatticeAgent(Agent):
         keep = ~((D == 0.0) & (Hd < 1e8))  # returning from 0 to 0 is the same plan
         self._d, self._L, self._hold = D[keep], L[keep], Hd[keep]
         # Join points between consecutive beams (fractions strictly inside each pair).
-        self._join = np.linspace(0.0, 1.0, 6)[1:-1]
+        self._join = np.linspace(0.0, 1.0, 5)[1:-1]
+        # Stations of the horizon points: evenly spaced over speed x predict_time when the speed is
+        # fixed (then the candidate basis is computed once); else measured on each path.
+        reach = (float(speed) * float(obs_spec["predict_time"])) if speed and "predict_time" in obs_spec else None
+        self._stations = np.linspace(0.0, reach, self.H) if reach else None
         self.n_bins = int(round(2 * p.lateral_range_m / p.dl))
         self._window = int(math.ceil((self.front + self.rear) / p.ds)) + 1
-        self._table = np.concatenate([[-1e3], (np.arange(self.n_bins) + 0.5) * p.dl - p.lateral_range_m, [1e3]])
+        self._table = np.concatenate([[-1e3], (np.arange(self.n_bins) + 0.5) * p.dl - p.lateral_range_m,
+                                      [1e3]]).astype(np.float32)
         self._cache_key: tuple | None = None
         self._cache: tuple = ()
         self._rows: np.ndarray | None = None
@@ -237,7 +242,11 @@ class LatticeAgent(Agent):
             P0 = np.where(ramp, d * (1.0 - h0), d * back)
             P1 = np.where(ramp, h0, 0.0) + 0.0 * d
             P2 = np.where(ramp & (s < L), L * h1, 0.0)
-            self._cache_key, self._cache = key, (P0, P1, P2, self._grid(np.asarray(key)))
+            grid = self._grid(np.asarray(key))
+            for k in ("M", "me", "ms"):  # the (candidates x rows) arithmetic in float32: half the memory traffic
+                grid[k] = grid[k].astype(np.float32)
+            self._cache_key, self._cache = key, (P0.astype(np.float32), P1.astype(np.float32), P2.astype(np.float32),
+                                                 grid)
         return self._cache[:3]
 
     def _grid(self, S: np.ndarray) -> dict[str, Any]:
@@ -322,6 +331,9 @@ class LatticeAgent(Agent):
         reach = p.lateral_range_m + self.front
         pts, small = self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
         s_pts, l_pts, S = self.frenet(pts, path)
+        if self._stations is not None:  # the nominal stations (speed x predict_time): one cached basis
+            s_pts = s_pts * (self._stations[-1] / max(S[-1], 1e-9))
+            S = self._stations
         # The car's own lateral offset and heading relative to the path at its start.
         t0 = path[1] - path[0]
         t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
