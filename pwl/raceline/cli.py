@@ -109,10 +109,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="raceline or centerline CSV whose row order gives the direction")
     parser.add_argument("--plot", help="image file with bounds, centerline and speed-coloured raceline")
     args = parser.parse_args(argv)
-    if args.centerline is None and args.map is None:
-        parser.error("give a CENTERLINE csv, or --map to extract one")
-    if args.bounds in ("map", "both") and args.map is None:
-        parser.error(f"--bounds {args.bounds} needs --map")
+    problem = ("give a CENTERLINE csv, or --map to extract one"
+               if args.centerline is None and args.map is None else
+               f"--bounds {args.bounds} needs --map" if args.bounds in ("map", "both") and not args.map
+               else None)
+    if problem:
+        print(f"pwl.raceline: error: {problem}", file=sys.stderr)
+        return 2
     try:
         centerline, source, why, occ = _centerline(args)
         result = optimize_raceline(
