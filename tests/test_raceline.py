@@ -577,7 +577,7 @@ def narrow_track(tmp_path_factory):
     return folder
 
 
-def test_map_bounds_keep_the_footprint_off_the_walls_of_a_narrow_track(narrow_track):
+def test_map_bounds_keep_the_footprint_off_the_walls_of_a_narrow_track(narrow_track, capsys):
     occ = load_map(narrow_track / "narrow_map.yaml")
     track = read_centerline_csv(narrow_track / "narrow_centerline.csv")
     trusting = rl.optimize_raceline(track, occ, bounds="csv")      # the CSV's widths: into walls
@@ -595,6 +595,12 @@ def test_map_bounds_keep_the_footprint_off_the_walls_of_a_narrow_track(narrow_tr
     assert body_clearance(both.waypoints, occ).min() >= result.options.margin - 1e-3
     with pytest.raises(ValueError, match="need a map"):
         rl.optimize_raceline(track, bounds="map")
+    # The CLI refuses the CSV-bounded line (body in a wall): exit 2, one line, nothing written.
+    out = narrow_track / "out.csv"
+    assert rl.main([str(narrow_track / "narrow_centerline.csv"), "--map",
+                    str(narrow_track / "narrow_map.yaml"), "-o", str(out), "--bounds", "csv"]) == 2
+    err = capsys.readouterr().err
+    assert "body into a wall" in err and len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_skir_map_bounds_beat_the_shipped_raceline(skir_centerline, skir_map, shipped):
@@ -744,14 +750,14 @@ def test_cli(tmp_path):
     assert load_waypoints(tmp_path / "from_map.csv")[0][:, 2].max() <= 5.0 + 1e-6
 
 
-@pytest.mark.parametrize("case", ["missing", "columns", "narrow"])
+@pytest.mark.parametrize("case", ["missing", "columns", "narrow", "bounds"])
 def test_cli_errors_are_one_line(tmp_path, case):
     src = tmp_path / "bad.csv"
     if case == "columns":
         np.savetxt(src, np.ones((10, 3)), delimiter=",")
-    elif case == "narrow":
-        np.savetxt(src, circle(4.0, 0.1, 100), delimiter=",")
-    done = run_cli(src, "-o", tmp_path / "out.csv")
+    elif case in ("narrow", "bounds"):
+        np.savetxt(src, circle(4.0, 0.1 if case == "narrow" else 1.0, 100), delimiter=",")
+    done = run_cli(src, "-o", tmp_path / "out.csv", *(["--bounds", "map"] if case == "bounds" else []))
     assert done.returncode == 2
     assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out.csv").exists()
