@@ -45,8 +45,10 @@ def prepare(exp: Experiment) -> RunContext:
         if exp.track.raceline == "optimize":
             from pwl.raceline import load_or_optimize
 
+            car = exp.env.vehicle  # the raceline keeps this car's body off the walls
             ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
-                                            map_path=exp.track.map)
+                                            map_path=exp.track.map, width_car=car.width, length_car=car.length,
+                                            rear_overhang=0.5 * (car.length - car.lf - car.lr))
         from pwl.app.tracks import materialise_pools
 
         materialise_pools(exp)  # track pools `generate:` (cached) -> folders; eval.tracks checked
