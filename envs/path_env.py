@@ -46,11 +46,13 @@ class PathPlanningEnv(gym.Env):
         self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
                            cfg.lidar_range, cfg.lidar_offset)
         self.model = BicycleModel(self.vehicle, cfg.dt)
-        ctrl = self.cfg.controller
-        self.controller = registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **ctrl.params)
+        self.controller = self._make_controller()
         self.substeps = cfg.substeps
         self.horizon_points = cfg.horizon
-        self.time_limit = cfg.time_limit_s or (2.0 * cfg.laps * self.ref.length / (cfg.speed or 2.0) + 10.0)
+        # The time limit follows the speed actually driven (the controller's, see _make_controller).
+        reference = cfg.speed if cfg.speed is not None else float(np.mean(self.track.waypoints[:, 2]))
+        self.drive_speed = self.controller.cruise_speed(reference)
+        self.time_limit = cfg.time_limit_s or (2.0 * cfg.laps * self.ref.length / max(self.drive_speed, 0.1) + 10.0)
 
         self._layouts, self._obstacle_size = self._load_obstacles()
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
@@ -66,6 +68,15 @@ class PathPlanningEnv(gym.Env):
         self._frame: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ set-up helpers
+
+    def _make_controller(self):
+        """One speed: the controller tracks env.speed unless its own `speed` is set explicitly."""
+        cfg, ctrl = self.cfg.env, self.cfg.controller
+        params = dict(ctrl.params)
+        model = registry.params_model("controller", ctrl.name)
+        if params.get("speed") is None and cfg.speed is not None and "speed" in getattr(model, "model_fields", {}):
+            params["speed"] = cfg.speed
+        return registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **params)
 
     def _load_obstacles(self) -> tuple[dict[str, np.ndarray], tuple[float, float]]:
         oc = self.cfg.obstacles
