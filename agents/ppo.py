@@ -518,7 +518,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     envs = make_vector_env(env_fns, p.vector, p.workers)
     parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
     pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-critic") if parallel else None
-    workers = len(envs._slices) if isinstance(envs, BatchedVectorEnv) else 1
+    workers = envs.num_workers if isinstance(envs, BatchedVectorEnv) else 1
     log.info(f"ppo: {p.num_envs} envs, {type(envs).__name__} ({workers} process{'es' * (workers > 1)}), "
              f"{'parallel' if parallel else 'serial'} actor/critic update")
     try:

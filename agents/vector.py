@@ -174,6 +174,10 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             self._procs.append(proc)
         self._closed = False
 
+    @property
+    def num_workers(self) -> int:
+        return len(self._slices)
+
     # ---- commands to every worker
     def _call(self, cmd: str, datas: list) -> list:
         for pipe, data in zip(self._pipes, datas):
