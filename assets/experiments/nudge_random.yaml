@@ -38,14 +38,16 @@ train:
     rounds: 3
     steps: 15000
     samples: 1000000
-  ppo:
+  ppo:  # fine-tuning a good policy: small steps (with lr 3e-4 the first actor update collapsed it, docs/nudging.md)
     total_steps: 300000
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
     update_epochs: 10
+    learning_rate: 5.0e-5
+    target_kl: 0.05
     log_std_init: -2.3
-    critic_warmup: 4
+    critic_warmup: 8
 eval:
   episodes: 50
   video: true

@@ -1,5 +1,5 @@
-# The ablation of nudge_random.yaml: the same env, reward and PPO settings, from scratch (no collect,
-# no BC: a fresh actor, observation normalisation fitted on its first steps).
+# The ablation of nudge_random.yaml: the same env and reward, PPO from scratch (no collect, no BC: a
+# fresh actor, observation normalisation fitted on its first steps) with docs/ppo.md's scratch recipe.
 # python -m pwl.run assets/experiments/nudge_random_scratch.yaml
 name: nudge_random_scratch
 seed: 0
@@ -19,14 +19,14 @@ controller:
 agent:
   name: ppo
 train:
-  ppo:
-    total_steps: 300000
+  ppo:  # ppo.md's recipe from scratch (CleanRL's learning rate, 0.2 m of exploration noise)
+    total_steps: 500000
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
     update_epochs: 10
-    log_std_init: -2.3
-    critic_warmup: 4
+    log_std_init: -1.6
+    critic_warmup: 2
 eval:
   episodes: 50
   video: true
