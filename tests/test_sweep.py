@@ -102,9 +102,12 @@ def test_default_workers_are_the_free_cores_capped_by_the_variants():
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
-def test_ray_executor_gives_the_same_results(tmp_path):
+def test_ray_executor_gives_the_same_results(tmp_path, capsys):
     import ray
 
+    assert main([str(sweep_file(tmp_path, "nocluster")), "--executor", "ray", "--address", "127.0.0.1:1"]) == 2
+    assert "cannot connect to a Ray cluster at 127.0.0.1:1" in capsys.readouterr().err
+    assert not (tmp_path / "nocluster").exists()
     assert main([str(sweep_file(tmp_path, "local")), "--workers", "1"]) == 0
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)  # never a running cluster
     try:

@@ -153,6 +153,20 @@ def _result(get, exp, ctx) -> VariantResult:
         return VariantResult(exp.name, str(ctx.out_dir), 1, float("nan"), f"{type(e).__name__}: {e}".splitlines()[0])
 
 
+def _listening(address: str, timeout: float = 5.0) -> bool:
+    """Whether something accepts TCP connections at HOST:PORT (or ray://HOST:PORT); True for `auto`."""
+    import socket
+
+    host, _, port = address.split("://", 1)[-1].rpartition(":")
+    if not port.isdigit():
+        return True  # `auto` or a form ray resolves itself
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
 def connect_ray(address: str | None, workers: int | None):
     """Import ray and connect (SweepError with one line if it is not installed or not reachable)."""
     try:
@@ -161,6 +175,8 @@ def connect_ray(address: str | None, workers: int | None):
         raise SweepError('--executor ray needs the ray extra: pip install -e ".[ray]"') from None
     if ray.is_initialized():  # e.g. a test or a notebook started it
         return ray, False
+    if address and not _listening(address):  # ray.init would retry for minutes
+        raise SweepError(f"cannot connect to a Ray cluster at {address}: nothing answers there")
     root = str(Path(__file__).resolve().parents[2])  # this checkout, ahead of any installed pwl
     env = {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
