@@ -70,11 +70,12 @@ class Renderer:
         self.size = self.world_size if self.view == "full" else (cap_w, cap_h)
         self.inset = self._make_inset() if self.view == "follow" else None
         size = self.world_size
+        self.outside = OCCUPIED if track.occupancy is not None else FREE  # beyond the map: unknown
         if self.view == "follow":  # padded by half a frame: every crop around the track is one slice
             pad = np.array([cap_w // 2 + 2, cap_h // 2 + 2])
             self.origin = self.origin + np.array([-pad[0], pad[1]]) / self.ppm
             size = (size[0] + 2 * pad[0], size[1] + 2 * pad[1])
-            self._blank = np.full((cap_h, cap_w, 3), FREE, np.uint8)
+            self._blank = np.full((cap_h, cap_w, 3), self.outside, np.uint8)
         self.background = self._draw_static(size, self.ppm, self.origin, detail=True)
 
     # ------------------------------------------------------------------ static layers (drawn once)
@@ -98,7 +99,7 @@ class Renderer:
             m[1, :2], m[1, 2] = a[1], rows - b[1] + 0.5 * (a[1, 0] + a[1, 1]) - 0.5
             grey = np.where(occ.occupied[::-1], OCCUPIED[0], FREE[0]).astype(np.uint8)  # both colours are grey
             grey = cv2.warpAffine(grey, m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=FREE[0])
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=OCCUPIED[0])
             img = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
             del grey
         for poly in self.track.walls:
@@ -169,8 +170,6 @@ class Renderer:
         off = self.crop_offset(x, y) if self.view == "follow" else (0, 0)
         img = self._crop(off) if self.view == "follow" else self.background.copy()
         boxes = np.asarray(obstacle_corners, dtype=float).reshape(-1, 4, 2)
-        for box in boxes:
-            cv2.fillPoly(img, [self.to_px(box, off)], OBSTACLE, cv2.LINE_AA, SHIFT)
         fx, fy, fth = frame["x"], frame["y"], frame["theta"]
         if self.lidar is not None and "lidar" in frame:
             ranges = np.asarray(frame["lidar"], dtype=float)
@@ -189,6 +188,8 @@ class Renderer:
                 cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA, SHIFT)
                 for p in pts:
                     cv2.circle(img, (int(p[0]), int(p[1])), 3 * SCALE, colour, -1, cv2.LINE_AA, SHIFT)
+        for box in boxes:  # over the paths and lidar hits: a box is never hidden
+            cv2.fillPoly(img, [self.to_px(box, off)], OBSTACLE, cv2.LINE_AA, SHIFT)
         corners = box_corners(x, y, th, vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang,
                               vehicle.width / 2)
         cv2.fillPoly(img, [self.to_px(corners, off)], CAR, cv2.LINE_AA, SHIFT)
@@ -209,8 +210,8 @@ class Renderer:
         ins = self.inset
         small = ins["image"].copy()
         ppm, origin = ins["ppm"], ins["origin"]
-        for box in boxes:
-            cv2.fillPoly(small, [self._px(box, ppm, origin)], OBSTACLE, cv2.LINE_8, SHIFT)
+        for c in self._px(boxes.mean(axis=1), ppm, origin) if len(boxes) else ():  # a dot: visible at any scale
+            cv2.circle(small, (int(c[0]), int(c[1])), 2 * SCALE, OBSTACLE, -1, cv2.LINE_AA, SHIFT)
         if trail is not None and len(trail) > 1:
             cv2.polylines(small, [self._px(trail, ppm, origin)], False, TRAIL, 1, cv2.LINE_8, SHIFT)
         w, h = self.size  # the follow window, outlined
