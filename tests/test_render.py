@@ -173,3 +173,25 @@ def test_video_plays_in_headless_chromium(tmp_path):
                            "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=60)
     width = Renderer(Track.load(map=SKIR / "skir_map.yaml", raceline=SKIR / "skir_raceline.csv")).size[0]
     assert f"<title>decoded {width}</title>" in proc.stdout
+
+
+def test_without_pyav_h264_the_opencv_writer_is_used_and_said_once(tmp_path, monkeypatch, caplog):
+    from pwl.app import video
+
+    def no_av(self, *args):
+        raise ImportError("no module named av")
+
+    monkeypatch.setattr(video.VideoWriter, "_open_av", no_av)
+    monkeypatch.setattr(video, "_warned", set())
+    frame = np.full((64, 96, 3), 200, np.uint8)
+    with caplog.at_level("WARNING", logger="pwl"):
+        for k in range(2):
+            with video.VideoWriter(tmp_path / f"{k}.mp4", (96, 64), 10.0) as w:
+                assert w.codec == "mp4v"
+                for _ in range(5):
+                    w.add(frame)
+    assert sum("mp4v" in r.getMessage() for r in caplog.records) == 1
+    cap = cv2.VideoCapture(str(tmp_path / "1.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    with pytest.raises(ValueError, match="even"):
+        video.VideoWriter(tmp_path / "odd.mp4", (95, 64), 10.0)
