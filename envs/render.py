@@ -14,6 +14,7 @@ once per renderer and only cropped per frame.
 """
 from __future__ import annotations
 
+import logging
 import math
 
 import cv2
@@ -40,6 +41,7 @@ LIDAR = (90, 170, 90)
 TRAIL = (160, 80, 20)
 SHIFT = 2  # sub-pixel bits for cv2 drawing
 SCALE = 1 << SHIFT
+MAX_STATIC_PIXELS = 120e6  # pixels of the static layer (3 bytes each)
 READABLE_PPM = 15.0  # below this the car is a few pixels: the default view becomes `follow`
 VIEWS = ("full", "follow")
 PATHS = (("horizon_path", HORIZON), ("modified_path", MODIFIED), ("predicted_path", PREDICTED))
@@ -66,6 +68,11 @@ class Renderer:
         fit = min((cap_w - 1) / extent[0], (cap_h - 1) / extent[1])
         self.view = view or ("full" if fit >= READABLE_PPM else "follow")
         self.ppm = float(ppm) if self.view == "follow" else min(float(ppm), fit)
+        budget = math.sqrt(MAX_STATIC_PIXELS / (extent[0] * extent[1]))
+        if self.ppm > budget:  # the static layer is held whole: keep it under ~0.4 GB
+            logging.getLogger("pwl").warning(f"render: {extent[0]:.0f} x {extent[1]:.0f} m at {self.ppm:g} px/m "
+                                             f"is too large a static layer; drawing at {budget:.1f} px/m")
+            self.ppm = budget
         self.world_size = (_even(extent[0] * self.ppm), _even(extent[1] * self.ppm))
         self.size = self.world_size if self.view == "full" else (cap_w, cap_h)
         self.inset = self._make_inset() if self.view == "follow" else None

@@ -1,5 +1,6 @@
 """Rendering and video: typed per-step records, views, H.264 output, frame counts, bounded memory."""
 import gc
+import logging
 import math
 import shutil
 import subprocess
@@ -184,12 +185,17 @@ def test_without_pyav_h264_the_opencv_writer_is_used_and_said_once(tmp_path, mon
     monkeypatch.setattr(video.VideoWriter, "_open_av", no_av)
     monkeypatch.setattr(video, "_warned", set())
     frame = np.full((64, 96, 3), 200, np.uint8)
-    with caplog.at_level("WARNING", logger="pwl"):
+    log = logging.getLogger("pwl")  # the CLIs may have set propagate=False on it: listen there
+    log.addHandler(caplog.handler)
+    monkeypatch.setattr(log, "level", logging.WARNING)
+    try:
         for k in range(2):
             with video.VideoWriter(tmp_path / f"{k}.mp4", (96, 64), 10.0) as w:
                 assert w.codec == "mp4v"
                 for _ in range(5):
                     w.add(frame)
+    finally:
+        log.removeHandler(caplog.handler)
     assert sum("mp4v" in r.getMessage() for r in caplog.records) == 1
     cap = cv2.VideoCapture(str(tmp_path / "1.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
