@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -699,15 +698,15 @@ def test_heldout_raceline():
 # --------------------------------------------------------------------------- runtime, cache, CLI
 
 
-def test_runtime_300m_track():
-    t0 = time.perf_counter()
+def test_bench_300m_track():
+    # Timing is `python -m pwl.bench`'s job (no wall-clock asserts here): 1500 nodes at 0.2 m, a
+    # few QPs, and the line much smoother than the centerline on a 3 m wide wavy track.
     bench = rl.bench_raceline(map_length=None)
-    wall = time.perf_counter() - t0
     print(f"\n300 m synthetic track: {bench['raceline_300m_nodes']} nodes at 0.2 m, "
           f"{bench['raceline_300m_s']:.2f} s ({bench['raceline_300m_qps']} QPs), "
           f"integral kappa^2 ds x {bench['raceline_300m_cost_ratio']:.2f}")
-    assert bench["raceline_300m_nodes"] == 1500
-    assert wall < 15.0  # the target is 5 s on one idle core; this machine is shared
+    assert bench["raceline_300m_nodes"] == 1500 and bench["raceline_300m_qps"] <= 20
+    assert 0.3 < bench["raceline_300m_cost_ratio"] < 0.7
 
 
 def test_load_or_optimize_caches(tmp_path):
