@@ -201,3 +201,23 @@ def test_without_pyav_h264_the_opencv_writer_is_used_and_said_once(tmp_path, mon
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
     with pytest.raises(ValueError, match="even"):
         video.VideoWriter(tmp_path / "odd.mp4", (95, 64), 10.0)
+
+
+def test_a_track_pool_run_draws_each_episode_on_its_own_track(tmp_path):
+    av = pytest.importorskip("av")
+    d = {"name": "pool", "output": str(tmp_path / "pool"),
+         "track": {"pool": [str(SKIR), str(ROOT / "assets" / "tracks" / "heldout")]}, "env": {"time_limit_s": 1.0},
+         "eval": {"episodes": 2, "video_episodes": 2, "save_steps": True, "fps": 5, "frames": 0,
+                  "progress_bar": False}}
+    (tmp_path / "pool.yaml").write_text(yaml.safe_dump(d))
+    assert run_main([str(tmp_path / "pool.yaml")]) == 0
+    out = tmp_path / "pool"
+    tracks = pd.read_csv(out / "episodes.csv").track.tolist()
+    assert sorted(tracks) == ["heldout", "skir"]
+    assert render_main([str(out), "--fps", "5"]) == 0
+    for ep, name in enumerate(tracks):
+        size = Renderer(Track.load(map=next((ROOT / "assets" / "tracks" / name).glob("*_map.yaml")),
+                                   raceline=next((ROOT / "assets" / "tracks" / name).glob("*_raceline.csv")))).size
+        for mp4 in (out / f"episode_{ep:03d}.mp4", out / "render" / f"episode_{ep:03d}.mp4"):
+            with av.open(str(mp4)) as c:
+                assert (c.streams.video[0].width, c.streams.video[0].height) == size

@@ -71,7 +71,7 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
     seed0 = ev.seed if ev.seed is not None else exp.seed + 1_000_000
     record = ev.save_steps or (ev.video and ev.video_episodes > 0)
     env.record_frames = record
-    renderer = make_renderer(env, ev) if ev.video and ev.video_episodes > 0 else None
+    renderers: dict[str, Renderer] = {}  # per track: a pool draws one per episode
     dt, fps = env.cfg.env.dt, ev.fps
     _clear_previous(out_dir)
     rows = []
@@ -82,13 +82,16 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
         for ep in bar:
             seed = seed0 + ep
             recorder = StepRecorder() if record else None
-            want_video = renderer is not None and ep < ev.video_episodes
+            want_video = ev.video and ep < ev.video_episodes
             video: list[EpisodeVideo] = []  # opened at the first step (the obstacles are placed by reset)
 
             def on_step(frame, reward, info):
                 recorder.add(frame, reward, info)
                 if want_video:
                     if not video:
+                        if env.track.name not in renderers:
+                            renderers[env.track.name] = make_renderer(env, ev)
+                        renderer = renderers[env.track.name]
                         writer = VideoWriter(out_dir / f"episode_{ep:03d}.mp4", renderer.size,
                                              fps or env.cfg.env.planner_hz)
                         video.append(EpisodeVideo(renderer, writer, env.world.obstacle_corners(), env.vehicle,
@@ -101,8 +104,8 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
             if ev.save_steps:
                 recorder.save(out_dir / "steps" / f"{ep:03d}.npz", reset_info["obstacles"], env.world.obstacle_size,
                               episode=ep, seed=seed, track=env.track.name, dt=dt, planner_hz=env.cfg.env.planner_hz)
-            if want_video and ep == 0:
-                draw_snapshots(renderer, recorder.frames, env.world.obstacle_corners(), env.vehicle,
+            if want_video and ep == 0 and video:
+                draw_snapshots(video[0].renderer, recorder.frames, env.world.obstacle_corners(), env.vehicle,
                                out_dir / "frames", f"ep{ep:03d}", ev.frames)
             row = {"episode": ep, "seed": seed, "track": env.track.name, "controller": exp.controller.name,
                    "agent": exp.agent.name, "obstacles": layout if exp.obstacles.layout != "random"

@@ -82,8 +82,8 @@ def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: run the experiment with eval.save_steps: true")
     setup = open_run(run)
-    track, v = setup.track, setup.vehicle
     records = load_steps(path)
+    track, v = setup.track_for(records.meta.get("track")), setup.vehicle
     rows = records.frames
     obstacles, half = records.obstacles, np.array(records.obstacle_size) / 2
     if steps is None:

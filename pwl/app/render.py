@@ -48,16 +48,22 @@ def render_run(run_dir: Path, out_dir: Path | None = None, ppm: float | None = N
     if episodes is not None:
         files = [f for f in files if f.stem.isdigit() and int(f.stem) in episodes]
     if not files:
-        raise FileNotFoundError(f"{run_dir}/steps has no episode .npz files: run with eval.save_steps: true")
+        old = " (its steps/*.csv are the old format: re-run the eval, it is deterministic)" if any(
+            (run_dir / "steps").glob("*.csv")) else ""
+        raise FileNotFoundError(f"{run_dir}/steps has no episode .npz files: run with eval.save_steps: true{old}")
     ev = run.cfg.get("eval", {})
     fps = ev.get("fps", 30.0) if fps is not None and fps < 0 else fps
-    renderer = Renderer(run.track, run.lidar, ppm=ppm or ev.get("ppm", 30.0), view=view or ev.get("view"),
-                        max_frame=tuple(max_frame or ev.get("max_frame", (1280, 720))))
+    renderers: dict[str, Renderer] = {}  # one per track (a pool run visits several)
     out_dir = out_dir or run_dir / "render"
     rate = fps or run.cfg["env"]["planner_hz"]
     written = []
     for path in tqdm(files, desc="render", unit="ep", disable=len(files) < 2):
         rec = load_steps(path)
+        track = run.track_for(rec.meta.get("track"))
+        if track.name not in renderers:
+            renderers[track.name] = Renderer(track, run.lidar, ppm=ppm or ev.get("ppm", 30.0), view=view or ev.get("view"),
+                                             max_frame=tuple(max_frame or ev.get("max_frame", (1280, 720))))
+        renderer = renderers[track.name]
         run.world.set_obstacles(rec.obstacles, rec.obstacle_size)
         corners = run.world.obstacle_corners()
         frames = rec.frames

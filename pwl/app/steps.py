@@ -129,36 +129,56 @@ def load_steps(path: str | Path) -> StepRecords:
 
 @dataclass
 class RunSetup:
-    """What a results folder's config.yaml describes for drawing: its track, a world with its lidar, the car."""
+    """What a results folder's config.yaml describes for drawing: its track(s), a world with its lidar, the car."""
 
     cfg: dict[str, Any]
-    track: Any
     world: Any
     vehicle: Any
+    tracks: dict[str, Any] = field(default_factory=dict)  # loaded on demand, by name
 
     @property
     def lidar(self):
         return self.world.lidar
 
+    @property
+    def track(self):
+        """The run's track (the first one of a pool)."""
+        return self.track_for(None)
+
+    def track_for(self, name: str | None):
+        """The track an episode ran on (`meta["track"]`; for a pool, the folder of that name)."""
+        from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
+
+        tc = self.cfg["track"]
+        if not tc.get("pool"):
+            if "" not in self.tracks:
+                self.tracks[""] = Track.load(map=tc.get("map"), raceline=tc.get("raceline_file") or tc.get("raceline"),
+                                             centerline=tc.get("centerline"), name=tc.get("name"))
+            return self.tracks[""]
+        folders = expand_pool(tc["pool"])
+        folder = folders[0] if name is None else next((f for f in folders if f.name == name), None)
+        if folder is None:
+            raise TrackError(f"track {name!r} is not in the run's track pool")
+        if folder.name not in self.tracks:
+            self.tracks[folder.name] = load_track_folder(folder)
+        return self.tracks[folder.name]
+
 
 def open_run(run_dir: str | Path) -> RunSetup:
-    """Track, lidar and vehicle of a results folder (from its config.yaml), for offline drawing."""
+    """Track(s), lidar and vehicle of a results folder (from its config.yaml), for offline drawing."""
     import math
 
     import yaml
 
     from envs.world import World
     from pwl.core.interfaces import VehicleParams
-    from pwl.core.track import Track
 
     cfg_path = Path(run_dir) / "config.yaml"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
     cfg = yaml.safe_load(cfg_path.read_text())
-    tc, env = cfg["track"], cfg["env"]
-    track = Track.load(map=tc.get("map"), raceline=tc.get("raceline_file") or tc.get("raceline"),
-                       centerline=tc.get("centerline"), name=tc.get("name"))
+    env = cfg["env"]
     vehicle = VehicleParams(**(env.get("vehicle") or {}))
     world = World([], vehicle, lidar_beams=env["lidar_beams"], lidar_fov=math.radians(env["lidar_fov_deg"]),
                   lidar_range=env["lidar_range"], lidar_offset=env["lidar_offset"])
-    return RunSetup(cfg, track, world, vehicle)
+    return RunSetup(cfg, world, vehicle)
