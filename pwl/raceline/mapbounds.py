@@ -196,7 +196,7 @@ class Footprint:
                 direction[close[row]] = to_wall / max(np.linalg.norm(to_wall), 1e-12)
         return clear, direction
 
-    def poses(self, curve, per_segment: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def poses(self, curve, per_segment: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Poses along a `ClosedCurve` (per_segment per node interval) and their node index."""
         frac = np.arange(per_segment) / per_segment
         u = (curve.knots[:-1, None] + frac * curve.h[:, None]).ravel()
