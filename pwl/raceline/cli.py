@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pwl.core.interfaces import VehicleParams
 from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv
 from pwl.raceline.cache import check_walls
 from pwl.raceline.from_map import centerline_from_map, direction_of_file, infer_direction, loop_direction
@@ -54,7 +55,7 @@ def plot_raceline(result: RacelineResult, path: str | Path, occ: OccupancyMap | 
 
 def _options(parser: argparse.ArgumentParser) -> None:
     for flag, name, text in (("--width-car", "width_car", "car width (m)"),
-                             ("--length-car", "length_car", "car length (m), for the footprint"),
+                             ("--length-car", "length_car", "car length (m), body centred on the wheelbase"),
                              ("--margin", "margin", "clearance between the car and the edge (m)"),
                              ("--spacing", "spacing", "waypoint spacing (m)"),
                              ("--v-max", "v_max", "top speed (m/s)"),
@@ -120,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         centerline, source, why, occ = _centerline(args)
         result = optimize_raceline(
             centerline, occ, width_car=args.width_car, length_car=args.length_car,
+            rear_overhang=max(0.0, 0.5 * (args.length_car - VehicleParams().wheelbase)),
             margin=args.margin, spacing=args.spacing, v_max=args.v_max, a_lat_max=args.a_lat_max,
             a_long_max=args.a_long_max, a_brake_max=args.a_brake_max,
             bounds=args.bounds or "auto", qp_solver=args.qp_solver)

@@ -126,10 +126,6 @@ class Intersection:
 
     parts: list
 
-    @property
-    def base(self):
-        return self.parts[0].base
-
     def normal_bounds(self, pts, normals, feet):
         los, his = zip(*(p.normal_bounds(pts, normals, feet) for p in self.parts))
         return np.max(los, axis=0), np.min(his, axis=0)
