@@ -37,7 +37,7 @@ class VideoWriter:
 
     `threads` = encoder threads (0: libx264 decides; 1: one core, as in `pwl.bench`)."""
 
-    def __init__(self, path: Path, size: tuple[int, int], fps: float, crf: int = 27, preset: str = "superfast",
+    def __init__(self, path: Path, size: tuple[int, int], fps: float, crf: int = 28, preset: str = "ultrafast",
                  threads: int = 0, backend: str | None = None):
         w, h = size
         if w % 2 or h % 2:
