@@ -3,7 +3,9 @@
 Prints env planning steps/s (default config, one process), lidar µs per scan at 108 and 1080
 beams, the cost split of one planning step, MPC solve and controller step times, and the
 raceline optimiser's runtime, and video frames/s (drawing + H.264 encoding, follow view, 1280x720,
-`render_fps_1280x720`). Single-threaded, like an env worker.
+`render_fps_1280x720`), and PPO training planning steps/s on the nudging workload with every free
+core (`ppo_sps`, its split `ppo_update_split_s`, and `ppo_sps_ratio` = ppo_sps / env_steps_per_s_nudging).
+Single-threaded, like an env worker, except `ppo_sps`.
 """
 from __future__ import annotations
 
