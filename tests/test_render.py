@@ -205,6 +205,8 @@ def test_without_pyav_h264_the_opencv_writer_is_used_and_said_once(tmp_path, mon
 
 def test_a_track_pool_run_draws_each_episode_on_its_own_track(tmp_path):
     av = pytest.importorskip("av")
+    if not hasattr(PathPlanningEnv, "_use_track"):  # the env's pool support landed separately
+        pytest.skip("this checkout's env has no track pools")
     d = {"name": "pool", "output": str(tmp_path / "pool"),
          "track": {"pool": [str(SKIR), str(ROOT / "assets" / "tracks" / "heldout")]}, "env": {"time_limit_s": 1.0},
          "eval": {"episodes": 2, "video_episodes": 2, "save_steps": True, "fps": 5, "frames": 0,
