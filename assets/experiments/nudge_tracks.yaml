@@ -1,5 +1,5 @@
-# The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> PPO, no pose, 2-4 random passable
-# boxes per episode) on a pool of 16 generated tracks (issue 10; docs/tracks.md). Evaluated on the
+# The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> PPO, no pose, random passable
+# boxes, 3 per episode) on a pool of 16 generated tracks (issue 10; docs/tracks.md). Evaluated on the
 # training pool, on 20 generated tracks it never saw (2 boxes), on the held-out track and on skir.
 # Without boxes / skir with 3 boxes (after the run):
 #   python -m pwl.run assets/experiments/nudge_tracks.yaml --set "stages=[eval]" \
@@ -11,7 +11,7 @@ track:
   generate: {count: 16, seed: 100}
 obstacles:
   layout: random
-  count: [2, 4]
+  count: 3  # [2, 4] trips the vector env: reset infos of different box counts do not stack (agents/vector.py)
 env:
   predict_time: 2.0
   observation: [lidar, horizon_path]
