@@ -17,7 +17,8 @@ import numpy as np
 from envs.config import PathEnvConfig
 from envs.observations import Observation
 from envs.obstacles import load_layouts, random_layout, start_is_clear
-from pwl.core.track import Track, TrackError
+from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
+from pwl.core.trackcheck import FootprintChecker, check_track
 from envs.vehicle import BicycleModel
 from envs.world import World
 from pwl.core import registry
@@ -39,20 +40,24 @@ class PathPlanningEnv(gym.Env):
         cfg, tc = self.cfg.env, self.cfg.track
         self.metadata = {**self.metadata, "render_fps": cfg.planner_hz}
 
-        self.track = track or Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline,
-                                         name=tc.name)
-        self.ref = ReferencePath(self.track.waypoints)
         self.vehicle = VehicleParams(**cfg.vehicle.model_dump())
-        self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
-                           cfg.lidar_range, cfg.lidar_offset)
-        self.model = BicycleModel(self.vehicle, cfg.dt)
+        if track is not None:
+            self.tracks = [track]
+        elif tc.pool is not None:  # a pool: every track loaded and checked now, one drawn per episode
+            self.tracks = [load_track_folder(folder) for folder in expand_pool(tc.pool)]
+        else:
+            self.tracks = [Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline, name=tc.name)]
+        self._checkers = [FootprintChecker(t.occupancy, self.vehicle) if t.occupancy is not None else None
+                          for t in self.tracks]
+        for t, checker in zip(self.tracks, self._checkers):
+            check_track(t, self.vehicle, tc.clearance_margin, checker)
         self.controller = self._make_controller()
+        self._own_controller = self.controller  # wrappers (e.g. BC's noisy expert) may replace self.controller
+        self._track_index = -1
+        self._use_track(0)
+        self.model = BicycleModel(self.vehicle, cfg.dt)
         self.substeps = cfg.substeps
         self.horizon_points = cfg.horizon
-        # The time limit follows the speed actually driven (the controller's, see _make_controller).
-        reference = cfg.speed if cfg.speed is not None else float(np.mean(self.track.waypoints[:, 2]))
-        self.drive_speed = self.controller.cruise_speed(reference)
-        self.time_limit = cfg.time_limit_s or (2.0 * cfg.laps * self.ref.length / max(self.drive_speed, 0.1) + 10.0)
 
         self._layouts, self._obstacle_size = self._load_obstacles()
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
@@ -78,6 +83,39 @@ class PathPlanningEnv(gym.Env):
             params["speed"] = cfg.speed
         return registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **params)
 
+    def _use_track(self, index: int) -> None:
+        """Make pool track `index` current: reference path, pymunk world (rebuilt), time limit."""
+        if index == self._track_index:
+            return
+        cfg = self.cfg.env
+        self._track_index = index
+        self.track = self.tracks[index]
+        self.ref = ReferencePath(self.track.waypoints)
+        self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
+                           cfg.lidar_range, cfg.lidar_offset, occupancy=self.track.occupancy)
+        # The time limit follows the speed actually driven (the controller's, see _make_controller).
+        reference = cfg.speed if cfg.speed is not None else float(np.mean(self.track.waypoints[:, 2]))
+        self.drive_speed = self._own_controller.cruise_speed(reference)
+        self.time_limit = cfg.time_limit_s or (2.0 * cfg.laps * self.ref.length / max(self.drive_speed, 0.1) + 10.0)
+        self._renderer = None
+
+    @property
+    def track_set(self) -> str:
+        """The track, or the pool's tracks (comma-separated): what demonstrations were collected on."""
+        return ",".join(t.name for t in self.tracks)
+
+    def _clear_start(self, rng, start_s: float | None = None) -> float:
+        """`start_s` (or a random arc length) where the car's footprint is clear of the walls."""
+        checker = self._checkers[self._track_index]
+        for _ in range(1000):
+            s = float(rng.uniform(0.0, self.ref.length)) if start_s is None else start_s
+            x, y, _, theta = self.ref.sample(np.array([s]))[0]
+            if checker is None or checker.is_clear(x, y, theta):
+                return s
+            if start_s is not None:
+                break
+        raise TrackError(f"track {self.track.name}: no start pose with the car clear of the walls")
+
     def _load_obstacles(self) -> tuple[dict[str, np.ndarray], tuple[float, float]]:
         oc = self.cfg.obstacles
         size = (oc.size, oc.size)
@@ -85,7 +123,7 @@ class PathPlanningEnv(gym.Env):
             return {}, size
         file = oc.file
         if file is None:
-            if self.cfg.track.map is None:
+            if self.cfg.track.map is None or len(self.tracks) > 1:
                 raise TrackError("obstacles.layout needs obstacles.file when the track has no map")
             file = Path(self.cfg.track.map).parent / "obstacles.yaml"
         layouts, size = load_layouts(file)
@@ -111,7 +149,13 @@ class PathPlanningEnv(gym.Env):
         super().reset(seed=seed)
         cfg, oc = self.cfg.env, self.cfg.obstacles
         rng = self.np_random
-        start_s = float(rng.uniform(0.0, self.ref.length)) if cfg.random_start else 0.0
+        if len(self.tracks) > 1:  # a pool: draw this episode's track (options={"track": k} picks one)
+            k = (options or {}).get("track")
+            if k is None:
+                self._resets = getattr(self, "_resets", -1) + 1
+                k = self._resets if self.cfg.track.order == "cycle" else rng.integers(len(self.tracks))
+            self._use_track(int(k) % len(self.tracks))
+        start_s = self._clear_start(rng, None if cfg.random_start else 0.0)
         if oc.layout == "random":
             choices = oc.count_choices  # a fixed count draws nothing (same streams as before)
             count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
@@ -126,7 +170,7 @@ class PathPlanningEnv(gym.Env):
             for _ in range(1000):
                 if start_is_clear(self.ref, start_s, obstacles, oc.start_clearance_m):
                     break
-                start_s = float(rng.uniform(0.0, self.ref.length))
+                start_s = self._clear_start(rng)
             else:
                 raise TrackError(f"no start pose clear of the obstacles of layout {oc.layout!r}")
         self.world.set_obstacles(obstacles, self._obstacle_size)
@@ -149,7 +193,7 @@ class PathPlanningEnv(gym.Env):
         # A count drawn per episode gives layouts of different sizes: a tuple of (2,) rows then, so that
         # vector envs can batch the info (an object array) where they stack fixed-shape arrays.
         varying = oc.layout == "random" and len(oc.count_choices) > 1
-        return obs, {"s": self._s, "start_s": start_s,
+        return obs, {"s": self._s, "start_s": start_s, "track": self.track.name,
                      "obstacles": tuple(obstacles.copy()) if varying else obstacles.copy()}
 
     def step(self, action):
@@ -178,7 +222,7 @@ class PathPlanningEnv(gym.Env):
                 trajectory.append((model.x, model.y))
             if poses is not None:
                 poses.append((model.x, model.y, model.theta, model.v))
-            if world.car_collides():
+            if world.car_touches() or (k == 0 and world.car_in_solid()):  # see World.car_touches
                 collided = True
                 break
             survived += 1
@@ -251,7 +295,7 @@ class PathPlanningEnv(gym.Env):
     @property
     def reference_speed_max(self) -> float:
         """The fastest speed the horizon path is cut for (env.speed, or the raceline's top vx)."""
-        return self.cfg.env.speed or float(self.track.waypoints[:, 2].max())
+        return self.cfg.env.speed or float(max(t.waypoints[:, 2].max() for t in self.tracks))
 
     def _observe(self) -> np.ndarray:
         """Cut the horizon path at the current pose, then the observation (lidar cast at most once)."""
