@@ -189,3 +189,13 @@ def test_the_car_drives_env_speed_and_the_time_limit_follows(controller, env_spe
         env.step(np.zeros(env.action_space.shape))
         speeds.append(env.model.v)
     assert np.mean(speeds[10:]) == pytest.approx(drives, abs=0.05)
+
+
+def test_a_results_config_yaml_runs_again(tmp_path):
+    """config.yaml (fully resolved, with pwl_version) is itself a valid experiment file."""
+    first = tmp_path / "first"
+    assert main([str(ROOT / "assets" / "experiments" / "quickstart.yaml"), "--set", f"output={first}",
+                 "--set", "eval.episodes=1", "--set", "eval.video=false"]) == 0
+    again = tmp_path / "again"
+    assert main([str(first / "config.yaml"), "--set", f"output={again}"]) == 0
+    assert (again / "episodes.csv").read_text() == (first / "episodes.csv").read_text()

@@ -265,6 +265,10 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
         raise ConfigError(f"{path}: the top level must be a mapping of sections")
     data = copy.deepcopy(data)
     data.setdefault("name", path.stem)
+    # A results folder's config.yaml runs again as it is: what the runner added is set aside.
+    data.pop("pwl_version", None)
+    if isinstance(data.get("track"), dict):
+        data["track"].pop("raceline_file", None)
     _resolve_paths(data, path.parent.resolve())
     # --set values were typed in a shell: their paths are relative to the working directory.
     given: dict = {}

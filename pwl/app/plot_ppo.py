@@ -114,7 +114,7 @@ def snapshot(experiment: str | Path, policy: str | Path, out: str | Path, seed: 
     env = RunContext(out_dir=Path(out).parent).make_env(exp)
     env.record_frames = True
     actor, _ = load_policy(policy, env.obs_spec)
-    renderer = Renderer(env.track, env.world.lidar, ppm=ppm)
+    renderer = Renderer(env.track, env.world.lidar, ppm=ppm, view="full")
     obs, info = env.reset(seed=seed)
     centres = info["obstacles"]
     best = [(math.inf, None) for _ in centres]
