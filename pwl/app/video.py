@@ -35,10 +35,12 @@ def _warn_once(key: str, message: str) -> None:
 class VideoWriter:
     """mp4 from BGR frames: H.264 through PyAV, or OpenCV mp4v as a fallback (logged once).
 
-    `threads` = encoder threads (0: libx264 decides; 1: one core, as in `pwl.bench`)."""
+    `threads` = encoder threads. It is fixed (1 by default), never libx264's automatic choice: that
+    depends on the CPUs a process may use, and with it the bytes of the mp4, so a sweep variant run
+    by another worker or machine would write another file (measured: `taskset -c 0` changes them)."""
 
     def __init__(self, path: Path, size: tuple[int, int], fps: float, crf: int = 28, preset: str = "ultrafast",
-                 threads: int = 0, backend: str | None = None):
+                 threads: int = 1, backend: str | None = None):
         w, h = size
         if w % 2 or h % 2:
             raise ValueError(f"video frame size must be even for yuv420p, got {w}x{h}")
@@ -69,7 +71,7 @@ class VideoWriter:
             stream.width, stream.height = self.size
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(crf), "preset": preset}
-            stream.codec_context.thread_count = threads
+            stream.codec_context.thread_count = max(int(threads), 1)
         except Exception:
             self.container.close()
             raise
