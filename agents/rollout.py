@@ -106,13 +106,15 @@ class RolloutBuffer:
 
     def batch(self) -> Batch:
         keep = np.flatnonzero(self.valid.reshape(-1))
+        return Batch(obs=_flat(self.obs, keep), actions=_flat(self.actions, keep),
+                     logprobs=_flat(self.logprobs, keep), advantages=_flat(self.advantages, keep),
+                     returns=_flat(self.returns, keep), values=_flat(self.values, keep))
 
-        def flat(a) -> torch.Tensor:
-            t = torch.as_tensor(a.reshape(len(self.valid.reshape(-1)), -1)[keep], dtype=torch.float32)
-            return t.squeeze(-1) if a.ndim == 2 else t
 
-        return Batch(obs=flat(self.obs), actions=flat(self.actions), logprobs=flat(self.logprobs),
-                     advantages=flat(self.advantages), returns=flat(self.returns), values=flat(self.values))
+def _flat(a, keep: np.ndarray) -> torch.Tensor:
+    """Rows `keep` of a (T, N[, D]) array or tensor, flattened to (K[, D]) float32."""
+    t = torch.as_tensor(a.reshape(a.shape[0] * a.shape[1], -1)[keep], dtype=torch.float32)
+    return t.squeeze(-1) if a.ndim == 2 else t
 
 
 class EpisodeTracker:

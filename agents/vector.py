@@ -37,20 +37,21 @@ def free_cores(window_s: float = 0.2) -> float:
     /proc/stat is missing, usable cores minus the 1-minute load average.
     """
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-    def idle_total() -> tuple[int, int]:
-        with open("/proc/stat") as f:
-            vals = [int(v) for v in f.readline().split()[1:]]
-        return vals[3] + vals[4], sum(vals[:8])  # idle + iowait, all but guest time
-
     try:
-        i0, t0 = idle_total()
+        i0, t0 = _idle_total()
         time.sleep(window_s)
-        i1, t1 = idle_total()
+        i1, t1 = _idle_total()
         idle = (i1 - i0) / max(t1 - t0, 1)
         return cores * min(max(idle, 0.0), 1.0)
     except (OSError, ValueError, IndexError):
         return max(cores - os.getloadavg()[0], 0.0)
+
+
+def _idle_total() -> tuple[int, int]:
+    """(idle + iowait, total) jiffies of all CPUs from /proc/stat (guest time is inside user time)."""
+    with open("/proc/stat") as f:
+        vals = [int(v) for v in f.readline().split()[1:]]
+    return vals[3] + vals[4], sum(vals[:8])
 
 
 def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "sync",
