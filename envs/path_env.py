@@ -227,7 +227,8 @@ class PathPlanningEnv(gym.Env):
                 break
             survived += 1
             if have_obstacles:
-                self._stats["min_clearance"] = min(self._stats["min_clearance"], world.obstacle_clearance())
+                lowest = self._stats["min_clearance"]
+                self._stats["min_clearance"] = min(lowest, world.obstacle_clearance(below=lowest))
         if poses is not None:
             self._frame["substeps"] = np.array(poses, dtype=float).reshape(-1, 4)  # x, y, theta, v after each
         if collided and have_obstacles:
@@ -273,7 +274,7 @@ class PathPlanningEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def episode_stats(self, collided: bool, lap_completed: bool) -> dict[str, Any]:
-        """The per-episode figures of episodes.csv (DESIGN.md §5)."""
+        """The per-episode figures of episodes.csv (docs/design.md §5)."""
         st = self._stats
         return {
             "lap_completed": bool(lap_completed),

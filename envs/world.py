@@ -36,7 +36,7 @@ def box_corners(x: float, y: float, theta: float, front: float, rear: float, hal
 class Lidar:
     """A planar 2D lidar made of pymunk segment queries.
 
-    Beam i of n points at -fov/2 + i * fov / (n - 1) from the car's heading (DESIGN.md §4). Only
+    Beam i of n points at -fov/2 + i * fov / (n - 1) from the car's heading (docs/design.md §4). Only
     the configured beams are cast. `scan` returns ranges; `points` the Cartesian hits in the car
     frame (paper eq. 1, S = T_p^c S_p).
     """
@@ -118,6 +118,7 @@ class World:
         self.space.add(*wall_shapes)
         self.obstacle_shapes: list[pymunk.Poly] = []
         self.obstacles = np.zeros((0, 2))
+        self._obstacle_xy: list[tuple[float, float]] = []
         self.obstacle_size = (0.35, 0.35)
 
         # The body frame is the rear axle: the box spans [-rear_overhang, length - rear_overhang].
@@ -128,6 +129,8 @@ class World:
         self.car_shape = pymunk.Poly(self.car_body, [tuple(v) for v in verts])
         self.car_shape.filter = CAR_FILTER
         self.space.add(self.car_body, self.car_shape)
+        self._pose = (0.0, 0.0, 0.0)
+        self._cbody = self.car_body._body
         self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
 
     # ---------------------------------------------------------------- obstacles
@@ -175,8 +178,13 @@ class World:
     # ---------------------------------------------------------------- car
 
     def set_car_pose(self, x: float, y: float, theta: float) -> None:
-        self.car_body.position = (x, y)
-        self.car_body.angle = theta
+        if _cp is not None:  # what Body.position/angle's setters call, without their wrappers (2x faster)
+            _cp.cpBodySetPosition(self._cbody, (x, y))
+            _cp.cpBodySetAngle(self._cbody, theta)
+        else:  # pragma: no cover
+            self.car_body.position = (x, y)
+            self.car_body.angle = theta
+        self._pose = (x, y, theta)  # plain floats for the per-substep clearance
 
     def car_collides(self) -> bool:
         """True if the car footprint overlaps a wall or an obstacle (at the body's current pose).
@@ -192,31 +200,43 @@ class World:
         cannot get inside a wall without crossing its outline first (it moves < 0.2 m a substep)."""
         return bool(self.space.shape_query(self.car_shape))
 
-    def car_corners(self, x: float, y: float, theta: float) -> np.ndarray:
-        return box_corners(x, y, theta, self._front, self._rear, self._half_w)
-
-    def obstacle_clearance(self, near: float = 1.5) -> float:
-        """Smallest distance from the car footprint to any obstacle box within `near` m (inf if none).
-
-        For two convex polygons that do not overlap, the distance is attained at a vertex of one of
-        them, so vertex-to-shape point queries in both directions give it exactly; an overlap gives
-        a negative distance.
-        """
-        best = math.inf
-        cx, cy = self.car_body.position
-        car_verts = None
     def car_in_solid(self) -> bool:
         """True if the rear axle lies on an occupied cell of the occupancy grid or off the map."""
         return self._solid is not None and self._solid.occupied(self._pose[0], self._pose[1])
 
-        for (ox, oy), shape in zip(self.obstacles, self.obstacle_shapes):
-            if (ox - cx) ** 2 + (oy - cy) ** 2 > (near + 1.0) ** 2:
+    def car_corners(self, x: float, y: float, theta: float) -> np.ndarray:
+        return box_corners(x, y, theta, self._front, self._rear, self._half_w)
+
+    def obstacle_clearance(self, near: float = 1.5, below: float = math.inf) -> float:
+        """Smallest distance from the car footprint to any obstacle box (inf if none is near).
+
+        Exact for two boxes that do not overlap (0 if they touch or overlap): the distance of two
+        convex polygons is attained at a vertex of one of them, and the distance of a point to a
+        box is closed-form in the box's frame. Plain floats, every substep: a box whose bounding
+        circle stays farther than min(`near`, `below`) from the car's is skipped, so a caller that
+        keeps a running minimum passes it as `below` and pays only for boxes that could lower it.
+        """
+        x, y, th = self._pose
+        c, s = math.cos(th), math.sin(th)
+        a = 0.5 * (self._front + self._rear)  # half length, about the body centre
+        b = self._half_w
+        mx, my = x + c * (a - self._rear), y + s * (a - self._rear)  # body centre
+        hx, hy = 0.5 * self.obstacle_size[0], 0.5 * self.obstacle_size[1]
+        reach = min(near, below) + math.hypot(a, b) + math.hypot(hx, hy)
+        corners = None
+        best = math.inf
+        for ox, oy in self._obstacle_xy:
+            dx, dy = ox - mx, oy - my
+            if dx * dx + dy * dy > reach * reach:
                 continue
-            if car_verts is None:
-                self.car_shape.cache_bb()  # bring the shape's world vertices to the body's pose
-                car_verts = [self.car_body.local_to_world(v) for v in self.car_shape.get_vertices()]
-            for v in car_verts:
-                best = min(best, shape.point_query(v).distance)
-            for v in shape.get_vertices():
-                best = min(best, self.car_shape.point_query(v).distance)
+            if corners is None:
+                corners = [(mx + c * u - s * v, my + s * u + c * v) for u, v in ((a, b), (-a, b), (-a, -b), (a, -b))]
+            for px, py in corners:  # car corners to the axis-aligned box
+                ex, ey = max(abs(px - ox) - hx, 0.0), max(abs(py - oy) - hy, 0.0)
+                best = min(best, math.sqrt(ex * ex + ey * ey))
+            for u, v in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)):  # box corners to the car, in its frame
+                px, py = dx + u, dy + v
+                lx, ly = abs(c * px + s * py) - a, abs(-s * px + c * py) - b
+                ex, ey = max(lx, 0.0), max(ly, 0.0)
+                best = min(best, math.sqrt(ex * ex + ey * ey))
         return best

@@ -17,7 +17,7 @@ import pydantic
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """F1TENTH car defaults (DESIGN.md §4); reference point = centre of the rear axle."""
+    """F1TENTH car defaults (docs/design.md §4); reference point = centre of the rear axle."""
 
     lf: float = 0.15875
     lr: float = 0.17145
