@@ -4,9 +4,16 @@ from __future__ import annotations
 import abc
 
 import numpy as np
+from pydantic import Field
 
 from pwl.core.geometry import Polyline
-from pwl.core.interfaces import Controller
+from pwl.core.interfaces import Controller, StrictModel
+
+
+class TrackingParams(StrictModel):
+    """What every geometric controller's parameters share."""
+
+    speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
 
 class PolylineController(Controller):

@@ -11,18 +11,16 @@ import math
 import numpy as np
 from pydantic import Field, field_validator
 
-from controllers.base import PolylineController
+from controllers.base import PolylineController, TrackingParams
 from pwl.core.geometry import wrap
-from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
 
 
-class LQRParams(StrictModel):
+class LQRParams(TrackingParams):
     Q: list[float] = Field([1.0, 0.5], description="diagonal weights on [e, theta_e]")
     R: list[float] = Field([1.0], description="weight on the steering feedback")
     speed_bucket: float = Field(0.1, gt=0, le=10, description="gains are cached per bucket of speed [m/s]")
     min_gain_speed: float = Field(0.5, gt=0, le=100, description="gains below this speed use it [m/s]")
-    speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
     @field_validator("Q")
     @classmethod

@@ -6,14 +6,12 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.base import PolylineController
-from pwl.core.interfaces import StrictModel
+from controllers.base import PolylineController, TrackingParams
 from pwl.core.registry import register
 
 
-class PurePursuitParams(StrictModel):
+class PurePursuitParams(TrackingParams):
     lookahead: float = Field(0.8, gt=0, le=100, description="lookahead distance L [m]")
-    speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
 
 @register("controller", "pure_pursuit")

@@ -9,16 +9,14 @@ import math
 import numpy as np
 from pydantic import Field
 
-from controllers.base import PolylineController
+from controllers.base import PolylineController, TrackingParams
 from pwl.core.geometry import wrap
-from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
 
 
-class StanleyParams(StrictModel):
+class StanleyParams(TrackingParams):
     gain: float = Field(2.0, gt=0, le=1000, description="cross-track gain k [1/s]")
     softening: float = Field(1.0, gt=0, le=1000, description="speed softening k_s [m/s]; keeps v=0 finite")
-    speed: float | None = Field(None, gt=0, le=100, description="speed command [m/s]; None = the env's speed (env.speed; the path's v outside an env)")
 
 
 @register("controller", "stanley")
