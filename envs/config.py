@@ -6,13 +6,13 @@ The same sections appear in an experiment YAML (`track`, `obstacles`, `env`, `co
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Literal, Optional
 
 import pydantic
 
 from pwl.core import registry
 from pwl.core.interfaces import StrictModel, VehicleParams
-from pwl.core.paths import ASSETS, SKIR  # noqa: F401  (ASSETS re-exported)
+from pwl.core.paths import SKIR
 
 ObservationPart = Literal["lidar", "horizon_path", "pose"]
 
@@ -180,21 +180,11 @@ class EnvConfig(StrictModel):
         return int(round(1.0 / (self.planner_hz * self.dt)))
 
 
-class ControllerConfig(pydantic.BaseModel):
-    """`name` of a registered controller plus its own parameters (validated by its Params)."""
+class ControllerConfig(registry.RegisteredConfig):
+    """`name` of a registered controller plus its own parameters (validated once by its Params)."""
 
-    model_config = pydantic.ConfigDict(extra="allow")
+    kind = "controller"
     name: str = "pure_pursuit"
-
-    @pydantic.model_validator(mode="after")
-    def _known(self):
-        registry.get("controller", self.name)  # RegistryError lists the names
-        registry.validate_params("controller", self.name, self.params)
-        return self
-
-    @property
-    def params(self) -> dict[str, Any]:
-        return dict(self.model_extra or {})
 
 
 class PathEnvConfig(StrictModel):

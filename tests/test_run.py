@@ -38,7 +38,7 @@ def base(tmp_path, **extra):
     ({"controller": {"name": "mpc", "horizon": -1}}, "horizon"),
     ({"controller": {"name": "mpc", "Q": [1, -1, 1, 1]}}, "Q"),
     ({"controller": {"name": "lqr", "R": [0]}}, "R"),
-    ({"controller": {"name": "stanley", "bogus": 1}}, "controller.bogus: unknown key; allowed: gain"),
+    ({"controller": {"name": "stanley", "bogus": 1}}, "controller.bogus: unknown key; allowed: speed, gain"),
     ({"agent": {"name": "nope"}}, "unknown agent 'nope'"),
     ({"stages": ["nope"]}, "unknown stage 'nope'"),
     ({"track": {"map": "/does/not/exist.yaml"}}, "track.map: file not found"),

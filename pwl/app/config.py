@@ -48,22 +48,13 @@ class ExperimentTrack(TrackConfig):
         return track
 
 
-class AgentConfig(pydantic.BaseModel):
+class AgentConfig(registry.RegisteredConfig):
     """`name` of a registered agent (+ `checkpoint` to evaluate, `init` to start training from)."""
 
-    model_config = pydantic.ConfigDict(extra="allow")
+    kind = "agent"
     name: str = "zero"
     checkpoint: Optional[Path] = None
     init: Optional[Path] = None
-
-    @pydantic.model_validator(mode="after")
-    def _known(self):
-        registry.validate_params("agent", self.name, self.params)
-        return self
-
-    @property
-    def params(self) -> dict[str, Any]:
-        return dict(self.model_extra or {})
 
 
 FrameSide = Annotated[int, pydantic.Field(ge=64, le=8192)]

@@ -27,8 +27,7 @@ log = logging.getLogger("pwl")
 def resolved_config(exp: Experiment, ctx: RunContext) -> dict:
     """The fully resolved config (defaults filled, controller/stage params included) + version."""
     data = exp.model_dump(mode="json")
-    data["controller"] = {"name": exp.controller.name,
-                          **registry.validate_params("controller", exp.controller.name, exp.controller.params)}
+    data["controller"] = {"name": exp.controller.name, **exp.controller.resolved}
     data["agent"] = {k: v for k, v in data["agent"].items() if v is not None}
     data["train"] = {stage: exp.stage_params(stage) for stage in exp.stages if stage != "eval"}
     if ctx.raceline is not None:

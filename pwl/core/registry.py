@@ -7,7 +7,7 @@ work starts, so a typo is a one-line error naming the key.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, get_args
+from typing import Any, Callable, ClassVar, get_args
 
 import pydantic
 
@@ -76,6 +76,33 @@ def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, A
     except pydantic.ValidationError as e:
         key, message = _describe(e.errors()[0], model)
         raise ParamsError(key, f"{message} ({kind} {name!r})") from None
+
+
+class RegisteredConfig(pydantic.BaseModel):
+    """A config section naming a registered entry of `kind` plus that entry's own parameters.
+
+    The parameters are validated once, by the entry's `Params` model, when the section is
+    validated; `params` are the keys as written, `resolved` the parameters with defaults filled.
+    """
+
+    model_config = pydantic.ConfigDict(extra="allow")
+    kind: ClassVar[str]
+    name: str
+    _resolved: dict[str, Any] = pydantic.PrivateAttr(default_factory=dict)
+
+    @pydantic.model_validator(mode="after")
+    def _known(self):
+        get(self.kind, self.name)  # RegistryError lists the names
+        self._resolved = validate_params(self.kind, self.name, self.params)
+        return self
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+    @property
+    def resolved(self) -> dict[str, Any]:
+        return dict(self._resolved)
 
 
 def describe_validation_error(e: pydantic.ValidationError, model: type[pydantic.BaseModel]) -> str:
