@@ -204,9 +204,6 @@ class World:
         """True if the rear axle lies on an occupied cell of the occupancy grid or off the map."""
         return self._solid is not None and self._solid.occupied(self._pose[0], self._pose[1])
 
-    def car_corners(self, x: float, y: float, theta: float) -> np.ndarray:
-        return box_corners(x, y, theta, self._front, self._rear, self._half_w)
-
     def obstacle_clearance(self, near: float = 1.5, below: float = math.inf) -> float:
         """Smallest distance from the car footprint to any obstacle box (inf if none is near).
 

@@ -28,17 +28,13 @@ def _fmt(v: Any) -> str:
 class CsvLog:
     """Append rows to a CSV; the columns are fixed by the first row (or `columns`)."""
 
-    def __init__(self, path: str | Path, columns: Iterable[str] | None = None, append: bool = False):
+    def __init__(self, path: str | Path, columns: Iterable[str] | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns = list(columns) if columns is not None else None
-        exists = append and self.path.is_file() and self.path.stat().st_size > 0
-        if exists:
-            with self.path.open(newline="") as f:
-                self.columns = next(csv.reader(f))
-        self._file = self.path.open("a" if exists else "w", newline="")
+        self._file = self.path.open("w", newline="")
         self._writer = csv.writer(self._file, lineterminator="\n")
-        self._header_written = exists
+        self._header_written = False
 
     def write(self, row: dict[str, Any]) -> None:
         if self.columns is None:
