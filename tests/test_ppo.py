@@ -323,6 +323,7 @@ def test_batched_vector_env_infos_and_attributes():
 
 
 def test_tensorboard_log_has_cleanrl_scalar_names(tmp_path):
+    pytest.importorskip("tensorboard", reason="tensorboard is the optional [tensorboard] extra")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     exp = toy_exp(tmp_path, total_steps=512, log=["csv", "tensorboard"])
