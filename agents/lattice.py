@@ -20,7 +20,8 @@ ranges and the horizon path in the car frame (no obstacle list, no pose). Per pl
    how little they collide) + soft clearance + mean |offset| + smoothness (second differences)
    + consistency with the previous plan shifted by one planning step; the cheapest wins.
 
-Everything is numpy over all candidates at once (~0.2-0.4 ms per step, `python -m pwl.bench`).
+Everything is numpy over all candidates at once (0.78 ms per step on the 2-core VM, `python -m pwl.bench`:
+`lattice_plan_us`).
 """
 from __future__ import annotations
 
