@@ -78,11 +78,11 @@ class _StdoutHandler(logging.StreamHandler):
 def setup_logging(level: int = logging.INFO) -> None:
     """Log lines of the `pwl` logger go to stdout as plain messages (tqdm bars go to stderr)."""
     logger = logging.getLogger("pwl")
-    if not logger.handlers:
+    if not any(isinstance(h, _StdoutHandler) for h in logger.handlers):  # others' handlers may be there too
         handler = _StdoutHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
         logger.addHandler(handler)
-        logger.propagate = False
+    logger.propagate = False
     logger.setLevel(level)
 
 
