@@ -199,3 +199,10 @@ def test_a_results_config_yaml_runs_again(tmp_path):
     again = tmp_path / "again"
     assert main([str(first / "config.yaml"), "--set", f"output={again}"]) == 0
     assert (again / "episodes.csv").read_text() == (first / "episodes.csv").read_text()
+
+
+def test_set_track_to_a_pool_replaces_the_files_single_track():
+    """`--set track=[folder]` on a file with map/raceline drives the pool (they exclude each other)."""
+    heldout = ROOT / "assets" / "tracks" / "heldout"
+    exp = load_experiment(ROOT / "assets" / "experiments" / "quickstart.yaml", [f"track=[{heldout}]"])
+    assert exp.track.map is None and [str(p) for p in exp.track.pool] == [str(heldout)]

@@ -266,6 +266,9 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
     for assignment in overrides or []:
         apply_override(given, assignment)
     _resolve_paths(given, Path.cwd())
+    track = given.get("track")
+    if isinstance(track, dict) and ("pool" in track or "generate" in track):
+        data.pop("track", None)  # a pool given on the command line replaces the file's track (they exclude each other)
     _merge(data, given)
     return data, path
 
