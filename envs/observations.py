@@ -11,8 +11,6 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from pwl.core.planning import world_to_car
-
 if TYPE_CHECKING:  # pragma: no cover
     from envs.path_env import PathPlanningEnv
 
@@ -58,8 +56,7 @@ class HorizonPath(Component):
         return np.full(2 * cfg.horizon, -reach), np.full(2 * cfg.horizon, reach)
 
     def value(self):
-        m = self.env.model
-        return world_to_car(self.env.horizon_path, (m.x, m.y, m.theta)).ravel()
+        return self.env.local_horizon_path.ravel()
 
 
 class Pose(Component):
