@@ -61,13 +61,14 @@ def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "syn
     All in gymnasium's NEXT_STEP autoreset mode (handled by the trainer). `workers` (batched):
     processes, default the free cores (at least 2, at most one per env).
     """
+    cores = free_cores() if vector == "auto" or (vector == "batched" and workers is None) else None  # 0.2 s: once
     if vector == "auto":
-        vector = "batched" if len(env_fns) > 1 and free_cores() > 1.0 else "sync"
+        vector = "batched" if len(env_fns) > 1 and cores > 1.0 else "sync"
     if vector == "async":
         return gym.vector.AsyncVectorEnv(list(env_fns), shared_memory=True, context="spawn")
     if vector == "batched":
         if workers is None:
-            workers = max(2, int(free_cores()))
+            workers = max(2, int(cores))
         return BatchedVectorEnv(env_fns, workers=min(workers, len(env_fns)))
     return gym.vector.SyncVectorEnv(list(env_fns))
 

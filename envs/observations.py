@@ -66,7 +66,7 @@ class Pose(Component):
 
     def bounds(self):
         boxes = []
-        for track in getattr(self.env, "tracks", [self.env.track]):  # a pool: the union of its tracks
+        for track in self.env.tracks:  # a pool: the union of its tracks
             if track.occupancy is not None:
                 boxes.append(track.occupancy.extent)
             else:
@@ -90,11 +90,6 @@ class Observation:
         lows, highs = zip(*(c.bounds() for c in self.components))
         self.low = np.concatenate(lows).astype(np.float32)
         self.high = np.concatenate(highs).astype(np.float32)
-        self.slices: dict[str, slice] = {}
-        start = 0
-        for c, low in zip(self.components, lows):
-            self.slices[c.name] = slice(start, start + len(low))
-            start += len(low)
 
     def __call__(self) -> np.ndarray:
         return np.concatenate([c.value() for c in self.components]).astype(np.float32)

@@ -47,6 +47,7 @@ class PathPlanningEnv(gym.Env):
             self.tracks = [load_track_folder(folder) for folder in expand_pool(tc.pool)]
         else:
             self.tracks = [Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline, name=tc.name)]
+        self._resets = -1  # resets so far that drew a track (order: cycle)
         self._checkers = [FootprintChecker(t.occupancy, self.vehicle) if t.occupancy is not None else None
                           for t in self.tracks]
         for t, checker in zip(self.tracks, self._checkers):
@@ -152,7 +153,7 @@ class PathPlanningEnv(gym.Env):
         if len(self.tracks) > 1:  # a pool: draw this episode's track (options={"track": k} picks one)
             k = (options or {}).get("track")
             if k is None:
-                self._resets = getattr(self, "_resets", -1) + 1
+                self._resets += 1
                 k = self._resets if self.cfg.track.order == "cycle" else rng.integers(len(self.tracks))
             self._use_track(int(k) % len(self.tracks))
         start_s = self._clear_start(rng, None if cfg.random_start else 0.0)

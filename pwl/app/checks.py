@@ -49,15 +49,11 @@ def check_output(out_dir: Path) -> None:
             raise FolderLockedError(f"{out} is in use by {holder}; wait for it or choose another output")
 
 
-def first_eval_seed(exp: Experiment) -> int:
-    return exp.eval.seed if exp.eval.seed is not None else exp.seed + 1_000_000
-
-
 def check_env(exp: Experiment, ctx) -> None:
     """Build, reset and step the env once; then check the checkpoints the run will load against it."""
     env = ctx.make_env(exp)
     try:
-        obs, _ = env.reset(seed=first_eval_seed(exp))
+        obs, _ = env.reset(seed=exp.eval_seed0)
         obs, reward, *_ = env.step(np.zeros(env.action_space.shape))
         if not (np.all(np.isfinite(obs)) and math.isfinite(reward)):
             raise ConfigError("the env gives non-finite observations or rewards with these settings")

@@ -105,9 +105,14 @@ class Experiment(StrictModel):
             raise ValueError(f"name is {len(v)} characters long; at most {MAX_NAME}")
         return v
 
+    @property
+    def eval_seed0(self) -> int:
+        """The first evaluation episode's seed: `eval.seed`, by default seed + 1,000,000 (never a training seed)."""
+        return self.eval.seed if self.eval.seed is not None else self.seed + 1_000_000
+
     @pydantic.model_validator(mode="after")
     def _eval_seeds(self):
-        seed0 = self.eval.seed if self.eval.seed is not None else self.seed + 1_000_000
+        seed0 = self.eval_seed0
         if seed0 + self.eval.episodes > SEED_LIMIT:
             raise ValueError(f"eval.seed: seeds {seed0}..{seed0 + self.eval.episodes - 1} must stay below 2**31")
         return self

@@ -1,13 +1,12 @@
 """User errors: the exception types that mean "bad input", and the one-line report of them.
 
-Every command that reads user files (`pwl.run`, `pwl.render`, `pwl.analysis`, `pwl.plot`) wraps its
-work in `user_errors()`: a known error becomes one line on stderr and exit code 2; `--debug` shows
-the traceback instead. Anything else is a bug and keeps its traceback.
+Every command that reads user files (`pwl.run`, `pwl.render`, `pwl.analysis`, `pwl.plot`) catches
+`error_types()` around its work and hands the error to `report`: one line on stderr and exit code 2;
+`--debug` shows the traceback instead. Anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import sys
-from typing import Callable
 
 import pydantic
 
@@ -52,12 +51,3 @@ def report(e: BaseException) -> int:
     print(describe(e), file=sys.stderr)
     return EXIT_USER_ERROR
 
-
-def run_cli(fn: Callable[[], int], debug: bool = False, inputs: bool = True) -> int:
-    """`fn()`, with a user error reported in one line (exit 2); `debug` re-raises it."""
-    try:
-        return fn()
-    except error_types(inputs) as e:
-        if debug:
-            raise
-        return report(e)

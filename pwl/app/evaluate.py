@@ -68,14 +68,13 @@ def make_renderer(env: PathPlanningEnv, ev) -> Renderer:
 def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dict[str, Any]]:
     """Run `exp.eval.episodes` episodes, writing episodes.csv (+ steps, video, frames)."""
     ev = exp.eval
-    seed0 = ev.seed if ev.seed is not None else exp.seed + 1_000_000
+    seed0 = exp.eval_seed0
     record = ev.save_steps or (ev.video and ev.video_episodes > 0)
     env.record_frames = record
     renderers: dict[str, Renderer] = {}  # per track: a pool draws one per episode
     dt, fps = env.cfg.env.dt, ev.fps
     _clear_previous(out_dir)
     rows = []
-    layout = exp.obstacles.layout if exp.obstacles.layout != "random" else f"random{exp.obstacles.count}"
     with CsvLog(out_dir / "episodes.csv") as log:
         bar = tqdm(range(ev.episodes), desc=f"eval {exp.name}", unit="ep", disable=not ev.progress_bar,
                    dynamic_ncols=True)
@@ -108,7 +107,7 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
                 draw_snapshots(video[0].renderer, recorder.frames, env.world.obstacle_corners(), env.vehicle,
                                out_dir / "frames", f"ep{ep:03d}", ev.frames)
             row = {"episode": ep, "seed": seed, "track": env.track.name, "controller": exp.controller.name,
-                   "agent": exp.agent.name, "obstacles": layout if exp.obstacles.layout != "random"
+                   "agent": exp.agent.name, "obstacles": exp.obstacles.layout if exp.obstacles.layout != "random"
                    else f"random{len(reset_info['obstacles'])}", **stats}
             if log.columns is None:
                 log.columns = EPISODE_COLUMNS + [k for k in row if k not in EPISODE_COLUMNS]
