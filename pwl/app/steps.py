@@ -14,12 +14,15 @@ per-step lengths in `<key>__len`. `obstacles` (k, 2), `obstacle_size` (2,) and a
 """
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pwl.core.results import atomic_write_bytes
 
 FORMAT = "pwl-steps-1"
 RAGGED = "__len"
@@ -45,9 +48,9 @@ class StepRecorder:
         arrays["obstacles"] = np.asarray(obstacles, dtype=float).reshape(-1, 2)
         arrays["obstacle_size"] = np.asarray(obstacle_size, dtype=float).reshape(2)
         arrays["meta"] = np.array(json.dumps({"format": FORMAT, **meta}))
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        atomic_write_bytes(path, buf.getvalue())  # umask honoured, no temp file left on failure
         return path
 
 

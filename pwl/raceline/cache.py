@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pwl.core.results import TMP_SUFFIX, atomic_write_bytes
 from pwl.core.track import TrackError, load_map, read_centerline_csv
 from pwl.raceline.from_map import centerline_from_map, infer_direction, loop_direction
 from pwl.raceline.optimizer import RacelineResult, optimize_raceline, write_raceline
@@ -85,10 +86,11 @@ def load_or_optimize(centerline_path: str | Path | None, cache_dir: str | Path,
         check_walls(result, source, Path(map_path).name)
     summary = dict(result.summary(), source=source, options=asdict(opts))
     out.parent.mkdir(parents=True, exist_ok=True)
-    for target, write in ((out.with_suffix(".json"),
-                           lambda p: p.write_text(json.dumps(summary, indent=2))),
-                          (out, lambda p: write_raceline(p, result, source))):
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-        write(tmp)
-        os.replace(tmp, target)
+    atomic_write_bytes(out.with_suffix(".json"), json.dumps(summary, indent=2).encode())
+    tmp = out.with_name(f".{out.name}.{os.getpid()}{TMP_SUFFIX}")  # the CSV writer wants a path
+    try:
+        write_raceline(tmp, result, source)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out
