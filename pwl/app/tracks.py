@@ -236,6 +236,8 @@ def pure_pursuit_lap(folder: Path) -> dict:
 
 def generate_one(out: Path, seed: int, index: int, p: GenerateParams, tries: int = 20) -> Path:
     """Track `index` of `seed` into `out/<name>`: redrawn until it passes the check and PP laps it."""
+    from pwl.raceline.from_map import reverse_centerline
+
     rng = np.random.default_rng([seed, index])
     flip = int(np.random.default_rng(seed).integers(2))  # per seed: the pattern starts cw or ccw
     direction = ("ccw", "cw")[(index + flip) % 2]
@@ -247,7 +249,7 @@ def generate_one(out: Path, seed: int, index: int, p: GenerateParams, tries: int
         centerline = random_centerline(rng, p)
         centerline = np.roll(centerline, -int(rng.integers(len(centerline))), axis=0)
         if direction == "cw":  # reverse the order: right and left swap
-            centerline = centerline[::-1][:, [0, 1, 3, 2]]
+            centerline = reverse_centerline(centerline)
         if folder.exists():
             shutil.rmtree(folder)
         try:

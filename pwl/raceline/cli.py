@@ -10,7 +10,8 @@ import numpy as np
 from pwl.core.interfaces import VehicleParams
 from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv
 from pwl.raceline.cache import check_walls
-from pwl.raceline.from_map import centerline_from_map, direction_of_file, infer_direction, loop_direction
+from pwl.raceline.from_map import (centerline_from_map, direction_of_file, infer_direction, loop_direction,
+                                   reverse_centerline)
 from pwl.raceline.optimizer import RacelineResult, optimize_raceline, write_raceline
 from pwl.raceline.options import QP_SOLVERS, RacelineOptions
 
@@ -87,7 +88,7 @@ def _centerline(args) -> tuple[np.ndarray, str, str, OccupancyMap | None]:
     elif args.direction_from:
         wanted, why = direction_of_file(args.direction_from), f"the row order of {args.direction_from}"
     if wanted != own:  # drive the other way round: reverse the rows, swap right and left
-        centerline = centerline[::-1][:, [0, 1, 3, 2]]
+        centerline = reverse_centerline(centerline)
         why += f" (the centerline's rows run {own}: reversed)"
     return centerline, Path(args.centerline).name, why, occ
 

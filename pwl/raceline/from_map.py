@@ -18,6 +18,11 @@ def loop_direction(xy: np.ndarray) -> str:
     return "ccw" if area > 0 else "cw"
 
 
+def reverse_centerline(centerline: np.ndarray) -> np.ndarray:
+    """The same centerline `[x, y, w_right, w_left]` driven the other way: rows reversed, sides swapped."""
+    return np.asarray(centerline)[::-1][:, [0, 1, 3, 2]]
+
+
 def direction_of_file(path: str | Path) -> str:
     """Driving direction of a centerline CSV (x, y, ...) or raceline CSV (s; x; y; ...)."""
     if waypoint_format(path) == "centerline":
@@ -71,8 +76,7 @@ def centerline_from_map(occ: OccupancyMap, spacing: float = 0.2, direction: str 
                                    cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     px = max(contours, key=len)[:, 0, :].astype(float)  # (col, row) of the outline pixels
     xy = occ.pixel_to_world(px[:, 0] + 0.5, px[:, 1] + 0.5)
-    area = 0.5 * np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
-    if (area > 0) != (direction == "ccw"):
+    if loop_direction(xy) != direction:
         xy = xy[::-1]
     # Smooth the pixel staircase, then resample.
     fine = ClosedCurve(xy)
