@@ -75,8 +75,9 @@ class _RoundLog:
 
 
 def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent, params: DaggerParams,
-           seed: int, eval_seed: int, log=None) -> list[dict[str, Any]]:
-    """Run the rounds in place on `actor`; returns one summary row per round."""
+           seed: int, eval_seed: int, log=None) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+    """Run the rounds in place on `actor`; returns one summary row per round and the aggregated
+    data set (observations, expert labels), which a later `ppo` stage can regularise towards."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
     X, Y = [obs], [labels]
@@ -93,4 +94,4 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
         rows = train_bc(actor, np.concatenate(X), np.concatenate(Y), bc, generator, env if params.eval_episodes else None,
                         eval_seed=eval_seed, log=_RoundLog(log, extra))
         summary.append({**extra, **rows[-1]})
-    return summary
+    return summary, np.concatenate(X), np.concatenate(Y)

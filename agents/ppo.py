@@ -52,7 +52,7 @@ TRAIN_COLUMNS = ["global_step", "episodic_return", "episodic_length", "lap_rate"
                  "value_loss", "entropy", "approx_kl", "clipfrac", "sps", "wall_time_s",
                  # pwl's extras, after the stable CleanRL-style names
                  "update", "episodes", "lap_time_s", "mean_abs_offset_m", "log_std", "explained_variance",
-                 "learning_rate", "rollout_s", "env_s", "update_s"]
+                 "learning_rate", "rollout_s", "env_s", "update_s", "bc_loss"]
 CHECKPOINT_FORMAT = "pwl-ppo-train/1"
 CHECKPOINT_NAME = "ppo_checkpoint.pt"
 POLICY_NAME, CSV_NAME = "policy.pt", "train.csv"  # the run's final policy and PPO's log
@@ -79,6 +79,11 @@ class PPOParams(StrictModel):
     target_kl: Optional[float] = pydantic.Field(None, gt=0)  # stop an update's epochs early above this
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
+    # + bc_coef x L1(actor mean - expert offsets) on a minibatch of the run's expert-labelled demonstrations
+    # per actor step (DAPG-style, Rajeswaran et al. 2018): a fine-tune stays near its teacher where PPO's
+    # return says nothing; 0 = plain PPO
+    bc_coef: float = pydantic.Field(0.0, ge=0)
+    bc_batch: int = pydantic.Field(256, ge=1)  # demonstrations per BC minibatch
     reward_scale: float = pydantic.Field(0.01, gt=0)  # rewards x this for the losses (returns logged raw)
     bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit (agents/rollout.py)
     obs_norm_steps: int = pydantic.Field(4096, ge=0)  # from scratch: steps whose obs set the ObsNorm
@@ -221,8 +226,10 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool) -> tuple:
-    """Clipped surrogate (paper eq. 6) - entropy bonus on one minibatch; backward unless `backward` is False."""
+def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
+                demo: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
+    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x the L1 to the expert on the `demo`
+    minibatch) on one minibatch; backward unless `backward` is False."""
     dist = agent.dist(batch.obs[mb])
     newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
     logratio = newlogprob - batch.logprobs[mb]
@@ -235,9 +242,11 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
     pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
     entropy_loss = entropy.mean()
+    bc_loss = nn.functional.l1_loss(agent.actor(demo[0]), demo[1]) if demo is not None else None
     if backward:
-        (pg_loss - p.ent_coef * entropy_loss).backward()
-    return pg_loss.item(), entropy_loss.item(), kl, clipfrac
+        loss = pg_loss - p.ent_coef * entropy_loss
+        (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
+    return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
 
 
 def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor) -> float:
@@ -256,17 +265,20 @@ def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tenso
 
 def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
                shuffler: np.random.Generator, critic_only: bool = False,
-               pool: ThreadPoolExecutor | None = None) -> dict:
+               pool: ThreadPoolExecutor | None = None,
+               demos: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
     """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up).
 
     Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
     actor's terms in the actor and of the value term in the critic: the two backward passes are done
     apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
-    clipped step over all gradients, as CleanRL's joint loss.
+    clipped step over all gradients, as CleanRL's joint loss. With `demos` (and p.bc_coef > 0) every
+    actor step adds the BC term on `bc_batch` demonstrations drawn with `shuffler`.
     """
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
-    pg_losses, v_losses, entropies, kls, clipfracs = [], [], [], [], []
+    pg_losses, v_losses, entropies, kls, clipfracs, bc_losses = [], [], [], [], [], []
+    use_demos = demos is not None and p.bc_coef > 0 and not critic_only
     params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
     for _epoch in range(p.update_epochs):
         order = shuffler.permutation(n)
@@ -274,7 +286,12 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
             mb = torch.as_tensor(order[start:start + mb_size])
             optimizer.zero_grad(set_to_none=True)
             critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
-            pg_loss, entropy, kl, clipfrac = _actor_loss(agent, p, batch, mb, backward=not critic_only)
+            demo = None
+            if use_demos:
+                pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch))
+                demo = (demos[0][pick], demos[1][pick])
+            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, backward=not critic_only,
+                                                                  demo=demo)
             v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
             nn.utils.clip_grad_norm_(params, p.max_grad_norm)
             optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
@@ -283,10 +300,11 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
             entropies.append(entropy)
             kls.append(kl)
             clipfracs.append(clipfrac)
+            bc_losses.append(bc_loss)
         if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
             break
     return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
-            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs)}
+            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs), "bc_loss": _mean(bc_losses)}
 
 
 # ---------------------------------------------------------------------------------------------------- checkpoints
@@ -504,9 +522,11 @@ def save(run: Run, envs, out: Path, exp) -> None:
 
 
 def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
-          on_update: Callable[[int, ActorCritic], None] | None = None) -> Path:
+          on_update: Callable[[int, ActorCritic], None] | None = None,
+          demos: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
     """Run PPO for `exp` on the envs `env_fns` build (the app's ppo stage; tests use toy tasks);
-    returns the path of policy.pt. `on_update(update, agent)` is called after every train.csv row."""
+    returns the path of policy.pt. `on_update(update, agent)` is called after every train.csv row;
+    `demos` (observations, expert actions) feed the BC term when `bc_coef` > 0."""
     p = params or PPOParams(**exp.stage_params("ppo"))
     if env_fns is None:
         raise ValueError("ppo.train needs env_fns (the app's ppo stage builds them from the experiment)")
@@ -523,6 +543,8 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
              f"{'parallel' if parallel else 'serial'} actor/critic update")
     try:
         run = start(exp, ctx, p, envs, out)
+        demo_tensors = None if demos is None else tuple(torch.as_tensor(np.asarray(a, dtype=np.float32))
+                                                        for a in demos)
         # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
         logger = TrainLog(out / CSV_NAME, TRAIN_COLUMNS, p.log, rows=run.rows)
         buffer = RolloutBuffer(p.num_steps, p.num_envs, envs.single_observation_space.shape[0],
@@ -548,7 +570,8 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                     buffer.compute_returns_and_advantage(next_value.numpy(), p.gamma, p.gae_lambda)
                     batch = buffer.batch()  # the valid transitions (reset steps dropped)
                     warmup = run.update < p.critic_warmup
-                    stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup, pool=pool)
+                    stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup, pool=pool,
+                                       demos=demo_tensors)
                     run.update += 1
 
                     times = {"start": t_start, "rollout": t_rollout - t_start, "env": env_s,

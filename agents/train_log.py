@@ -22,7 +22,7 @@ TENSORBOARD_TAGS = {
     "episodic_return": "charts/episodic_return", "episodic_length": "charts/episodic_length",
     "learning_rate": "charts/learning_rate", "sps": "charts/SPS",
     "value_loss": "losses/value_loss", "policy_loss": "losses/policy_loss", "entropy": "losses/entropy",
-    "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
+    "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac", "bc_loss": "losses/bc_loss",
     "explained_variance": "losses/explained_variance",
     "lap_rate": "charts/lap_rate", "collision_rate": "charts/collision_rate", "lap_time_s": "charts/lap_time_s",
     "mean_abs_offset_m": "charts/mean_abs_offset_m", "log_std": "charts/log_std", "episodes": "charts/episodes",

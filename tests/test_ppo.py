@@ -531,3 +531,36 @@ def test_stage_params_and_outputs_come_from_the_stage_type():
     assert registry.params_model("stage", "ppo") is ppo.PPOParams
     assert STAGES["bc"].outputs == ("bc_policy.pt", "bc_train.csv") and STAGES["ppo"].produces == {"checkpoint": "policy.pt"}
     assert not set(STAGES["bc"].outputs) & set(STAGES["ppo"].outputs)  # no stage overwrites another's files
+
+
+def _zero_advantage_batch(n: int, obs_dim: int, act_dim: int) -> rollout.Batch:
+    """A rollout whose advantages are all zero: the clipped surrogate has no gradient."""
+    g = torch.Generator().manual_seed(3)
+    obs, actions = torch.randn(n, obs_dim, generator=g), torch.randn(n, act_dim, generator=g)
+    zeros = torch.zeros(n)
+    return rollout.Batch(obs, actions, torch.full((n,), -1.0), zeros, zeros, zeros)
+
+
+@pytest.mark.parametrize("bc_coef", [0.0, 1.0])
+def test_bc_term_pulls_the_actor_to_the_expert_and_only_when_asked(bc_coef):
+    """With zero advantages only the BC term moves the actor: bc_coef 0 leaves it exactly where it was,
+    bc_coef 1 lowers the L1 to the expert's labels (here the closed-form target 0.3 for every offset)."""
+    torch.manual_seed(0)
+    p = ppo.PPOParams(update_epochs=20, num_minibatches=2, learning_rate=1e-3, bc_coef=bc_coef, bc_batch=64,
+                      norm_adv=False)
+    agent, _ = ppo.build_agent(3, 2, p, None, TOY_SPEC)
+    demo_obs = torch.randn(500, 3, generator=torch.Generator().manual_seed(1))
+    demos = (demo_obs, torch.full((500, 2), 0.3))
+    before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
+    with torch.no_grad():
+        l1_before = float((agent.actor(demo_obs) - 0.3).abs().mean())
+    opt = torch.optim.Adam(agent.parameters(), lr=p.learning_rate)
+    stats = ppo.ppo_update(agent, opt, p, _zero_advantage_batch(64, 3, 2), np.random.default_rng(0), demos=demos)
+    with torch.no_grad():
+        l1_after = float((agent.actor(demo_obs) - 0.3).abs().mean())
+    if bc_coef == 0:
+        assert all(torch.equal(before[k], v) for k, v in agent.actor.state_dict().items())
+        assert np.isnan(stats["bc_loss"])
+    else:
+        assert l1_after < 0.5 * l1_before
+        assert stats["bc_loss"] > 0

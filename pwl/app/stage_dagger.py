@@ -1,15 +1,17 @@
 """Stage `dagger` (between `bc` and `ppo`): DAgger rounds with the lattice planner as the expert.
 
 Takes the run's demonstrations (collect) and BC policy (bc), runs `agents.dagger.dagger`, writes
-dagger_policy.pt (the checkpoint later stages start from) and dagger_train.csv (one row per BC
-report, with the round and the on-policy lap rate of its rollouts).
+dagger_policy.pt (the checkpoint later stages start from), dagger_train.csv (one row per BC
+report, with the round and the on-policy lap rate of its rollouts) and dagger_demos.npz (the
+aggregated, expert-labelled data set: the demonstrations a later `ppo` stage with
+`train.ppo.bc_coef > 0` is regularised towards).
 """
 from __future__ import annotations
 
 import json
 import logging
 
-from agents.bc import dataset_meta, load_dataset
+from agents.bc import dataset_meta, load_dataset, save_dataset
 from agents.dagger import DaggerParams, dagger  # noqa: F401  (DaggerParams: the stage registry)
 from agents.policy import CheckpointError, load_policy, save_policy
 from pwl.core import registry
@@ -17,7 +19,7 @@ from pwl.core.results import CsvLog
 
 log = logging.getLogger("pwl")
 
-DAGGER_POLICY, DAGGER_CSV = "dagger_policy.pt", "dagger_train.csv"
+DAGGER_POLICY, DAGGER_CSV, DAGGER_DEMOS = "dagger_policy.pt", "dagger_train.csv", "dagger_demos.npz"
 COLUMNS = ["round", "rollout_lap_rate", "rollout_collision_rate", "rollout_episodes", "dataset", "samples", "loss",
            "val_loss", "eval_return", "eval_lap_rate", "eval_mean_cte_m", "wall_time_s"]
 
@@ -35,8 +37,11 @@ def dagger_stage(exp, ctx) -> None:
     expert = registry.make("agent", params.expert, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0],
                            **params.expert_params)
     with CsvLog(ctx.out_dir / DAGGER_CSV, COLUMNS) as train_log:
-        rows = dagger(actor, data["obs"], data["expert"], env, expert, params, seed=exp.seed + 700_000,
+        rows, obs, labels = dagger(actor, data["obs"], data["expert"], env, expert, params, seed=exp.seed + 700_000,
                       eval_seed=exp.seed + 500_000, log=train_log)
+    demos = ctx.out_dir / DAGGER_DEMOS
+    save_dataset(demos, {"obs": obs, "expert": labels}, {**meta, "dagger_rounds": params.rounds})
+    ctx.dataset = demos
     path = ctx.out_dir / DAGGER_POLICY
     save_policy(path, actor, env.obs_spec, "bc", exp.model_dump(mode="json"), target="expert",
                 dataset_meta=json.dumps(meta))

@@ -48,7 +48,7 @@ class RunContext:
     out_dir: Path
     raceline: Path | None = None  # computed raceline when track.raceline is "optimize"
     checkpoint: Path | None = None  # the latest policy written by a training stage
-    dataset: Path | None = None  # the latest demonstrations written by `collect`
+    dataset: Path | None = None  # the latest demonstrations written by `collect` (or `dagger`)
 
     def make_env(self, exp, **overrides):
         """A fresh env for the experiment's env sections (each stage and worker builds its own)."""
@@ -187,7 +187,17 @@ def ppo_stage(exp, ctx) -> None:
     params = PPOParams(**exp.stage_params("ppo"))
     env_config = exp.env_config(ctx.raceline)
     env_fns = [partial(build_worker_env, env_config) for _ in range(params.num_envs)]
-    ctx.checkpoint = train(exp, ctx, params, env_fns=env_fns)
+    demos = None
+    if params.bc_coef > 0:  # regularised towards the expert's labels of the latest demonstrations
+        if ctx.dataset is None:
+            raise CheckpointError("train.ppo.bc_coef > 0 needs expert demonstrations: run `collect` "
+                                  "(with train.collect.expert) or `dagger` before `ppo`")
+        data, _ = load_dataset(ctx.dataset, expect=dataset_meta(exp, ctx.make_env(exp)))
+        if "expert" not in data:
+            raise CheckpointError(f"train.ppo.bc_coef > 0: {ctx.dataset} has no expert offsets (train.collect.expert)")
+        demos = (data["obs"], data["expert"])
+        log.info(f"ppo: BC term x{params.bc_coef} on {len(demos[0])} expert-labelled observations of {ctx.dataset.name}")
+    ctx.checkpoint = train(exp, ctx, params, env_fns=env_fns, demos=demos)
     log.info(f"ppo: policy -> {ctx.checkpoint}")
 
 
@@ -201,9 +211,10 @@ STAGES = {stage.name: stage for stage in (
           done=lambda exp, out: is_finished(out, exp.stage_params("ppo")["total_steps"])),
     Stage("eval", eval_stage, EvalStageParams, outputs=("episodes.csv",), resumable=False),
 )}
-from pwl.app.stage_dagger import DAGGER_CSV, DAGGER_POLICY, DaggerParams, dagger_stage  # noqa: E402
+from pwl.app.stage_dagger import (DAGGER_CSV, DAGGER_DEMOS, DAGGER_POLICY, DaggerParams,  # noqa: E402
+                                  dagger_stage)
 
-STAGES["dagger"] = Stage("dagger", dagger_stage, DaggerParams, outputs=(DAGGER_POLICY, DAGGER_CSV),
-                         produces={"checkpoint": DAGGER_POLICY})
+STAGES["dagger"] = Stage("dagger", dagger_stage, DaggerParams, outputs=(DAGGER_POLICY, DAGGER_CSV, DAGGER_DEMOS),
+                         produces={"checkpoint": DAGGER_POLICY, "dataset": DAGGER_DEMOS})
 for _stage in STAGES.values():
     register("stage", _stage.name)(_stage)
