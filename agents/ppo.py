@@ -84,6 +84,7 @@ class PPOParams(StrictModel):
     # return says nothing; 0 = plain PPO
     bc_coef: float = pydantic.Field(0.0, ge=0)
     bc_batch: int = pydantic.Field(256, ge=1)  # demonstrations per BC minibatch
+    bc_dataset: Optional[Path] = None  # default: the latest collect/dagger stage's data set of this run
     reward_scale: float = pydantic.Field(0.01, gt=0)  # rewards x this for the losses (returns logged raw)
     bootstrap_on_lap: bool = True  # a completed lap ends the episode like a time limit (agents/rollout.py)
     obs_norm_steps: int = pydantic.Field(4096, ge=0)  # from scratch: steps whose obs set the ObsNorm

@@ -267,6 +267,15 @@ def test_ppo_init_is_checked_before_training(tmp_path, capsys, env_spec):
     assert_refused(capsys, path, expect="agent.init")
 
 
+@pytest.mark.parametrize("ppo, expect", [
+    ({"bc_coef": 1.0}, "needs expert demonstrations"),  # nothing before ppo hands it a data set
+    ({"bc_coef": 1.0, "bc_dataset": "missing.npz"}, "train.ppo.bc_dataset"),
+])
+def test_a_bc_term_without_demonstrations_is_refused_before_training(tmp_path, capsys, ppo, expect):
+    path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo"}, train={"ppo": ppo})
+    assert_refused(capsys, path, expect=expect)
+
+
 # ------------------------------------------------------------------------------------ output folders
 
 def test_a_locked_folder_is_refused_and_left_intact(tmp_path, capsys):

@@ -74,20 +74,32 @@ def check_checkpoints(exp: Experiment, env) -> None:
             _load_policy(exp.agent.init, spec, "agent.init")
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
-        if stage == "bc":
-            dataset = exp.stage_params("bc").get("dataset")
-            if dataset is not None and "dataset" not in produced:
-                from agents.bc import dataset_meta, load_dataset
+        if stage == "bc" and "dataset" not in produced and exp.stage_params("bc").get("dataset") is not None:
+            _load_dataset(Path(exp.stage_params("bc")["dataset"]), exp, env, "train.bc.dataset")
+        if stage == "ppo" and exp.stage_params("ppo").get("bc_coef", 0) > 0:
+            dataset = exp.stage_params("ppo").get("bc_dataset")
+            if dataset is not None:
+                _load_dataset(Path(dataset), exp, env, "train.ppo.bc_dataset")
+            elif "dataset" not in produced:
                 from agents.policy import CheckpointError
 
-                try:
-                    load_dataset(Path(dataset), expect=dataset_meta(exp, env))
-                except (OSError, ValueError, KeyError, EOFError) as e:
-                    if isinstance(e, CheckpointError):
-                        raise CheckpointError(f"train.bc.dataset: {e}") from None
-                    raise CheckpointError(f"train.bc.dataset: {dataset}: not a readable dataset "
-                                          f"({e.__class__.__name__})") from None
+                raise CheckpointError("train.ppo.bc_coef > 0 needs expert demonstrations: run `collect` (with "
+                                      "train.collect.expert) or `dagger` before `ppo`, or set train.ppo.bc_dataset")
         produced |= set(getattr(registry.get("stage", stage), "produces", ()))
+
+
+def _load_dataset(path: Path, exp: Experiment, env, key: str) -> None:
+    from agents.bc import dataset_meta, load_dataset
+    from agents.policy import CheckpointError
+
+    try:
+        data, _ = load_dataset(path, expect=dataset_meta(exp, env))
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        if isinstance(e, CheckpointError):
+            raise CheckpointError(f"{key}: {e}") from None
+        raise CheckpointError(f"{key}: {path}: not a readable dataset ({e.__class__.__name__})") from None
+    if key == "train.ppo.bc_dataset" and "expert" not in data:
+        raise CheckpointError(f"{key}: {path} has no expert offsets (collect it with train.collect.expert)")
 
 
 def _check_ppo_resume(out_dir: Path, spec: dict) -> None:
