@@ -153,6 +153,8 @@ def test_obstacle_yaml_syntax_error_names_the_line(tmp_path, capsys):
 def test_infeasible_random_layout_is_found_before_running(tmp_path, capsys):
     path = experiment(tmp_path, obstacles={"layout": "random", "count": 200, "min_spacing_m": 3.0})
     assert_refused(capsys, path, expect="cannot place 200 obstacles")
+    path = experiment(tmp_path, eval={"obstacles": {"layout": "random", "count": 200, "min_spacing_m": 3.0}})
+    assert_refused(capsys, path, expect="cannot place 200 obstacles")
 
 
 # ----------------------------------------------------------------------------------------- map yamls

@@ -102,6 +102,22 @@ def test_eval_writes_results_and_is_deterministic(tmp_path):
     assert len(steps) == df.steps[0] and steps.frames[0]["modified_path"].shape == (10, 2)
 
 
+def test_eval_obstacles_replace_the_training_layouts_in_every_eval_set(tmp_path):
+    """Train-time obstacles `none`, eval.obstacles 3 random boxes: the eval episodes (main set and an
+    eval.tracks set) have 3 boxes each, and equal the episodes of a run whose obstacles are 3 boxes."""
+    skir = ROOT / "assets" / "tracks" / "skir"
+    track = {"map": str(skir / "skir_map.yaml"), "raceline": str(skir / "skir_raceline.csv")}
+    three = {"layout": "random", "count": 3}
+    ev = {"episodes": 2, "video": False, "progress_bar": False, "tracks": {"again": track}}
+    a = write(tmp_path, {**base(tmp_path), "output": str(tmp_path / "a"), "eval": {**ev, "obstacles": three}}, "a.yaml")
+    b = write(tmp_path, {**base(tmp_path), "output": str(tmp_path / "b"), "obstacles": three, "eval": ev}, "b.yaml")
+    assert main([str(a)]) == 0 and main([str(b)]) == 0
+    for sub in ("", "eval_again"):
+        rows = pd.read_csv(tmp_path / "a" / sub / "episodes.csv")
+        assert (rows.obstacles == "random3").all()
+        assert (tmp_path / "a" / sub / "episodes.csv").read_bytes() == (tmp_path / "b" / sub / "episodes.csv").read_bytes()
+
+
 def test_offline_render_matches_live(tmp_path):
     import cv2
 

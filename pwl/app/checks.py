@@ -60,6 +60,12 @@ def check_env(exp: Experiment, ctx) -> None:
         check_checkpoints(exp, env)
     finally:
         env.close()
+    if exp.eval.obstacles is not None and "eval" in exp.stages:  # its layouts must be drawable as well
+        env = ctx.make_env(exp.for_eval())
+        try:
+            env.reset(seed=exp.eval_seed0)
+        finally:
+            env.close()
 
 
 def check_checkpoints(exp: Experiment, env) -> None:

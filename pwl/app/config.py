@@ -79,6 +79,9 @@ class EvalConfig(StrictModel):
     progress_bar: bool = True
     # More track sets to evaluate on, each into <output>/eval_<name>/ (e.g. unseen generated tracks).
     tracks: dict[str, ExperimentTrack] = {}
+    # The obstacles of the eval episodes (every track set); default: the experiment's `obstacles`
+    # (e.g. train with 6-9 random boxes, evaluate with 2).
+    obstacles: Optional[ObstaclesConfig] = None
 
 
 class Experiment(StrictModel):
@@ -138,6 +141,10 @@ class Experiment(StrictModel):
         """The validated `train.<stage>` section with defaults filled in."""
         return registry.validate_params("stage", stage, self.train.get(stage, {}))
 
+    def for_eval(self) -> "Experiment":
+        """The experiment as stage eval runs it: `eval.obstacles`, if set, replaces `obstacles`."""
+        return self if self.eval.obstacles is None else self.model_copy(update={"obstacles": self.eval.obstacles})
+
     def env_config(self, raceline: Path | None = None) -> PathEnvConfig:
         """The env-facing sections (`raceline` replaces `optimize` once it is computed)."""
         return PathEnvConfig(track=self.track.env_track(raceline), obstacles=self.obstacles, env=self.env,
@@ -146,7 +153,7 @@ class Experiment(StrictModel):
 
 # Keys holding paths, resolved against the YAML's folder.
 PATH_KEYS = [("track", "map"), ("track", "raceline"), ("track", "centerline"), ("obstacles", "file"),
-             ("agent", "checkpoint"), ("agent", "init"), ("output",)]
+             ("agent", "checkpoint"), ("agent", "init"), ("output",), ("eval", "obstacles", "file")]
 
 
 def apply_override(data: dict, assignment: str) -> None:
@@ -301,7 +308,8 @@ def validate(data: dict, source: str = "config") -> Experiment:
 def _check_files(exp: Experiment, source: str) -> None:
     produced = set()  # stages that write a checkpoint earlier in this run
     checks = [("track.map", exp.track.map), ("track.centerline", exp.track.centerline),
-              ("obstacles.file", exp.obstacles.file)]
+              ("obstacles.file", exp.obstacles.file),
+              ("eval.obstacles.file", exp.eval.obstacles.file if exp.eval.obstacles is not None else None)]
     if exp.track.raceline != "optimize":
         checks.append(("track.raceline", exp.track.raceline))
     elif exp.track.centerline is None and exp.track.map is None:
@@ -318,5 +326,7 @@ def _check_files(exp: Experiment, source: str) -> None:
     for key, p in checks:
         if p is not None and not Path(p).is_file():
             raise ConfigError(f"{source}: {key}: file not found: {p}")
-    if exp.obstacles.layout not in ("none", "random") and exp.obstacles.file is None and exp.track.map is None:
-        raise ConfigError(f"{source}: obstacles.layout {exp.obstacles.layout!r} needs obstacles.file")
+    for key, obstacles in (("obstacles", exp.obstacles), ("eval.obstacles", exp.eval.obstacles)):
+        if obstacles is not None and obstacles.layout not in ("none", "random") and obstacles.file is None \
+                and exp.track.map is None:
+            raise ConfigError(f"{source}: {key}.layout {obstacles.layout!r} needs {key}.file")

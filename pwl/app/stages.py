@@ -115,6 +115,7 @@ class EvalStageParams(StrictModel):
 def eval_stage(exp, ctx: RunContext) -> None:
     from pwl.app.evaluate import build_agent, evaluate
 
+    exp = exp.for_eval()
     env = ctx.make_env(exp)
     agent = build_agent(exp, env, ctx.checkpoint)
     rows = evaluate(exp, env, agent, ctx.out_dir)
