@@ -65,12 +65,42 @@ def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "syn
     if vector == "auto":
         vector = "batched" if len(env_fns) > 1 and cores > 1.0 else "sync"
     if vector == "async":
-        return gym.vector.AsyncVectorEnv(list(env_fns), shared_memory=True, context="spawn")
+        return AsyncVectorEnv(list(env_fns), shared_memory=True, context="spawn")
     if vector == "batched":
         if workers is None:
             workers = max(2, int(cores))
         return BatchedVectorEnv(env_fns, workers=min(workers, len(env_fns)))
-    return gym.vector.SyncVectorEnv(list(env_fns))
+    return SyncVectorEnv(list(env_fns))
+
+
+class RaggedInfos:
+    """gymnasium's `_add_info`, except that an info array whose shape differs between envs (the
+    obstacles of a 2-box and a 4-box episode) turns its key into an object array of per-env arrays
+    instead of failing to broadcast (gymnasium 1.x sizes a key's batch from the first env's value)."""
+
+    def _add_info(self, vector_infos: dict[str, Any], env_info: dict[str, Any], env_num: int) -> dict[str, Any]:
+        for key, value in env_info.items():
+            have = vector_infos.get(key)
+            if (isinstance(value, np.ndarray) and isinstance(have, np.ndarray) and have.dtype != object
+                    and have.shape[1:] != value.shape):
+                vector_infos[key] = _object_rows(have, vector_infos.get(f"_{key}"))
+        return super()._add_info(vector_infos, env_info, env_num)
+
+
+class SyncVectorEnv(RaggedInfos, gym.vector.SyncVectorEnv):
+    """gymnasium's SyncVectorEnv with `RaggedInfos`."""
+
+
+class AsyncVectorEnv(RaggedInfos, gym.vector.AsyncVectorEnv):
+    """gymnasium's AsyncVectorEnv with `RaggedInfos` (infos are batched in the parent)."""
+
+
+def _object_rows(batch: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """(n,) object array of the rows of `batch` (None where `mask` says the env had no value)."""
+    out = np.full(len(batch), None, dtype=object)
+    for i in range(len(batch)) if mask is None else np.flatnonzero(mask):
+        out[i] = batch[i]
+    return out
 
 
 def merge_infos(parts: list[dict], sizes: list[int]) -> dict:
@@ -83,14 +113,18 @@ def merge_infos(parts: list[dict], sizes: list[int]) -> dict:
         if isinstance(first, dict):
             out[key] = merge_infos([part.get(key, {}) for part in parts], sizes)
             continue
-        first = np.asarray(first)
-        if first.dtype == object:
-            full = np.full((n, *first.shape[1:]), None, dtype=object)
+        arrays = [np.asarray(part[key]) for part in parts if key in part]
+        if any(a.dtype == object or a.shape[1:] != arrays[0].shape[1:] for a in arrays):
+            full = np.full(n, None, dtype=object)  # ragged (per-env shapes differ): one object per env
+            for part, lo, hi in zip(parts, starts[:-1], starts[1:]):
+                if key in part:
+                    rows = _object_rows(np.asarray(part[key]), part.get(f"_{key}"))
+                    full[lo:hi] = rows
         else:
-            full = np.zeros((n, *first.shape[1:]), dtype=first.dtype)
-        for part, lo, hi in zip(parts, starts[:-1], starts[1:]):
-            if key in part:
-                full[lo:hi] = part[key]
+            full = np.zeros((n, *arrays[0].shape[1:]), dtype=np.result_type(*arrays))
+            for part, lo, hi in zip(parts, starts[:-1], starts[1:]):
+                if key in part:
+                    full[lo:hi] = part[key]
         out[key] = full
     return out
 
@@ -111,7 +145,7 @@ def _worker(payload: bytes, lo: int, hi: int, pipe, parent_pipe, bufs: dict) -> 
     envs = None
     try:
         env_fns = cloudpickle.loads(payload) if cloudpickle is not None else payload
-        envs = gym.vector.SyncVectorEnv(env_fns[lo:hi])
+        envs = SyncVectorEnv(env_fns[lo:hi])
         obs, act = (_view(*bufs[k])[lo:hi] for k in ("obs", "act"))
         rew, term, trunc = (_view(*bufs[k])[lo:hi] for k in ("rew", "term", "trunc"))
         while True:

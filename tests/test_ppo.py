@@ -400,7 +400,7 @@ class CtrlCEnv(ReachEnv):
 
 
 def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path):
-    exp = toy_exp(tmp_path, total_steps=10_000)
+    exp = toy_exp(tmp_path, total_steps=10_000, vector="sync")  # the env signals its own process: the trainer's
     with pytest.raises(KeyboardInterrupt):
         ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=[CtrlCEnv] + toy_fns(3))
     log = rows(tmp_path / "train.csv")
