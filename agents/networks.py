@@ -67,6 +67,35 @@ class Actor(nn.Module):
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
 
 
+class NumpyActor:
+    """A frozen copy of an Actor's mean for one observation at a time, in numpy float32.
+
+    Planning is one observation per step, where torch's per-operator dispatch costs more than the
+    arithmetic: this forward pass (the same affine maps and tanh, float32) is ~3x cheaper per call
+    and agrees with the torch actor to float32 rounding (tests/test_bc.py). Rebuild it after the
+    weights change."""
+
+    def __init__(self, actor: Actor):
+        linears = [m for m in actor.net if isinstance(m, nn.Linear)]
+        if len(linears) != actor.layers + 1 or not all(isinstance(m, (nn.Linear, nn.Tanh)) for m in actor.net):
+            raise TypeError("NumpyActor expects the tanh MLP of agents.networks.mlp")
+        with torch.no_grad():
+            self.mean = actor.norm.mean.numpy().astype(np.float32)
+            self.std = actor.norm.std.numpy().astype(np.float32)
+            self.layers = [(m.weight.numpy().T.astype(np.float32), m.bias.numpy().astype(np.float32))
+                           for m in linears]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = (np.asarray(obs, dtype=np.float32) - self.mean) / self.std
+        last = len(self.layers) - 1
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w
+            x += b
+            if i < last:
+                np.tanh(x, out=x)
+        return x
+
+
 class Critic(nn.Module):
     """Observation -> state value; normalises with the actor's statistics."""
 

@@ -13,7 +13,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from agents.networks import Actor
+from agents.networks import Actor, NumpyActor
 from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
 from pwl.core.results import atomic_write_bytes
@@ -112,18 +112,18 @@ class PolicyAgent(Agent):
         if self.params.checkpoint is None:
             raise CheckpointError(f"agent {self.name!r} needs agent.checkpoint (a policy.pt)")
         self.actor, self.blob = load_policy(self.params.checkpoint, obs_spec)
+        self.forward = NumpyActor(self.actor)  # one observation per step: numpy is cheaper than torch
         self.generator = torch.Generator().manual_seed(seed)
 
     name = "policy"
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-        mean = self.actor(x)[0]
+        mean = self.forward(obs)
         if not deterministic:
             std = self.actor.log_std.exp()
-            mean = mean + std * torch.randn(mean.shape, generator=self.generator)
-        return mean.numpy().astype(np.float64)
+            mean = (torch.from_numpy(mean) + std * torch.randn(mean.shape, generator=self.generator)).numpy()
+        return mean.astype(np.float64)
 
 
 @register("agent", "bc")

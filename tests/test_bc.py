@@ -5,7 +5,7 @@ import torch
 
 from agents.bc import BCParams, CollectParams, closed_loop_eval, collect, expert_path_labels, load_dataset, \
     save_dataset, train_bc
-from agents.networks import Actor
+from agents.networks import Actor, NumpyActor
 from agents.policy import CheckpointError, load_policy, save_policy
 from envs.path_env import PathPlanningEnv
 from pwl.app.config import validate
@@ -63,6 +63,21 @@ def test_checkpoint_round_trip_and_obs_spec_mismatch(tmp_path):
         load_policy(tmp_path / "p.pt", other.obs_spec)
     with pytest.raises(CheckpointError, match="not found"):
         load_policy(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("layers, hidden", [(4, 256), (2, 32)])
+def test_numpy_forward_equals_the_torch_actor(layers, hidden):
+    """The per-step numpy forward pass (what PolicyAgent.act runs) is the torch actor's function:
+    equal to float32 rounding on random observations, with a non-trivial ObsNorm and output layer."""
+    torch.manual_seed(0)
+    actor = Actor(130, 10, hidden=hidden, layers=layers, out_std=1.0)
+    actor.norm.set(np.linspace(-1, 3, 130), np.linspace(0.2, 2.0, 130))
+    fast = NumpyActor(actor)
+    obs = np.random.default_rng(0).normal(1.0, 2.0, (50, 130)).astype(np.float32)
+    with torch.no_grad():
+        want = actor(torch.as_tensor(obs)).numpy()
+    got = np.stack([fast(o) for o in obs])
+    assert got.dtype == np.float32 and np.abs(got - want).max() < 1e-5 * max(1.0, np.abs(want).max())
 
 
 def test_small_bc_run_beats_untrained_policy():

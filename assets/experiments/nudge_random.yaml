@@ -35,7 +35,7 @@ train:
     eval_every: 500000
     eval_episodes: 4
   dagger:
-    rounds: 3
+    rounds: 6
     steps: 15000
     samples: 1000000
   ppo:  # fine-tuning a good policy: small steps (with lr 3e-4 the first actor update collapsed it, docs/nudging.md)
@@ -48,6 +48,7 @@ train:
     target_kl: 0.05
     log_std_init: -2.3
     critic_warmup: 8
+    bc_coef: 1.0  # + L1 to the lattice's labels of the DAgger data set (plain PPO made the policy worse, docs/nudging.md)
 eval:
   episodes: 50
   video: true

@@ -20,7 +20,7 @@ agent:
   name: ppo
 train:
   ppo:  # ppo.md's recipe from scratch (CleanRL's learning rate, 0.2 m of exploration noise)
-    total_steps: 500000
+    total_steps: 300000  # the fine-tune's PPO budget (nudge_random.yaml)
     num_envs: 8
     num_steps: 256
     num_minibatches: 4

@@ -1,7 +1,8 @@
-"""`python -m pwl.app.nudging_table [--episodes N] [--out DIR]`: the nudging comparison of docs/nudging.md.
+"""`python -m pwl.app.nudging_table [--episodes N] [--out DIR] [--run DIR] [--scratch DIR]`: the nudging comparison of docs/nudging.md.
 
-Every agent (zero offsets, lattice, the BC / BC+DAgger / BC->PPO policies of results/nudge_random,
-PPO from scratch of results/nudge_random_scratch) is evaluated on the same layouts and the same
+Every agent (zero offsets, lattice, the BC / BC+DAgger / BC->PPO policies of the nudge_random run
+`--run` (default results/nudge_random), PPO from scratch of `--scratch` (results/nudge_random_scratch))
+is evaluated on the same layouts and the same
 eval seeds (1,000,000 + k): random layouts of 2, 3 and 4 boxes on skir, the paper's fixed 2/3/4
 layouts (assets/tracks/skir/obstacles.yaml, never trained on) and 3/4 random boxes on the held-out
 track. Each cell is one `eval` stage of assets/experiments/lattice_random.yaml with overrides;
@@ -24,13 +25,13 @@ ROOT = Path(__file__).resolve().parents[2]
 BASE = ROOT / "assets" / "experiments" / "lattice_random.yaml"
 HELDOUT = ROOT / "assets" / "tracks" / "heldout"
 
-AGENTS = {  # label -> (agent name, checkpoint or None)
+AGENTS = {  # label -> (agent name, (run folder argument, checkpoint file) or None)
     "zero offsets": ("zero", None),
     "lattice": ("lattice", None),
-    "BC (lattice labels)": ("bc", "results/nudge_random/bc_policy.pt"),
-    "BC + DAgger": ("bc", "results/nudge_random/dagger_policy.pt"),
-    "BC + DAgger -> PPO": ("ppo", "results/nudge_random/policy.pt"),
-    "PPO from scratch": ("ppo", "results/nudge_random_scratch/policy.pt"),
+    "BC (lattice labels)": ("bc", ("run", "bc_policy.pt")),
+    "BC + DAgger": ("bc", ("run", "dagger_policy.pt")),
+    "BC + DAgger -> PPO": ("ppo", ("run", "policy.pt")),
+    "PPO from scratch": ("ppo", ("scratch", "policy.pt")),
 }
 LAYOUTS = {  # label -> overrides
     "random 2": ["obstacles.count=2"],
@@ -46,11 +47,11 @@ LAYOUTS = {  # label -> overrides
 }
 
 
-def run_cell(agent: str, ckpt: str | None, overrides: list[str], episodes: int, out: Path) -> pd.DataFrame:
+def run_cell(agent: str, ckpt: Path | None, overrides: list[str], episodes: int, out: Path) -> pd.DataFrame:
     sets = [f"agent.name={agent}", f"eval.episodes={episodes}", "eval.video=false", "eval.progress_bar=false",
             f"output={out}"] + overrides
     if ckpt is not None:
-        sets.append(f"agent.checkpoint={ROOT / ckpt}")
+        sets.append(f"agent.checkpoint={ckpt.resolve()}")
     exp = load_experiment(BASE, sets)
     out.mkdir(parents=True, exist_ok=True)
     eval_stage(exp, RunContext(out_dir=out))
@@ -73,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "nudging_table")
     parser.add_argument("--agents", nargs="*", default=list(AGENTS))
     parser.add_argument("--layouts", nargs="*", default=list(LAYOUTS))
+    parser.add_argument("--run", type=Path, default=ROOT / "results" / "nudge_random")
+    parser.add_argument("--scratch", type=Path, default=ROOT / "results" / "nudge_random_scratch")
     args = parser.parse_args(argv)
     logging.getLogger("pwl").setLevel(logging.WARNING)
     free = {}
@@ -85,8 +88,9 @@ def main(argv: list[str] | None = None) -> int:
             df = run_cell("zero", None, ov, 5, args.out / f"free_{track}")
             free[track] = float(df.lap_time_s.mean())
         for label in args.agents:
-            agent, ckpt = AGENTS[label]
-            if ckpt is not None and not (ROOT / ckpt).is_file():
+            agent, source = AGENTS[label]
+            ckpt = None if source is None else getattr(args, source[0]) / source[1]
+            if ckpt is not None and not ckpt.is_file():
                 continue
             name = f"{label}_{layout}".replace(" ", "_").replace(">", "").replace("(", "").replace(")", "")
             df = run_cell(agent, ckpt, overrides, args.episodes, args.out / name)
