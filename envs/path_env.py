@@ -213,6 +213,7 @@ class PathPlanningEnv(gym.Env):
         survived, collided = 0, False
         trajectory = self.trajectory = [] if self.record_trajectory else None
         poses = [] if self.record_frames else None  # substep poses, for smooth videos
+        visited = [] if have_obstacles else None  # surviving substep poses, for the clearance stat
         for k in range(self.substeps):
             steer, speed = controller.control(model.state)
             if k == 0 and self.record_frames:
@@ -227,9 +228,10 @@ class PathPlanningEnv(gym.Env):
                 collided = True
                 break
             survived += 1
-            if have_obstacles:
-                lowest = self._stats["min_clearance"]
-                self._stats["min_clearance"] = min(lowest, world.obstacle_clearance(below=lowest))
+            if visited is not None:
+                visited.append((model.x, model.y, model.theta))
+        if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
+            self._stats["min_clearance"] = world.min_clearance_along(visited, self._stats["min_clearance"])
         if poses is not None:
             self._frame["substeps"] = np.array(poses, dtype=float).reshape(-1, 4)  # x, y, theta, v after each
         if collided and have_obstacles:

@@ -51,29 +51,55 @@ class Lidar:
         self.offset = float(offset)  # mounting point, metres ahead of the rear axle
         self.angles = (np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1))
         self._angles = [float(a) for a in self.angles]
-        self._info = _ffi.new("cpSegmentQueryInfo *") if _cp is not None else None
+        if _cp is not None:
+            # Every beam's query arguments live in C memory allocated once: the end points are written
+            # by numpy in one go (a view of the cpVect array), the hits land in one cpSegmentQueryInfo
+            # each, read back as a strided numpy view of their alphas. The per-beam Python work is then
+            # the C call alone (no tuple -> struct conversions, no result objects).
+            n = self.beams
+            self._ends = _ffi.new(f"cpVect[{n}]")
+            self._ends_xy = np.frombuffer(_ffi.buffer(self._ends), dtype=np.float64).reshape(n, 2)
+            self._infos = _ffi.new(f"cpSegmentQueryInfo[{n}]")
+            size, at = _ffi.sizeof("cpSegmentQueryInfo"), _ffi.offsetof("cpSegmentQueryInfo", "alpha")
+            self._alphas = np.ndarray((n,), np.float64, np.frombuffer(_ffi.buffer(self._infos), np.uint8),
+                                      offset=at, strides=(size,))
+            self._calls = [(self._ends[i], self._infos + i) for i in range(n)]
+            self._origin = _ffi.new("cpVect *")
+            self._filter = _ffi.new("cpShapeFilter *", {"group": LIDAR_FILTER.group,
+                                                         "categories": LIDAR_FILTER.categories,
+                                                         "mask": LIDAR_FILTER.mask})[0]
 
     def scan(self, x: float, y: float, theta: float) -> np.ndarray:
         """Ranges (beams,) in metres, `max_range` where nothing is hit."""
         ox, oy = x + self.offset * math.cos(theta), y + self.offset * math.sin(theta)
         r = self.max_range
+        if _cp is not None:
+            # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus the
+            # wrapper's per-call conversions and result objects. It writes alpha = 1 when nothing is hit.
+            # End points ox + r cos(theta + a), oy + r sin(theta + a): the same float operations as one
+            # beam at a time (numpy's float64 cos/sin agree with math's here; tests/test_world_fast.py).
+            ends, phi = self._ends_xy, self.angles + theta
+            ex, ey = ends[:, 0], ends[:, 1]
+            np.cos(phi, out=ex)
+            np.sin(phi, out=ey)
+            ex *= r
+            ex += ox
+            ey *= r
+            ey += oy
+            o = self._origin
+            o.x, o.y = ox, oy
+            query, space, origin, filt = _cp.cpSpaceSegmentQueryFirst, self.space._space, o[0], self._filter
+            for end, info in self._calls:
+                query(space, origin, end, 0.0, filt, info)
+            return self._alphas * r
         origin = (ox, oy)
         out = []
         append = out.append
-        if _cp is not None:
-            # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus
-            # the wrapper's per-call result objects (2/3 of the cost). alpha = 1 when nothing is hit.
-            query, space, info = _cp.cpSpaceSegmentQueryFirst, self.space._space, self._info
-            for a in self._angles:
-                phi = theta + a
-                query(space, origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER, info)
-                append(info.alpha * r)
-        else:
-            query = self.space.segment_query_first
-            for a in self._angles:
-                phi = theta + a
-                hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
-                append(r if hit is None else hit.alpha * r)
+        query = self.space.segment_query_first
+        for a in self._angles:
+            phi = theta + a
+            hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
+            append(r if hit is None else hit.alpha * r)
         return np.array(out)
 
     def points(self, ranges: np.ndarray) -> np.ndarray:
@@ -119,11 +145,14 @@ class World:
         self.obstacle_shapes: list[pymunk.Poly] = []
         self.obstacles = np.zeros((0, 2))
         self._obstacle_xy: list[tuple[float, float]] = []
-        self.obstacle_size = (0.35, 0.35)
 
         # The body frame is the rear axle: the box spans [-rear_overhang, length - rear_overhang].
         p = vehicle
         self._front, self._rear, self._half_w = p.length - p.rear_overhang, p.rear_overhang, p.width / 2
+        self._half_len = 0.5 * (self._front + self._rear)  # about the body centre, `_mid` ahead of the axle
+        self._mid = self._half_len - self._rear
+        self._car_radius = math.hypot(self._half_len, self._half_w)
+        self._set_box_size((0.35, 0.35))
         self.car_body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         verts = box_corners(0.0, 0.0, 0.0, self._front, self._rear, self._half_w)
         self.car_shape = pymunk.Poly(self.car_body, [tuple(v) for v in verts])
@@ -158,8 +187,8 @@ class World:
                 removed.clear()
         self.obstacles = centres
         self._obstacle_xy = [tuple(map(float, c)) for c in self.obstacles]
-        self.obstacle_size = (float(size[0]), float(size[1]))
-        hx, hy = self.obstacle_size[0] / 2, self.obstacle_size[1] / 2
+        self._set_box_size(size)
+        hx, hy = self._box_half
         self.obstacle_shapes = []
         for cx, cy in self.obstacles:
             box = pymunk.Poly(self.space.static_body,
@@ -168,6 +197,13 @@ class World:
             self.obstacle_shapes.append(box)
         if self.obstacle_shapes:
             self.space.add(*self.obstacle_shapes)
+
+    def _set_box_size(self, size) -> None:
+        self.obstacle_size = (float(size[0]), float(size[1]))
+        self._box_half = (0.5 * self.obstacle_size[0], 0.5 * self.obstacle_size[1])
+        self._box_radius = math.hypot(*self._box_half)
+        # min_clearance_along's gate about the rear axle (1e-9: rounding of the distances compared)
+        self._gate_pad = abs(self._mid) + self._car_radius + self._box_radius + 1e-9
 
     def obstacle_corners(self) -> np.ndarray:
         """Corners (k, 4, 2) of the obstacle boxes."""
@@ -209,31 +245,65 @@ class World:
 
         Exact for two boxes that do not overlap (0 if they touch or overlap): the distance of two
         convex polygons is attained at a vertex of one of them, and the distance of a point to a
-        box is closed-form in the box's frame. Plain floats, every substep: a box whose bounding
-        circle stays farther than min(`near`, `below`) from the car's is skipped, so a caller that
-        keeps a running minimum passes it as `below` and pays only for boxes that could lower it.
+        box is closed-form in the box's frame. Plain floats: a box whose bounding circle stays
+        farther than min(`near`, `below`) from the car's is skipped, so a caller that keeps a
+        running minimum passes it as `below` and pays only for boxes that could lower it.
         """
         x, y, th = self._pose
+        return self._clearance_at(x, y, th, near, below)
+
+    def min_clearance_along(self, poses, lowest: float, near: float = 1.5) -> float:
+        """`lowest` lowered by `obstacle_clearance(near, below=running minimum)` at each (x, y, theta)
+        of `poses` in order: bit for bit what calling it after every substep gives.
+
+        A pose whose rear axle is farther than near + `_gate_pad` from every box centre is not
+        visited: its body centre is then farther than near + both bounding radii from every box
+        (the centre is |a - rear| from the axle), where obstacle_clearance skips every box and
+        returns inf. Collisions never depend on this (pymunk shape queries, `car_touches`)."""
+        boxes = self._obstacle_xy
+        if not boxes:
+            return lowest
+        gate = near + self._gate_pad
+        gate2 = gate * gate
+        visit = self._clearance_at
+        for x, y, th in poses:
+            for ox, oy in boxes:
+                dx, dy = ox - x, oy - y
+                if dx * dx + dy * dy <= gate2:
+                    lowest = min(lowest, visit(x, y, th, near, lowest))
+                    break
+        return lowest
+
+    def _clearance_at(self, x: float, y: float, th: float, near: float, below: float) -> float:
+        """obstacle_clearance with the car at (x, y, th). The smallest squared distance is kept and
+        its root taken once (sqrt is monotone and correctly rounded: the same float as the least root)."""
         c, s = math.cos(th), math.sin(th)
-        a = 0.5 * (self._front + self._rear)  # half length, about the body centre
-        b = self._half_w
-        mx, my = x + c * (a - self._rear), y + s * (a - self._rear)  # body centre
-        hx, hy = 0.5 * self.obstacle_size[0], 0.5 * self.obstacle_size[1]
-        reach = min(near, below) + math.hypot(a, b) + math.hypot(hx, hy)
+        a, b, mid = self._half_len, self._half_w, self._mid
+        mx, my = x + c * mid, y + s * mid  # body centre
+        hx, hy = self._box_half
+        reach = min(near, below) + self._car_radius + self._box_radius
+        reach2 = reach * reach
         corners = None
         best = math.inf
         for ox, oy in self._obstacle_xy:
             dx, dy = ox - mx, oy - my
-            if dx * dx + dy * dy > reach * reach:
+            if dx * dx + dy * dy > reach2:
                 continue
             if corners is None:
                 corners = [(mx + c * u - s * v, my + s * u + c * v) for u, v in ((a, b), (-a, b), (-a, -b), (a, -b))]
             for px, py in corners:  # car corners to the axis-aligned box
-                ex, ey = max(abs(px - ox) - hx, 0.0), max(abs(py - oy) - hy, 0.0)
-                best = min(best, math.sqrt(ex * ex + ey * ey))
+                ex, ey = abs(px - ox) - hx, abs(py - oy) - hy
+                ex = ex if ex > 0.0 else 0.0
+                ey = ey if ey > 0.0 else 0.0
+                d2 = ex * ex + ey * ey
+                if d2 < best:
+                    best = d2
             for u, v in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)):  # box corners to the car, in its frame
                 px, py = dx + u, dy + v
-                lx, ly = abs(c * px + s * py) - a, abs(-s * px + c * py) - b
-                ex, ey = max(lx, 0.0), max(ly, 0.0)
-                best = min(best, math.sqrt(ex * ex + ey * ey))
-        return best
+                ex, ey = abs(c * px + s * py) - a, abs(-s * px + c * py) - b
+                ex = ex if ex > 0.0 else 0.0
+                ey = ey if ey > 0.0 else 0.0
+                d2 = ex * ex + ey * ey
+                if d2 < best:
+                    best = d2
+        return math.sqrt(best)

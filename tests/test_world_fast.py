@@ -1,0 +1,102 @@
+"""The fast paths of envs/world.py equal their plain definitions: the lidar against one public pymunk
+query per beam, the substep clearance gate against the running minimum computed at every pose."""
+import math
+
+import numpy as np
+import pymunk
+import pytest
+
+from envs.path_env import PathPlanningEnv
+from envs.world import LIDAR_FILTER, World
+
+
+def _room_with_pillars():
+    """A 10 m square room and a zig-zag wall inside: beams hit walls at every angle and range."""
+    room = np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
+    inner = np.array([[-2.0, 1.0], [0.0, 2.5], [2.0, 1.0], [0.5, 1.5]])
+    return [room, inner]
+
+
+def _public_scan(world: World, x: float, y: float, theta: float) -> np.ndarray:
+    """One Space.segment_query_first per beam (pymunk's public API, the definition of a range)."""
+    lid = world.lidar
+    ox, oy = x + lid.offset * math.cos(theta), y + lid.offset * math.sin(theta)
+    r, out = lid.max_range, []
+    for a in lid.angles:
+        end = (ox + r * math.cos(theta + a), oy + r * math.sin(theta + a))
+        hit = world.space.segment_query_first((ox, oy), end, 0.0, LIDAR_FILTER)
+        out.append(r if hit is None else hit.alpha * r)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("beams,offset,max_range", [(108, 0.0, 30.0), (37, 0.27, 6.0), (1, 0.1, 30.0)])
+def test_lidar_equals_one_public_query_per_beam(beams, offset, max_range):
+    rng = np.random.default_rng(beams)
+    w = World(_room_with_pillars(), lidar_beams=beams, lidar_offset=offset, lidar_range=max_range)
+    w.set_obstacles(rng.uniform(-4, 4, size=(4, 2)))
+    hits = 0
+    for _ in range(200):
+        x, y, th = *rng.uniform(-4.5, 4.5, size=2), rng.uniform(-math.pi, math.pi)
+        w.set_car_pose(x, y, th)
+        got, ref = w.lidar.scan(x, y, th), _public_scan(w, x, y, th)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+        hits += int(np.sum(ref < max_range))
+    assert hits > 0
+    first = w.lidar.scan(0.0, 0.0, 0.0)
+    kept = first.copy()
+    w.lidar.scan(1.0, 1.0, 1.0)
+    np.testing.assert_array_equal(first, kept)  # each scan is a new array, not a view of the buffers
+
+
+def _running_min(world: World, poses, lowest: float) -> float:
+    """The definition: obstacle_clearance after every pose, passing the running minimum as `below`."""
+    for x, y, th in poses:
+        world.set_car_pose(x, y, th)
+        lowest = min(lowest, world.obstacle_clearance(below=lowest))
+    return lowest
+
+
+def test_gated_clearance_equals_the_running_minimum_bit_for_bit_and_never_misses_a_contact():
+    rng = np.random.default_rng(0)
+    world = World([])
+    boxes = rng.uniform(-3, 3, size=(4, 2))
+    world.set_obstacles(boxes, (0.35, 0.5))
+    contacts = visited = 0
+    for trial in range(600):
+        start = boxes[trial % 4] + rng.uniform(-3.5, 3.5, size=2)
+        heading = rng.uniform(-math.pi, math.pi)
+        steps = rng.normal(0.0, 0.12, size=(10, 3)).cumsum(0)  # a wandering substep sequence
+        poses = [(start[0] + dx, start[1] + dy, heading + 3 * dth) for dx, dy, dth in steps]
+        lowest = [math.inf, 0.4, 2.0][trial % 3]
+        got = world.min_clearance_along(poses, lowest)
+        assert got == _running_min(world, poses, lowest)  # exact, not approximately
+        exact = min(world._clearance_at(x, y, th, math.inf, math.inf) for x, y, th in poses)  # no gate
+        if exact <= 1.5:
+            assert got == min(lowest, exact)
+            visited += 1
+        touching = False
+        for x, y, th in poses:
+            world.set_car_pose(x, y, th)
+            touching |= world.car_touches()
+        if touching:  # a box overlapping the footprint (pymunk's shape query) gives clearance 0
+            assert got == 0.0
+            contacts += 1
+    assert contacts > 20 and visited > 200
+
+
+def test_env_min_clearance_is_the_minimum_over_its_substep_poses():
+    env = PathPlanningEnv({"obstacles": {"layout": "4obs"}, "env": {"predict_time": 2.0}})
+    env.record_frames = True  # substep poses (x, y, theta, v) of every step
+    env.reset(seed=3)
+    env.action_space.seed(3)
+    world = World([], env.vehicle)
+    world.set_obstacles(env.world.obstacles, env.world.obstacle_size)
+    exact = world._clearance_at(env.model.x, env.model.y, env.model.theta, math.inf, math.inf)
+    for _ in range(400):
+        _, _, term, trunc, _ = env.step(env.action_space.sample() * 0.3)
+        for x, y, th, _ in env.frame_data()["substeps"]:
+            exact = min(exact, world._clearance_at(x, y, th, math.inf, math.inf))
+        if term or trunc:
+            break
+    stat = env.episode_stats(False, False)["min_clearance_m"]
+    assert exact <= 1.5 and stat == pytest.approx(exact, abs=1e-12)
