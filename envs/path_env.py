@@ -55,6 +55,7 @@ class PathPlanningEnv(gym.Env):
         self.controller = self._make_controller()
         self._own_controller = self.controller  # wrappers (e.g. BC's noisy expert) may replace self.controller
         self._track_index = -1
+        self._built: dict[int, tuple[ReferencePath, World]] = {}  # per pool track, see _use_track
         self._use_track(0)
         self.model = BicycleModel(self.vehicle, cfg.dt)
         self.substeps = cfg.substeps
@@ -85,15 +86,18 @@ class PathPlanningEnv(gym.Env):
         return registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **params)
 
     def _use_track(self, index: int) -> None:
-        """Make pool track `index` current: reference path, pymunk world (rebuilt), time limit."""
+        """Make pool track `index` current: reference path, pymunk world (built once per track and
+        kept, like `_checkers`: reset sets its obstacles and car pose), time limit."""
         if index == self._track_index:
             return
         cfg = self.cfg.env
         self._track_index = index
         self.track = self.tracks[index]
-        self.ref = ReferencePath(self.track.waypoints)
-        self.world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
-                           cfg.lidar_range, cfg.lidar_offset, occupancy=self.track.occupancy)
+        if index not in self._built:
+            world = World(self.track.walls, self.vehicle, cfg.lidar_beams, math.radians(cfg.lidar_fov_deg),
+                          cfg.lidar_range, cfg.lidar_offset, occupancy=self.track.occupancy)
+            self._built[index] = (ReferencePath(self.track.waypoints), world)
+        self.ref, self.world = self._built[index]
         # The time limit follows the speed actually driven (the controller's, see _make_controller).
         reference = cfg.speed if cfg.speed is not None else float(np.mean(self.track.waypoints[:, 2]))
         self.drive_speed = self._own_controller.cruise_speed(reference)
@@ -254,15 +258,17 @@ class PathPlanningEnv(gym.Env):
         st["cte_sum"] += abs(lateral)
         st["cte_max"] = max(st["cte_max"], abs(lateral))
         st["cte_n"] += 1
-        st["abs_offset_sum"] += float(np.mean(np.abs(o)))
+        l1 = float(np.abs(o).sum())  # np.mean is this sum / n, bit for bit
+        st["abs_offset_sum"] += l1 / len(o)
         d2 = np.abs(o[2:] - 2.0 * o[1:-1] + o[:-2])  # zig-zag of the plan along the horizon
-        st["offset_d2_sum"] += float(d2.mean()) if len(d2) else 0.0
+        d2_sum = float(d2.sum())
+        st["offset_d2_sum"] += d2_sum / len(d2) if len(d2) else 0.0
 
         terms = {
             "survival": rew.survival * survived * cfg.dt,
-            "offset_l2": -rew.offset_l2 * float(np.sqrt(o @ o)),
-            "offset_l1": -rew.offset_l1 * float(np.abs(o).sum()),
-            "smoothness": -rew.smoothness * float(d2.sum()),
+            "offset_l2": -rew.offset_l2 * math.sqrt(o @ o),
+            "offset_l1": -rew.offset_l1 * l1,
+            "smoothness": -rew.smoothness * d2_sum,
             "collision": -rew.collision if collided else 0.0,
             "progress": rew.progress * ds,
         }

@@ -160,6 +160,9 @@ class World:
         self.space.add(self.car_body, self.car_shape)
         self._pose = (0.0, 0.0, 0.0)
         self._cbody = self.car_body._body
+        if _cp is not None:
+            self._cspace, self._ccar, self._touching = self.space._space, self.car_shape._shape, []
+            self._touch_handle = _ffi.new_handle((self.space, self._touching))
         self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
 
     # ---------------------------------------------------------------- obstacles
@@ -234,7 +237,14 @@ class World:
 
         The env calls this every substep and `car_in_solid` once per planning step: a moving car
         cannot get inside a wall without crossing its outline first (it moves < 0.2 m a substep)."""
-        return bool(self.space.shape_query(self.car_shape))
+        if _cp is not None:  # Space.shape_query's own C call with one handle made once (its callback
+            # appends the overlaps to self._touching: sensors count too, as in shape_query)
+            _cp.cpSpaceShapeQuery(self._cspace, self._ccar, _cp.ext_cpSpaceShapeQueryFunc, self._touch_handle)
+            if self._touching:
+                self._touching.clear()
+                return True
+            return False
+        return bool(self.space.shape_query(self.car_shape))  # pragma: no cover
 
     def car_in_solid(self) -> bool:
         """True if the rear axle lies on an occupied cell of the occupancy grid or off the map."""
@@ -256,17 +266,17 @@ class World:
         """`lowest` lowered by `obstacle_clearance(near, below=running minimum)` at each (x, y, theta)
         of `poses` in order: bit for bit what calling it after every substep gives.
 
-        A pose whose rear axle is farther than near + `_gate_pad` from every box centre is not
-        visited: its body centre is then farther than near + both bounding radii from every box
-        (the centre is |a - rear| from the axle), where obstacle_clearance skips every box and
-        returns inf. Collisions never depend on this (pymunk shape queries, `car_touches`)."""
+        A pose whose rear axle is farther than min(near, running minimum) + `_gate_pad` from every box
+        centre is not visited: its body centre is then farther than that minimum + both bounding radii
+        from every box (the centre is |a - rear| from the axle), where obstacle_clearance skips every
+        box and returns inf. Collisions never depend on this (pymunk shape queries, `car_touches`)."""
         boxes = self._obstacle_xy
         if not boxes:
             return lowest
-        gate = near + self._gate_pad
-        gate2 = gate * gate
-        visit = self._clearance_at
+        pad, visit = self._gate_pad, self._clearance_at
         for x, y, th in poses:
+            gate = (near if near < lowest else lowest) + pad  # min(near, running minimum) + pad
+            gate2 = gate * gate
             for ox, oy in boxes:
                 dx, dy = ox - x, oy - y
                 if dx * dx + dy * dy <= gate2:

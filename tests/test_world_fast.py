@@ -100,3 +100,27 @@ def test_env_min_clearance_is_the_minimum_over_its_substep_poses():
             break
     stat = env.episode_stats(False, False)["min_clearance_m"]
     assert exact <= 1.5 and stat == pytest.approx(exact, abs=1e-12)
+
+
+def test_a_pool_builds_each_tracks_world_once_and_a_cached_world_gives_the_same_episode():
+    from pwl.core.paths import SKIR
+
+    heldout = SKIR.parent / "heldout"
+    cfg = {"track": {"pool": [str(SKIR), str(heldout)], "order": "cycle"}, "env": {"time_limit_s": 1.0}}
+    env = PathPlanningEnv(cfg)
+    seen, first = {}, {}
+    for episode in range(6):
+        obs, info = env.reset(seed=10 + episode)
+        seen.setdefault(info["track"], set()).add(id(env.world))
+        rollout = [obs]
+        for _ in range(5):
+            rollout.append(env.step(np.full(env.action_space.shape, 0.1))[0])
+        if episode in (2, 3):  # on the World kept from episodes 0 and 1
+            first[info["track"]] = np.array(rollout)
+    assert {k: len(v) for k, v in seen.items()} == {"skir": 1, "heldout": 1}  # one World per track, kept
+    for episode, name in ((2, "skir"), (3, "heldout")):  # a fresh env (fresh Worlds): the same rollouts
+        fresh = PathPlanningEnv(cfg)
+        obs, info = fresh.reset(seed=10 + episode, options={"track": episode % 2})
+        assert info["track"] == name
+        rollout = [obs] + [fresh.step(np.full(fresh.action_space.shape, 0.1))[0] for _ in range(5)]
+        np.testing.assert_array_equal(np.array(rollout), first[name])
