@@ -6,6 +6,7 @@ the start pose).
 """
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -100,11 +101,21 @@ def _draw_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start
     return centres
 
 
+# Arc lengths of fixed layouts' boxes per reference path (a reset may test many start poses).
+_PROJECTED: "weakref.WeakKeyDictionary[ReferencePath, dict[bytes, list[float]]]" = weakref.WeakKeyDictionary()
+
+
 def start_is_clear(ref: ReferencePath, start_s: float, obstacles: np.ndarray,
                    start_clearance: float = 2.0) -> bool:
     """True if no obstacle projects into [start_s - 1, start_s + start_clearance] of arc length."""
-    for c in obstacles:
-        s_obs, _, _ = ref.project(c)
+    obstacles = np.asarray(obstacles, dtype=float)
+    known = _PROJECTED.setdefault(ref, {})
+    key = obstacles.tobytes() + bytes(str(obstacles.shape), "ascii")
+    if key not in known:
+        if len(known) > 64:  # random layouts never repeat: keep the cache small
+            known.clear()
+        known[key] = [ref.project(c)[0] for c in obstacles]
+    for s_obs in known[key]:
         ahead = ref.advance(start_s, s_obs)
         if -1.0 <= ahead <= start_clearance:
             return False

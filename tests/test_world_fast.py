@@ -124,3 +124,20 @@ def test_a_pool_builds_each_tracks_world_once_and_a_cached_world_gives_the_same_
         assert info["track"] == name
         rollout = [obs] + [fresh.step(np.full(fresh.action_space.shape, 0.1))[0] for _ in range(5)]
         np.testing.assert_array_equal(np.array(rollout), first[name])
+
+
+def test_start_is_clear_with_cached_box_arc_lengths_equals_projecting_every_time():
+    from envs.obstacles import start_is_clear
+
+    env = PathPlanningEnv({"obstacles": {"layout": "4obs"}})
+    ref, boxes = env.ref, env._layouts["4obs"]
+    rng = np.random.default_rng(1)
+    answers = []
+    for start in rng.uniform(0.0, ref.length, 300):
+        direct = not any(-1.0 <= ref.advance(start, ref.project(c)[0]) <= 2.0 for c in boxes)
+        assert start_is_clear(ref, start, boxes, 2.0) == direct
+        answers.append(direct)
+    assert 0 < sum(answers) < len(answers)  # both outcomes were checked
+    moved = boxes + 0.5  # another layout on the same path is projected anew
+    assert [start_is_clear(ref, s, moved, 2.0) for s in (0.0, 5.0, 10.0)] == [
+        not any(-1.0 <= ref.advance(s, ref.project(c)[0]) <= 2.0 for c in moved) for s in (0.0, 5.0, 10.0)]
