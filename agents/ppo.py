@@ -42,7 +42,7 @@ from agents.networks import Actor, Critic
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
 from agents.train_log import TrainLog, check_backends
-from agents.vector import BatchedVectorEnv, make_vector_env
+from agents.vector import BatchedVectorEnv, make_vector_env, step_ended_infos
 from pwl.core.interfaces import StrictModel
 from pwl.core.results import atomic_write_bytes
 
@@ -479,7 +479,7 @@ def collect_rollout(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTrack
         valid = ~autoreset  # after a done step comes the reset step: not a transition
         action, logprob, value = run.agent.act(obs_t, run.sampler)
         t = time.perf_counter()
-        next_obs, reward, term, trunc, infos = envs.step(action.numpy().astype(np.float32))
+        next_obs, reward, term, trunc, infos = step_ended_infos(envs, action.numpy().astype(np.float32))
         env_s += time.perf_counter() - t
         buffer.add(step, obs_t, action, logprob, value.numpy(), valid, reward, term, trunc, infos)
         tracker.step(reward, valid, term | trunc, infos)

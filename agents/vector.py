@@ -88,11 +88,36 @@ class RaggedInfos:
 
 
 class SyncVectorEnv(RaggedInfos, gym.vector.SyncVectorEnv):
-    """gymnasium's SyncVectorEnv with `RaggedInfos`."""
+    """gymnasium's SyncVectorEnv with `RaggedInfos`; `step(actions, infos="ends")` batches only the
+    infos of the envs whose step ended an episode (gymnasium sets env i's end flags before it
+    batches env i's info)."""
+
+    _ends_only = False
+
+    def step(self, actions, infos: str = "all"):
+        self._ends_only = infos == "ends"
+        try:
+            return super().step(actions)
+        finally:
+            self._ends_only = False
+
+    def _add_info(self, vector_infos: dict[str, Any], env_info: dict[str, Any], env_num: int) -> dict[str, Any]:
+        if self._ends_only and not (self._terminations[env_num] or self._truncations[env_num]):
+            return vector_infos
+        return super()._add_info(vector_infos, env_info, env_num)
 
 
 class AsyncVectorEnv(RaggedInfos, gym.vector.AsyncVectorEnv):
     """gymnasium's AsyncVectorEnv with `RaggedInfos` (infos are batched in the parent)."""
+
+
+def step_ended_infos(envs: gym.vector.VectorEnv, actions: np.ndarray):
+    """`envs.step(actions)` with only the infos of the envs whose step ended an episode where the
+    vector env can leave the others out (sync, batched: no per-step info batching, pickling, merging);
+    all infos otherwise. What PPO reads (`lap_completed`, `episode_stats`) is the same either way."""
+    if isinstance(envs, (SyncVectorEnv, BatchedVectorEnv)):
+        return envs.step(actions, infos="ends")
+    return envs.step(actions)
 
 
 def _object_rows(batch: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
@@ -145,13 +170,13 @@ def _worker(payload: bytes, lo: int, hi: int, pipe, parent_pipe, bufs: dict) -> 
     envs = None
     try:
         env_fns = cloudpickle.loads(payload) if cloudpickle is not None else payload
-        envs = SyncVectorEnv(env_fns[lo:hi])
+        envs = SyncVectorEnv(env_fns[lo:hi], copy=False)  # the results are copied into shared memory
         obs, act = (_view(*bufs[k])[lo:hi] for k in ("obs", "act"))
         rew, term, trunc = (_view(*bufs[k])[lo:hi] for k in ("rew", "term", "trunc"))
         while True:
             cmd, data = pipe.recv()
             if cmd == "step":
-                o, r, te, tr, info = envs.step(act.copy())
+                o, r, te, tr, info = envs.step(act.copy(), infos=data)
                 obs[:], rew[:], term[:], trunc[:] = o, r, te, tr
                 pipe.send((True, info))
             elif cmd == "reset":
@@ -240,9 +265,11 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         infos = self._call("reset", [{"seed": s, "options": options} for s in seeds])
         return self._obs.copy(), merge_infos(infos, self._sizes())
 
-    def step(self, actions):
+    def step(self, actions, infos: str = "all"):
+        """gymnasium's step; `infos="ends"`: only the infos of the envs whose step ended an episode
+        (what PPO reads: `lap_completed`, `episode_stats`), so most steps pickle no info at all."""
         self._act[:] = np.asarray(actions, dtype=self._act.dtype).reshape(self._act.shape)
-        infos = self._call("step", [None] * len(self._slices))
+        infos = self._call("step", [infos] * len(self._slices))
         return (self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(),
                 merge_infos(infos, self._sizes()))
 

@@ -95,3 +95,55 @@ def test_ppo_envs_with_a_box_count_range(vector):
         envs.close()
     if vector == "batched":
         assert isinstance(envs, BatchedVectorEnv)
+
+
+class EndingEnv(RaggedEnv):
+    """RaggedEnv whose episodes end after 1-3 steps (terminated or truncated) with episode stats."""
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        self.length = int(self.np_random.integers(1, 4))
+        return obs, info
+
+    def step(self, action):
+        self.t += 1
+        done = self.t >= self.length
+        term = done and self.length == 2
+        info = {"rows": self._rows(), "lap_completed": term}
+        if done:
+            info["episode_stats"] = {"steps": self.t, "k": self.k}
+        return np.full(1, self.t, np.float32), float(self.k), term, done and not term, info
+
+
+@pytest.mark.parametrize("vector", ["sync", "batched"])
+def test_ended_infos_are_the_full_infos_of_the_envs_that_ended(vector):
+    """`step_ended_infos`: the same results, and per key exactly the full infos of the envs whose step
+    ended an episode (the only ones PPO reads), nothing for the others."""
+    from agents.vector import step_ended_infos
+
+    n = 5
+    full, lean = (make_vector_env([EndingEnv for _ in range(n)], vector, workers=2) for _ in range(2))
+    try:
+        full.reset(seed=1)
+        lean.reset(seed=1)
+        ended_steps = 0
+        for _ in range(12):
+            a = np.zeros((n, 1), np.float32)
+            want, got = full.step(a), step_ended_infos(lean, a)
+            for x, y in zip(want[:4], got[:4]):
+                np.testing.assert_array_equal(x, y)
+            ended = want[2] | want[3]
+            ended_steps += ended.any()
+            info = got[4]
+            for key in ("lap_completed", "episode_stats"):
+                mask = info.get(f"_{key}", np.zeros(n, bool))
+                np.testing.assert_array_equal(mask, ended)
+            for i in np.flatnonzero(ended):
+                assert info["lap_completed"][i] == want[4]["lap_completed"][i]
+                for k in ("steps", "k"):
+                    assert info["episode_stats"][k][i] == want[4]["episode_stats"][k][i]
+                np.testing.assert_array_equal(_rows_of(info, i), _rows_of(want[4], i))
+        assert ended_steps >= 4
+    finally:
+        full.close()
+        lean.close()
