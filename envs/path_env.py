@@ -206,9 +206,9 @@ class PathPlanningEnv(gym.Env):
         o = np.asarray(action, dtype=np.float64).reshape(-1)
         if o.shape != (cfg.horizon,):
             raise ValueError(f"action must have {cfg.horizon} offsets, got shape {np.shape(action)}")
-        if not np.all(np.isfinite(o)):
+        if not np.isfinite(o).all():
             raise ValueError(f"action contains non-finite offsets: {o.tolist()}")
-        o = np.clip(o, -cfg.max_offset, cfg.max_offset)
+        o = np.minimum(np.maximum(o, -cfg.max_offset), cfg.max_offset)  # np.clip (finite o), 2x cheaper
         modified = modified_path(self._horizon, o)
         self.controller.set_path(modified)
 
@@ -223,12 +223,12 @@ class PathPlanningEnv(gym.Env):
             if k == 0 and self.record_frames:
                 self._frame = self._snapshot(o, modified)
             model.step(steer, speed)
-            world.set_car_pose(model.x, model.y, model.theta)
+            touching = world.move_car(model.x, model.y, model.theta)  # pose set, then the shape query
             if trajectory is not None:
                 trajectory.append((model.x, model.y))
             if poses is not None:
                 poses.append((model.x, model.y, model.theta, model.v))
-            if world.car_touches() or (k == 0 and world.car_in_solid()):  # see World.car_touches
+            if touching or (k == 0 and world.car_in_solid()):  # see World.car_touches
                 collided = True
                 break
             survived += 1

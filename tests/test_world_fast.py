@@ -141,3 +141,20 @@ def test_start_is_clear_with_cached_box_arc_lengths_equals_projecting_every_time
     moved = boxes + 0.5  # another layout on the same path is projected anew
     assert [start_is_clear(ref, s, moved, 2.0) for s in (0.0, 5.0, 10.0)] == [
         not any(-1.0 <= ref.advance(s, ref.project(c)[0]) <= 2.0 for c in moved) for s in (0.0, 5.0, 10.0)]
+
+
+def test_move_car_is_set_car_pose_then_car_touches():
+    rng = np.random.default_rng(2)
+    a, b = World(_room_with_pillars()), World(_room_with_pillars())
+    boxes = rng.uniform(-4, 4, size=(6, 2))
+    a.set_obstacles(boxes)
+    b.set_obstacles(boxes)
+    touches = 0
+    for _ in range(500):
+        x, y, th = *rng.uniform(-5.2, 5.2, size=2), rng.uniform(-math.pi, math.pi)
+        b.set_car_pose(x, y, th)
+        expected = bool(b.space.shape_query(b.car_shape))  # pymunk's public query
+        assert a.move_car(x, y, th) == expected == b.car_touches()
+        assert a._pose == b._pose and a.car_body.position == b.car_body.position
+        touches += expected
+    assert 50 < touches < 450
