@@ -92,4 +92,4 @@ class Observation:
         self.high = np.concatenate(highs).astype(np.float32)
 
     def __call__(self) -> np.ndarray:
-        return np.concatenate([c.value() for c in self.components]).astype(np.float32)
+        return np.concatenate([c.value() for c in self.components], dtype=np.float32)  # cast as astype does
