@@ -45,7 +45,8 @@ def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
     """{component: slice} of the observation vector, from obs_spec (`obs_slices`, or the sizes)."""
     if "obs_slices" in obs_spec:
         return {k: slice(int(a), int(b)) for k, (a, b) in obs_spec["obs_slices"].items()}
-    sizes = {"lidar": int(obs_spec["lidar_beams"]), "horizon_path": 2 * int(obs_spec["horizon"]), **COMPONENT_SIZES}
+    sizes = {"lidar": int(obs_spec["lidar_beams"]), "horizon_path": 2 * int(obs_spec["horizon"]),
+             "prev_offsets": int(obs_spec["horizon"]), **COMPONENT_SIZES}
     out, start = {}, 0
     for name in obs_spec["observation"]:
         out[name] = slice(start, start + sizes[name])

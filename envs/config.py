@@ -14,7 +14,7 @@ from pwl.core import registry
 from pwl.core.interfaces import StrictModel, VehicleParams
 from pwl.core.paths import SKIR
 
-ObservationPart = Literal["lidar", "horizon_path", "pose"]
+ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets"]
 
 
 class TrackConfig(StrictModel):

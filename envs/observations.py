@@ -79,7 +79,23 @@ class Pose(Component):
         return np.array([self.env.model.x, self.env.model.y])
 
 
-COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose)}
+class PrevOffsets(Component):
+    """The offsets of the previous planning step [m] (zeros after a reset): the plan being followed.
+
+    A classic planner keeps its previous plan (agents/lattice.py: consistency, no side switching
+    mid-pass); a policy that imitates it sees that memory only through this component."""
+
+    name = "prev_offsets"
+
+    def bounds(self):
+        cfg = self.env.cfg.env
+        return np.full(cfg.horizon, -cfg.max_offset), np.full(cfg.horizon, cfg.max_offset)
+
+    def value(self):
+        return self.env.last_offsets
+
+
+COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets)}
 
 
 class Observation:

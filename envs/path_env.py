@@ -64,6 +64,7 @@ class PathPlanningEnv(gym.Env):
         self._layouts, self._obstacle_size = self._load_obstacles()
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
         self._scan: np.ndarray | None = None
+        self.last_offsets = np.zeros(cfg.horizon)  # the offsets applied last (observation prev_offsets)
         self.observe = Observation(self, list(cfg.observation))
         self.observation_space = gym.spaces.Box(self.observe.low, self.observe.high, dtype=np.float32)
         self._renderer = None
@@ -193,6 +194,7 @@ class PathPlanningEnv(gym.Env):
         self._stats = {"cte_sum": abs(lateral), "cte_max": abs(lateral), "cte_n": 1, "abs_offset_sum": 0.0,
                        "offset_d2_sum": 0.0,
                        "min_clearance": self.world.obstacle_clearance(near=math.inf) if len(obstacles) else math.inf}
+        self.last_offsets = np.zeros(cfg.horizon)
         obs = self._observe()
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
         # A count drawn per episode gives layouts of different sizes: a tuple of (2,) rows then, so that
@@ -209,6 +211,7 @@ class PathPlanningEnv(gym.Env):
         if not np.isfinite(o).all():
             raise ValueError(f"action contains non-finite offsets: {o.tolist()}")
         o = np.minimum(np.maximum(o, -cfg.max_offset), cfg.max_offset)  # np.clip (finite o), 2x cheaper
+        self.last_offsets = o
         modified = modified_path(self._horizon, o)
         self.controller.set_path(modified)
 

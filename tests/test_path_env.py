@@ -47,6 +47,21 @@ def test_observation_layout():
     assert np.hypot(*np.diff(obs2.reshape(10, 2), axis=0).T).sum() == pytest.approx(4.0, rel=0.02)
 
 
+def test_prev_offsets_are_the_clipped_offsets_of_the_last_step():
+    """`prev_offsets`: zeros after reset, then exactly the (clipped) offsets the env applied last."""
+    env = PathPlanningEnv({"env": {"observation": ["prev_offsets", "horizon_path"], "max_offset": 0.5}})
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (30,) and not obs[:10].any()
+    assert env.observation_space.low[:10].tolist() == [-0.5] * 10
+    action = np.linspace(-0.8, 0.8, 10)
+    obs, *_ = env.step(action)
+    np.testing.assert_allclose(obs[:10], np.clip(action, -0.5, 0.5), rtol=1e-6)
+    obs, *_ = env.step(np.zeros(10))
+    assert not obs[:10].any()
+    obs, _ = env.reset(seed=2)
+    assert not obs[:10].any()
+
+
 def test_same_seed_same_episode_and_seeds_differ():
     env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3}})
     o1, i1 = env.reset(seed=7)
