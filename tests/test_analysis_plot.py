@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 import yaml
 from scipy.stats import trim_mean as scipy_trim_mean
 
@@ -195,3 +196,25 @@ def test_report_is_valid_html_with_every_referenced_file(tmp_path, capsys):
                         "--window-size=1200,2000", page.as_uri()], check=True, capture_output=True, timeout=60)
         img = cv2.imread(str(shot))
         assert img is not None and img.std() > 5  # something was drawn
+
+
+def test_training_metrics_steps_to_90pct_and_null_keys_group_together(tmp_path):
+    """Steps to a 90 % training lap rate (rolling over 50 episodes) per run, by hand: 25 episodes per
+    update, rates 0.8, 1.0, 1.0 -> the window of updates 1-2 is (20 + 25) / 50 = 0.9 at step 2,000;
+    a run that never gets there is NaN and counts as not reached. A config with `eval.obstacles: null`
+    (a key an older version did not write) groups with those without it."""
+    def train(rates):
+        return pd.DataFrame({"global_step": [1000 * (i + 1) for i in range(len(rates))], "update": range(1, len(rates) + 1),
+                             "episodes": 25, "lap_rate": rates})
+    sweep = tmp_path / "sweep"
+    fake_run(sweep / "a", 0, train=train([0.8, 1.0, 1.0]))
+    fake_run(sweep / "b", 1, train=train([0.0, 0.2, 0.4]))
+    c = fake_run(sweep / "c", 2, train=train([1.0, 1.0, 1.0]))
+    cfg = yaml.safe_load((c / "config.yaml").read_text())
+    (c / "config.yaml").write_text(yaml.safe_dump({**cfg, "eval": {**cfg["eval"], "obstacles": None}}))
+    assert [len(v) for v in seed_groups(sweep).values()] == [3]
+    st = seed_statistics(sweep, n_resamples=500).set_index("metric")
+    assert st.loc["train_steps_to_90pct_laps", "runs"] == 2  # b never reached it
+    assert st.loc["train_steps_to_90pct_laps", "mean"] == np.mean([2000, 2000])
+    assert st.loc["train_reached_90pct_laps", "mean"] == pytest.approx(2 / 3)
+    assert st.loc["train_final_lap_rate", "mean"] == pytest.approx(np.mean([1.0, 0.3, 1.0]))

@@ -151,7 +151,15 @@ def _config_key(run: Path) -> str:
     if not cfg_path.is_file():
         return f"path:{run}"
     cfg = yaml.safe_load(cfg_path.read_text()) or {}
-    return json.dumps({k: v for k, v in cfg.items() if k not in IGNORED_KEYS}, sort_keys=True, default=str)
+    return json.dumps(_without_nulls({k: v for k, v in cfg.items() if k not in IGNORED_KEYS}), sort_keys=True,
+                      default=str)
+
+
+def _without_nulls(d):
+    """A config with its null entries removed: a key an older version did not write equals its null default."""
+    if not isinstance(d, dict):
+        return d
+    return {k: _without_nulls(v) for k, v in d.items() if v is not None}
 
 
 def _flat(d, prefix: str = "") -> dict:
@@ -219,10 +227,30 @@ def run_metrics(df: pd.DataFrame) -> pd.DataFrame:
     return d.groupby("path", sort=False)[cols].mean()
 
 
+def training_metrics(*paths: str | Path, rate: float = 0.9) -> pd.DataFrame:
+    """Per run with a PPO train.csv (index `path`): the first step whose rolling training lap rate
+    (last 50 episodes) reaches `rate` (NaN if never), whether it did (1/0), and the final rolling rate."""
+    from pwl.app.plot_ppo import load_train, rolling_lap_rate, steps_to_lap_rate
+
+    rows = {}
+    for run in run_folders(*paths):
+        if not (run / "train.csv").is_file():
+            continue
+        try:
+            df = load_train(run)
+        except ValueError:  # not a PPO log (e.g. a BC-only run's train.csv)
+            continue
+        steps, roll = steps_to_lap_rate(df, rate), rolling_lap_rate(df).dropna()
+        pct = int(round(rate * 100))
+        rows[str(run)] = {f"train_steps_to_{pct}pct_laps": steps, f"train_reached_{pct}pct_laps": float(steps == steps),
+                          "train_final_lap_rate": float(roll.iloc[-1]) if len(roll) else np.nan}
+    return pd.DataFrame.from_dict(rows, orient="index")
+
+
 def seed_statistics(*paths: str | Path, confidence: float = 0.95, n_resamples: int = 9999,
                     seed: int = 0) -> pd.DataFrame:
     """Per group (`seed_groups`) and metric: runs, mean, IQM and their bootstrap CIs (long format)."""
-    per_run = run_metrics(load(*paths))
+    per_run = run_metrics(load(*paths)).join(training_metrics(*paths), how="left")
     rows = []
     for label, runs in seed_groups(*paths).items():
         runs = [str(r) for r in runs if str(r) in per_run.index]
