@@ -116,3 +116,80 @@ def test_ray_executor_gives_the_same_results(tmp_path, capsys):
         ray.shutdown()
     same_results(tmp_path / "local", tmp_path / "ray")
     assert "stage eval" in (tmp_path / "ray" / "stanley" / "run.log").read_text()
+
+
+def slow_failing_check(monkeypatch, bad: str, seconds: float = 1.0, until: Path | None = None):
+    """`prepare` raising a ConfigError for the `bad` controller after `seconds`, or once the file `until`
+    exists (at most 60 s); forked workers inherit it."""
+    import time
+
+    import pwl.app.run
+    from pwl.app.config import ConfigError
+
+    real = pwl.app.run.prepare
+
+    def prepare(exp):
+        if exp.controller.name == bad:
+            deadline = time.monotonic() + (60 if until else seconds)
+            while time.monotonic() < deadline and not (until and until.exists()):
+                time.sleep(0.05)
+            raise ConfigError(f"{bad} cannot be checked" + (f" ({until.name} seen)" if until and until.exists() else ""))
+        return real(exp)
+
+    monkeypatch.setattr(pwl.app.run, "prepare", prepare)
+
+
+def test_a_failed_check_in_a_worker_stops_the_runs_begun_and_leaves_nothing(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "new" / "deeper"
+    slow_failing_check(monkeypatch, "stanley", until=out / "pure_pursuit" / "episodes.csv")
+    path = sweep_file(tmp_path, "new", controllers=("pure_pursuit", "stanley"), video=False)
+    path.write_text(path.read_text().replace(str(tmp_path / "new"), str(out)))
+    code = main([str(path), "--workers", "2"])
+    err = capsys.readouterr().err
+    # pure_pursuit ran to the end while stanley was checked; undone with the folders it created
+    assert code == 2 and err.strip() == "config error: stanley cannot be checked (episodes.csv seen)", err
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_variant_into_an_existing_folder_waits_for_every_check(tmp_path, capsys, monkeypatch):
+    slow_failing_check(monkeypatch, "stanley")
+    path = sweep_file(tmp_path, "old", controllers=("pure_pursuit", "stanley"), video=False)
+    (tmp_path / "old" / "pure_pursuit").mkdir(parents=True)
+    (tmp_path / "old" / "pure_pursuit" / "mine.txt").write_text("a user's file")
+    assert main([str(path), "--workers", "2"]) == 2
+    assert [p.name for p in (tmp_path / "old").rglob("*")] == ["pure_pursuit", "mine.txt"]  # never started
+
+
+def test_checks_run_in_the_workers_and_the_runs_follow(tmp_path, capsys, monkeypatch):
+    """The parent checks nothing itself with 2 workers: every `prepare` call happens in a worker process."""
+    import pwl.app.run
+
+    real, parent = pwl.app.run.prepare, os.getpid()
+
+    def prepare(exp):
+        assert os.getpid() != parent
+        return real(exp)
+
+    monkeypatch.setattr(pwl.app.run, "prepare", prepare)
+    path = sweep_file(tmp_path, "w", controllers=("pure_pursuit", "stanley", "lqr"), video=False)
+    assert main([str(path), "--workers", "2"]) == 0
+    assert all((tmp_path / "w" / v / "episodes.csv").is_file() for v in ("pure_pursuit", "stanley", "lqr"))
+
+
+def test_a_worker_that_dies_fails_its_variant_only(tmp_path, capsys, monkeypatch):
+    import pwl.app.evaluate
+
+    real = pwl.app.evaluate.evaluate
+
+    def evaluate(exp, *args, **kwargs):  # e.g. killed by the kernel for its memory
+        if exp.controller.name == "stanley":
+            os._exit(9)
+        return real(exp, *args, **kwargs)
+
+    monkeypatch.setattr(pwl.app.evaluate, "evaluate", evaluate)
+    path = sweep_file(tmp_path, "d", controllers=("stanley", "pure_pursuit", "lqr"), video=False)
+    assert main([str(path), "--workers", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 3 variant(s) failed: sw-stanley (worker process died (exit code 9))" in err
+    assert (tmp_path / "d" / "pure_pursuit" / "episodes.csv").is_file()
+    assert (tmp_path / "d" / "lqr" / "episodes.csv").is_file()

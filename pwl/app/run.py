@@ -106,10 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging()
     try:
-        runs = [(exp, prepare(exp)) for exp in load_experiments(args.experiment, args.overrides)]
-        outs = [Path(ctx.out_dir).resolve() for _, ctx in runs]
+        exps = load_experiments(args.experiment, args.overrides)
+        outs = [Path(exp.output_dir).resolve() for exp in exps]
         if len(set(outs)) < len(outs):
             raise ConfigError(f"{args.experiment}: two sweep variants write into the same folder")
+        from pwl.app.sweep import default_workers
+
+        in_workers = len(exps) > 1 and args.executor == "local" and (args.workers or default_workers(len(exps))) > 1
+        runs = [(exp, None if in_workers else prepare(exp)) for exp in exps]  # None: checked by the sweep's workers
     except error_types() as e:
         if args.debug:
             raise
@@ -119,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(runs) > 1 or args.executor != "local":
         from pwl.app.sweep import run_sweep
 
-        return run_sweep(runs, workers=args.workers, executor=args.executor, address=args.address)
+        return run_sweep(runs, workers=args.workers, executor=args.executor, address=args.address, debug=args.debug)
     for exp, ctx in runs:
         code = run_experiment(exp, ctx)
         if code:

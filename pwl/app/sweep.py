@@ -3,7 +3,8 @@
     python -m pwl.run FILE.yaml --workers 2                      # local processes (default: the free cores)
     python -m pwl.run FILE.yaml --executor ray --address auto    # tasks on a running Ray cluster
 
-Every variant is validated and prepared by `pwl.run` before this module is called. Each variant runs
+Every variant is checked (`pwl.app.run.prepare`) before any variant writes: by `pwl.run` for one worker
+or Ray, in the worker processes for a local pool (in parallel, `_schedule`). Each variant runs
 `run_experiment` into its own folder with one BLAS/torch thread; its stage logs, warnings and progress
 bars go to `<folder>/run.log`, and the sweep shows one progress bar over the variants. The result files
 do not depend on the executor (same code, same seeds, one thread). A failing variant does not stop the
@@ -21,7 +22,6 @@ import os
 import sys
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,6 +107,11 @@ def run_variant(exp, ctx, cwd: str | None = None) -> VariantResult:
 
 
 def _in_process(runs):
+    """Check the variants `pwl.run` left unchecked, then run them one after the other here."""
+    from pwl.app.run import prepare
+
+    runs = [(exp, ctx if ctx is not None else prepare(exp)) for exp, ctx in runs]
+    yield None  # every variant passed its checks
     for exp, ctx in runs:
         result = run_variant(exp, ctx)
         yield result
@@ -114,8 +119,59 @@ def _in_process(runs):
             return
 
 
+def _check(exp, cwd: str):
+    """`prepare` one variant in a worker: (its RunContext, None), or (None, the error it raised)."""
+    import pickle
+
+    from pwl.app.config import ConfigError
+    from pwl.app.errors import describe, error_types
+    from pwl.app.run import prepare
+
+    previous = os.getcwd()
+    os.chdir(cwd)
+    try:
+        return prepare(exp), None
+    except error_types() as e:  # a bad input: the parent stops the sweep and reports it
+        try:
+            pickle.dumps(e)
+        except Exception:
+            e = ConfigError(describe(e).split(": ", 1)[-1])
+        return None, e
+    except Exception as e:  # a bug: the parent stops the sweep and shows this traceback
+        return None, RuntimeError(f"checking {exp.name} failed:\n{traceback.format_exc()}".rstrip())
+    finally:
+        os.chdir(previous)
+
+
+def _serve(conn) -> None:
+    """A worker process: check or run the variants the parent sends (op, index, exp, ctx, cwd) until None."""
+    limit_threads()
+    try:
+        while (task := conn.recv()) is not None:
+            op, i, exp, ctx, cwd = task
+            conn.send((op, i, _check(exp, cwd) if op == "check" else run_variant(exp, ctx, cwd)))
+    except (KeyboardInterrupt, EOFError, BrokenPipeError):  # Ctrl-C reaches every process; the parent reports it
+        pass
+
+
+class _Worker:
+    """One worker process, its pipe and what it is doing: ("check" | "run", variant index) or None."""
+
+    def __init__(self, mp, n: int):
+        self.conn, child = mp.Pipe()
+        self.proc = mp.Process(target=_serve, args=(child,), name=f"pwl-sweep-{n}")  # not daemonic: PPO forks envs
+        self.proc.start()
+        child.close()
+        self.task: tuple[str, int] | None = None
+
+    def send(self, op: str, i: int, exp, ctx, cwd: str) -> None:
+        self.conn.send((op, i, exp, ctx, cwd))
+        self.task = (op, i)
+
+
 def _local(runs, workers: int):
-    """Results as variants finish: in this process for one worker, else in a pool of processes.
+    """Results as variants finish: in this process for one worker, else from `workers` processes
+    that check the variants (`prepare`) and run them (see `_schedule`).
 
     The processes are forked (Linux) before the sweep starts any thread, so they inherit the modules
     this process has imported and warmed up (no second import of torch); elsewhere they are spawned.
@@ -124,26 +180,134 @@ def _local(runs, workers: int):
         return _in_process(runs)
     import multiprocessing
 
-    import pwl.app.evaluate  # noqa: F401  (imported once here, inherited by forked workers)
+    import envs.path_env  # noqa: F401  (imported once here, inherited by forked workers)
+    import pwl.app.evaluate  # noqa: F401
 
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
-                               initializer=limit_threads)
-    futures = {pool.submit(run_variant, exp, ctx, os.getcwd()): (exp, ctx) for exp, ctx in runs}
-    return _as_completed(pool, futures)
+    mp = multiprocessing.get_context(method)
+    return _schedule(runs, [_Worker(mp, n) for n in range(workers)])
 
 
-def _as_completed(pool, futures):
+def _schedule(runs, pool: list[_Worker]):
+    """Check every unchecked variant in the workers first, then run them; yields None once all passed.
+
+    A worker runs the variants it checked itself when it can (the modules their check imported,
+    e.g. python-control for LQR, are warm there). While the last checks are still going, an idle
+    worker already runs a checked variant whose folder did not exist before the sweep: if a check
+    then fails, those runs are stopped and the folders they created removed before the error is
+    raised (nothing written, as for a serial check). Results finished before every check passed
+    are held back until then.
+    """
+    from multiprocessing.connection import wait as wait_any
+
+    exps = [exp for exp, _ in runs]
+    ctxs = [ctx for _, ctx in runs]
+    fresh = [_missing_dirs(Path(exp.output_dir)) for exp in exps]  # what a speculative run may create
+    unchecked = [i for i, ctx in enumerate(ctxs) if ctx is None]
+    todo = [i for i, ctx in enumerate(ctxs) if ctx is not None]  # checked, not started
+    owner: dict[int, _Worker] = {}
+    started: set[int] = set()
+    held: list[VariantResult] = []
+    cwd = os.getcwd()
+    all_checked = not unchecked
     try:
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                yield _result(f.result, *futures[f])
-    finally:
-        for f in futures:
-            f.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+        if all_checked:
+            yield None
+        while unchecked or todo or any(w.task for w in pool):
+            for w in [w for w in pool if w.task is None]:
+                if unchecked:
+                    i, op = unchecked.pop(0), "check"
+                else:
+                    mine = [i for i in todo if owner.get(i) is w and (all_checked or fresh[i])]
+                    allowed = mine or [i for i in todo if all_checked or fresh[i]]
+                    if not allowed:
+                        continue
+                    i, op = allowed[0], "run"
+                    todo.remove(i)
+                    started.add(i)
+                try:
+                    w.send(op, i, exps[i], ctxs[i] if op == "run" else None, cwd)
+                except OSError:  # it died while idle: the variant waits for another worker
+                    pool.remove(w)
+                    started.discard(i)
+                    (unchecked if op == "check" else todo).insert(0, i)
+            busy = [w for w in pool if w.task]
+            if not busy:  # every worker died: the variants left fail
+                for i in todo + unchecked:
+                    yield VariantResult(exps[i].name, str(exps[i].output_dir), 1, float("nan"), "no worker process left")
+                break
+            ready = wait_any([w.conn for w in busy] + [w.proc.sentinel for w in busy])
+            for w in busy:
+                if w.conn not in ready and w.proc.sentinel not in ready:
+                    continue
+                (op, i), w.task = w.task, None
+                try:
+                    _, _, payload = w.conn.recv()
+                except (EOFError, OSError):  # the process died (killed, out of memory, a crash in C)
+                    pool.remove(w)
+                    w.proc.join()
+                    payload = VariantResult(exps[i].name, str(exps[i].output_dir), 1, float("nan"),
+                                            f"worker process died (exit code {w.proc.exitcode})")
+                    if op == "check":
+                        ctxs[i] = "failed"
+                if op == "check" and ctxs[i] is None:
+                    ctx, error = payload
+                    if error is not None:
+                        _stop(pool, [exps[i] for i in started], fresh)
+                        raise error
+                    ctxs[i], owner[i] = ctx, w
+                    todo.append(i)
+                    todo.sort()
+                elif isinstance(payload, VariantResult):
+                    held.append(payload)
+                if not all_checked and not unchecked and not any(w.task and w.task[0] == "check" for w in pool):
+                    all_checked = True
+                    yield None
+                if all_checked:
+                    yield from held
+                    held.clear()
+    finally:  # done, Ctrl-C (the workers had it too) or the sweep stopped: their current variants end first
+        _shutdown(pool, wait=True)
+
+
+def _missing_dirs(folder: Path) -> list[Path]:
+    """`folder` and its parents that do not exist yet, deepest first (empty if `folder` exists)."""
+    missing = []
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
+def _stop(pool: list[_Worker], started: list, fresh: list) -> None:
+    """A check failed: stop the workers now and remove what the runs already started created."""
+    import shutil
+    import signal
+
+    for w in pool:
+        if w.task and w.task[0] == "run" and w.proc.is_alive():
+            os.kill(w.proc.pid, signal.SIGINT)  # the run ends as on Ctrl-C (envs closed)
+    _shutdown(pool, wait=False)
+    for missing in fresh:
+        if missing and any(Path(exp.output_dir) == missing[0] for exp in started):
+            shutil.rmtree(missing[0], ignore_errors=True)
+            for parent in missing[1:]:  # folders created on the way, if nothing else is in them
+                with contextlib.suppress(OSError):
+                    parent.rmdir()
+
+
+def _shutdown(pool: list[_Worker], wait: bool) -> None:
+    """Tell the workers to stop; wait for their current variant (`wait`) or give them 10 s, then kill."""
+    for w in pool:
+        with contextlib.suppress(OSError):
+            w.conn.send(None)
+    for w in pool:
+        w.proc.join(None if wait else 10)
+        if w.proc.is_alive():
+            w.proc.kill()
+            w.proc.join()
+        w.conn.close()
+    pool.clear()
 
 
 def _result(get, exp, ctx) -> VariantResult:
@@ -193,8 +357,11 @@ def connect_ray(address: str | None, workers: int | None):
 
 def _ray(runs, ray, workers: int | None):
     """Results as Ray tasks finish; at most `workers` in flight if given (else the cluster decides)."""
+    from pwl.app.run import prepare
+
+    todo = [(exp, ctx if ctx is not None else prepare(exp)) for exp, ctx in runs]  # checked here, the driver
+    yield None
     task = ray.remote(num_cpus=1, max_retries=0)(run_variant)
-    todo = list(runs)
     refs: dict = {}
     try:
         while todo or refs:
@@ -209,9 +376,13 @@ def _ray(runs, ray, workers: int | None):
             ray.cancel(ref, force=True)
 
 
-def run_sweep(runs: list, workers: int | None = None, executor: str = "local", address: str | None = None) -> int:
-    """Run prepared (exp, ctx) pairs; 0 if all succeed, 2 if the executor is unusable, 130 if
-    interrupted, else 1 naming the failed variants."""
+def run_sweep(runs: list, workers: int | None = None, executor: str = "local", address: str | None = None,
+              debug: bool = False) -> int:
+    """Run (exp, ctx) pairs, checking first those whose ctx is None (`prepare`, in the local workers);
+    0 if all succeed, 2 if the executor is unusable or a check fails (one line, nothing written),
+    130 if interrupted, else 1 naming the failed variants."""
+    from pwl.app.errors import error_types, report
+
     if executor not in EXECUTORS:
         raise ValueError(f"executor must be one of {EXECUTORS}")
     ray = None
@@ -227,11 +398,17 @@ def run_sweep(runs: list, workers: int | None = None, executor: str = "local", a
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    show = any(exp.eval.progress_bar for exp, _ in runs)
-    log.info(f"sweep: {len(runs)} variant(s) on {how}; logs in <variant>/run.log")
     failed: list[VariantResult] = []
-    start = time.perf_counter()
     try:
+        try:
+            next(results)  # every variant passed its checks
+        except error_types() as e:  # raised by a check in a worker; what its runs began is removed
+            if debug:
+                raise
+            return report(e)
+        show = any(exp.eval.progress_bar for exp, _ in runs)
+        log.info(f"sweep: {len(runs)} variant(s) on {how}; logs in <variant>/run.log")
+        start = time.perf_counter()
         with logging_redirect_tqdm(loggers=[log]), tqdm(total=len(runs), desc="sweep", unit="run", disable=not show,
                                                         dynamic_ncols=True) as bar:
             for r in results:
