@@ -4,13 +4,16 @@ Prints env planning steps/s (default config, one process), lidar µs per scan at
 beams, the cost split of one planning step, MPC solve and controller step times, and the
 raceline optimiser's runtime, and video frames/s (drawing + H.264 encoding, follow view, 1280x720,
 `render_fps_1280x720`), and PPO training planning steps/s on the nudging workload with every free
-core (`ppo_sps`, its split `ppo_update_split_s`, and `ppo_sps_ratio` = ppo_sps / env_steps_per_s_nudging).
+core (`ppo_sps`, its split `ppo_update_split_s`, and `ppo_sps_ratio` = ppo_sps / env_steps_per_s_nudging;
+`ppo_vector_env`: the vector env `auto` picked, `ppo_load_avg_1m`: the machine's load after it).
 Single-threaded, like an env worker, except `ppo_sps`.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import platform
 import statistics
 import sys
@@ -106,12 +109,35 @@ def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
                                           "train.ppo.checkpoint_every=1000",
                                           f"train.ppo.total_steps={updates * 2048 - 100}"])
         fns = [partial(build_worker_env, exp.env_config()) for _ in range(exp.stage_params("ppo")["num_envs"])]
-        train(exp, RunContext(out_dir=Path(tmp)), env_fns=fns)
+        seen, logger = _Messages("ppo: "), logging.getLogger("pwl")  # the vector env `auto` picked
+        level = logger.level
+        logger.addHandler(seen)
+        logger.setLevel(min(logger.getEffectiveLevel(), logging.INFO))
+        try:
+            train(exp, RunContext(out_dir=Path(tmp)), env_fns=fns)
+        finally:
+            logger.removeHandler(seen)
+            logger.setLevel(level)
         rows = pd.read_csv(Path(tmp) / "train.csv")
     med = rows.median(numeric_only=True)
     return {"ppo_sps": float(med["sps"]),
             "ppo_update_split_s": {"env_step": float(med["env_s"]), "inference_and_storage": float(
-                med["rollout_s"] - med["env_s"]), "gae_and_update": float(med["update_s"])}}
+                med["rollout_s"] - med["env_s"]), "gae_and_update": float(med["update_s"])},
+            "ppo_vector_env": next((m.split(", ", 1)[1] for m in seen.messages if " envs, " in m), "?"),
+            "ppo_load_avg_1m": os.getloadavg()[0]}
+
+
+class _Messages(logging.Handler):
+    """Collects the messages of the records that start with `prefix`."""
+
+    def __init__(self, prefix: str):
+        super().__init__(logging.INFO)
+        self.prefix, self.messages = prefix, []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if msg.startswith(self.prefix):
+            self.messages.append(msg)
 
 
 def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
