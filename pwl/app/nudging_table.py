@@ -76,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layouts", nargs="*", default=list(LAYOUTS))
     parser.add_argument("--run", type=Path, default=ROOT / "results" / "nudge_random")
     parser.add_argument("--scratch", type=Path, default=ROOT / "results" / "nudge_random_scratch")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="an override for every cell, e.g. env.observation=[lidar,horizon_path,prev_offsets]")
     args = parser.parse_args(argv)
     logging.getLogger("pwl").setLevel(logging.WARNING)
     free = {}
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             if ckpt is not None and not ckpt.is_file():
                 continue
             name = f"{label}_{layout}".replace(" ", "_").replace(">", "").replace("(", "").replace(")", "")
-            df = run_cell(agent, ckpt, overrides, args.episodes, args.out / name)
+            df = run_cell(agent, ckpt, overrides + args.overrides, args.episodes, args.out / name)
             rows.append({"layout": layout, "agent": label, "free_lap_s": free[track], **summarise(df, free[track])})
             r = rows[-1]
             print(f"| {layout} | {label} | {r['clean_laps']}/{r['episodes']} | {r['collisions']} | "
