@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pwl.app.config import ConfigError, apply_override, load_experiment
+from pwl.app.config import ConfigError, apply_override, load_experiment, validate
 from pwl.app.run import main
 from pwl.app.steps import load_steps
 
@@ -222,3 +222,16 @@ def test_set_track_to_a_pool_replaces_the_files_single_track():
     heldout = ROOT / "assets" / "tracks" / "heldout"
     exp = load_experiment(ROOT / "assets" / "experiments" / "quickstart.yaml", [f"track=[{heldout}]"])
     assert exp.track.map is None and [str(p) for p in exp.track.pool] == [str(heldout)]
+
+
+def test_resolved_config_with_path_params_is_plain_yaml(tmp_path):
+    """Stage params that are paths (train.bc.dataset, train.ppo.bc_dataset) are written as strings."""
+    from pwl.app.run import resolved_config
+    from pwl.app.stages import RunContext as Ctx
+
+    data = base(tmp_path, stages=["bc", "ppo", "eval"],
+                train={"bc": {"dataset": "d.npz"}, "ppo": {"bc_coef": 1.0, "bc_dataset": "e.npz"}})
+    exp = validate(data)
+    text = yaml.safe_dump(resolved_config(exp, Ctx(out_dir=tmp_path)))
+    again = yaml.safe_load(text)["train"]
+    assert again["bc"]["dataset"] == "d.npz" and again["ppo"]["bc_dataset"] == "e.npz"

@@ -72,7 +72,7 @@ def validate_params(kind: str, name: str, params: dict[str, Any]) -> dict[str, A
     if model is None:
         return dict(params)
     try:
-        return model(**params).model_dump()
+        return model(**params).model_dump(mode="json")  # plain YAML values (paths as strings)
     except pydantic.ValidationError as e:
         key, message = _describe(e.errors()[0], model)
         raise ParamsError(key, f"{message} ({kind} {name!r})") from None
