@@ -111,7 +111,9 @@ def test_run_on_a_pool_with_eval_track_sets(generated, tmp_path, monkeypatch):
            "env": {"observation": ["lidar", "horizon_path"]}, "output": str(tmp_path / "out"),
            "eval": {"episodes": 2, "video": False, "progress_bar": False,
                     "tracks": {"other": {"pool": [str(generated[2])]},
-                               "gen": {"generate": {"count": 1, "seed": 7, "length": [70, 90]}}}}}
+                               "gen": {"generate": {"count": 1, "seed": 7, "length": [70, 90]}},
+                               "both": {"pool": [str(generated[2])], "order": "cycle",
+                                        "generate": {"count": 1, "seed": 7, "length": [70, 90]}}}}}
     (tmp_path / "e.yaml").write_text(yaml.safe_dump(exp))
     assert run([str(tmp_path / "e.yaml")]) == 0
     assert set(pd.read_csv(tmp_path / "out" / "episodes.csv").track) <= {f.name for f in generated[:2]}
@@ -120,3 +122,6 @@ def test_run_on_a_pool_with_eval_track_sets(generated, tmp_path, monkeypatch):
     assert set(gen.track) == {"gen7_000"} and gen.lap_completed.all()
     resolved = yaml.safe_load((tmp_path / "out" / "config.yaml").read_text())
     assert len(resolved["eval"]["tracks"]["gen"]["pool"]) == 1  # the generated folders are recorded
+    both = pd.read_csv(tmp_path / "out" / "eval_both" / "episodes.csv")  # pool + generate: the union
+    assert set(both.track) == {generated[2].name, "gen7_000"}
+    assert len(resolved["eval"]["tracks"]["both"]["pool"]) == 2

@@ -293,14 +293,16 @@ def generated_pool(params: dict | GenerateParams, cache_dir: str | Path) -> list
 
 
 def materialise_pools(exp, cache_dir: str | Path = Path("results") / ".cache" / "tracks") -> None:
-    """Replace every `generate:` of an experiment (track, eval.tracks) by the folders of its cached
-    pool, and load and check every eval track set once (TrackError on a bad one)."""
+    """Add the folders of every `generate:` of an experiment (track, eval.tracks) to its `pool`
+    (`{pool: [skir], generate: {...}}` trains on skir and the generated tracks; idempotent), and
+    load and check every eval track set once (TrackError on a bad one)."""
     from envs.path_env import PathPlanningEnv
 
     specs = [exp.track, *exp.eval.tracks.values()]
     for spec in specs:
-        if spec.generate is not None and spec.pool is None:
-            spec.pool = generated_pool(spec.generate, cache_dir)
+        if spec.generate is not None:  # pool + generate: the pool's folders, then the generated ones
+            have = [Path(p) for p in spec.pool or []]
+            spec.pool = have + [g for g in generated_pool(spec.generate, cache_dir) if g not in have]
     for name in exp.eval.tracks:
         PathPlanningEnv(eval_env_config(exp, name)).close()
 
