@@ -71,7 +71,8 @@ class ObstaclesConfig(StrictModel):
     """Box obstacles: `layout: none | <name in file> | random` (random: `count` boxes per episode).
 
     `count`: an int, a range `[lo, hi]` / `{min: lo, max: hi}` (inclusive), or `{choices: [a, b, ...]}`
-    (also a list of 3 or more: `[2, 3, 5]`), drawn per episode from the env's generator. Random
+    (also a list of 3 or more: `[2, 3, 5]`), drawn per episode from the env's generator, and scaled
+    with the track's length if `count_length_m` is set. Random
     layouts leave a lane of car width + 2 `passage_margin_m` beside every box (redrawn otherwise).
     """
 
@@ -83,6 +84,9 @@ class ObstaclesConfig(StrictModel):
     min_spacing_m: float = pydantic.Field(3.0, gt=0, le=1000)
     start_clearance_m: float = pydantic.Field(2.0, ge=0, le=1000)
     lateral_jitter_m: float = pydantic.Field(0.0, ge=0, le=10)
+    # random: the drawn count is per this many metres of raceline (a track of length L gets
+    # max(1, round(count * L / count_length_m)) boxes): one density on a pool of short and long tracks
+    count_length_m: Optional[float] = pydantic.Field(None, gt=0, le=1e6)
 
     @pydantic.model_validator(mode="after")
     def _count_for_random(self):

@@ -165,6 +165,8 @@ class PathPlanningEnv(gym.Env):
         if oc.layout == "random":
             choices = oc.count_choices  # a fixed count draws nothing (same streams as before)
             count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+            if oc.count_length_m is not None:  # a density: boxes per count_length_m metres of raceline
+                count = max(1, round(count * self.ref.length / oc.count_length_m))
             lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
             obstacles = random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
                                       oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size,
@@ -199,7 +201,8 @@ class PathPlanningEnv(gym.Env):
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
         # A count drawn per episode gives layouts of different sizes: a tuple of (2,) rows then, so that
         # vector envs can batch the info (an object array) where they stack fixed-shape arrays.
-        varying = oc.layout == "random" and len(oc.count_choices) > 1
+        varying = oc.layout == "random" and (len(oc.count_choices) > 1 or
+                                             (oc.count_length_m is not None and len(self.tracks) > 1))
         return obs, {"s": self._s, "start_s": start_s, "track": self.track.name,
                      "obstacles": tuple(obstacles.copy()) if varying else obstacles.copy()}
 

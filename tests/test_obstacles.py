@@ -100,6 +100,16 @@ def test_a_fixed_count_draws_the_same_layouts_as_before():
         np.testing.assert_array_equal(a.reset(seed=k)[1]["obstacles"], b.reset(seed=k)[1]["obstacles"])
 
 
+def test_count_length_scales_the_count_with_the_track_length():
+    """count_length_m: count 2 per 10 m on skir (raceline length L) -> round(2 L / 10) boxes; per 1,000 m
+    -> the floor of one box."""
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 2, "count_length_m": 10.0}})
+    want = round(2 * env.ref.length / 10.0)
+    assert {len(env.reset(seed=k)[1]["obstacles"]) for k in range(5)} == {want}
+    sparse = PathPlanningEnv({"obstacles": {"layout": "random", "count": 2, "count_length_m": 1000.0}})
+    assert len(sparse.reset(seed=0)[1]["obstacles"]) == 1
+
+
 @pytest.mark.parametrize("count", [[4, 2], 0, [-1, 2]])
 def test_bad_counts_are_rejected(count):
     with pytest.raises(ValueError):
