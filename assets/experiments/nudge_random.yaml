@@ -48,7 +48,7 @@ train:
     target_kl: 0.05
     log_std_init: -2.3
     critic_warmup: 8
-    bc_coef: 1.0  # + L1 to the lattice's labels of the DAgger data set (plain PPO made the policy worse, docs/nudging.md)
+    bc_coef: 5.0  # + 5 x L1 to the lattice's labels of the DAgger data set (plain PPO made the policy worse, docs/nudging.md)
 eval:
   episodes: 50
   video: true

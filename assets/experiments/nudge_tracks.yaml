@@ -1,17 +1,23 @@
-# The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> DAgger -> PPO, no pose, random passable
-# boxes, 3 per episode) on a pool of 16 generated tracks (issue 10; docs/tracks.md). Evaluated on the
-# training pool, on 20 generated tracks it never saw (2 boxes), on the held-out track and on skir.
-# Without boxes / skir with 3 boxes (after the run):
+# The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> DAgger -> PPO with a BC term, no pose,
+# random passable boxes) on a pool of skir + 16 generated tracks (issue 10; docs/tracks.md). The
+# tracks are 31-118 m long: `count_length_m: 31` makes `count: [2, 4]` a density (2-4 boxes per 31 m,
+# skir's length: 4-15 boxes on the long tracks; with 3 boxes per episode on every track the boxes were
+# too rare in the data and the L1 fit learned to ignore them). Evaluated with 2 boxes on the training
+# pool, on 20 generated tracks it never saw, on the held-out track (never seen) and on skir.
+# Without boxes / with 3 boxes (after the run):
 #   python -m pwl.run assets/experiments/nudge_tracks.yaml --set "stages=[eval]" \
-#     --set agent.checkpoint=results/nudge_tracks/policy.pt --set obstacles.layout=none --set output=results/nudge_tracks_noboxes
+#     --set agent.checkpoint=results/nudge_tracks/policy.pt --set eval.obstacles.layout=none --set output=results/nudge_tracks_noboxes
+#   (... --set eval.obstacles.count=3 --set output=results/nudge_tracks_3boxes)
 name: nudge_tracks
 seed: 0
 stages: [collect, bc, dagger, ppo, eval]
 track:
+  pool: [../tracks/skir]
   generate: {count: 16, seed: 100}
 obstacles:
   layout: random
-  count: 3  # [2, 4] trips the vector env: reset infos of different box counts do not stack (agents/vector.py)
+  count: [2, 4]
+  count_length_m: 31.0
 env:
   predict_time: 2.0
   observation: [lidar, horizon_path]
@@ -22,7 +28,7 @@ agent:
   name: ppo
 train:
   collect:
-    steps: 40000
+    steps: 60000
     steer_noise: 0.05
     expert: lattice
     max_episode_steps: 300
@@ -33,8 +39,8 @@ train:
     eval_every: 500000
     eval_episodes: 4
   dagger:
-    rounds: 3
-    steps: 15000
+    rounds: 8
+    steps: 20000
     samples: 1000000
   ppo:  # fine-tuning: small steps (nudge_random.yaml, docs/nudging.md)
     total_steps: 300000
@@ -46,9 +52,11 @@ train:
     target_kl: 0.05
     log_std_init: -2.3
     critic_warmup: 8
+    bc_coef: 5.0  # + 5 x L1 to the lattice's labels of the DAgger data set (nudge_random.yaml)
 eval:
   episodes: 20
   video: false
+  obstacles: {layout: random, count: 2}  # the acceptance's case (training uses 6-9, above)
   tracks:
     unseen: {generate: {count: 20, seed: 200}, order: cycle}
     heldout: {map: ../tracks/heldout/heldout_map.yaml, raceline: ../tracks/heldout/heldout_raceline.csv}
