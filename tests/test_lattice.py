@@ -176,3 +176,31 @@ def test_bc_learns_the_lattice_labels(tmp_path):
                     torch.Generator().manual_seed(0))
     scale = float(np.abs(data["expert"]).mean())
     assert rows[-1]["val_loss"] < scale / 2, (rows[-1]["val_loss"], scale)
+
+
+def test_dagger_labels_what_the_policy_visits_and_aggregates(tmp_path):
+    """DAgger rounds: the policy drives (beta 0), every visited observation is labelled by the
+    planner (a fresh planner fed the first episode's observations in order gives the same labels),
+    the data set grows by `steps` per round, and the union is returned (what BC trained on)."""
+    import torch
+
+    from agents.dagger import DaggerParams, dagger, rollout
+    from agents.networks import Actor
+    from envs.path_env import PathPlanningEnv
+
+    exp = _nudge_exp(tmp_path)
+    env = PathPlanningEnv(exp.env_config())
+    torch.manual_seed(0)
+    actor = Actor(env.observation_space.shape[0], H)
+    obs, labels, stats = rollout(env, actor, LatticeAgent(env.obs_spec, H), 80, np.random.default_rng(0), beta=0.0)
+    assert obs.shape == (80, env.observation_space.shape[0]) and labels.shape == (80, H)
+    with torch.no_grad():  # the untrained actor drove: its actions are not the labels
+        assert np.abs(actor(torch.as_tensor(obs)).numpy() - labels).max() > 1e-3
+    # the first episode (it ends where the car-frame horizon path jumps: a reset), replayed in order
+    end = next((i for i in range(1, 80) if np.abs(obs[i, 108:] - obs[i - 1, 108:]).max() > 1.0), 80)
+    replay = LatticeAgent(env.obs_spec, H)
+    np.testing.assert_allclose(np.array([replay.act(o) for o in obs[:end]]), labels[:end], atol=1e-5)
+    params = DaggerParams(rounds=2, steps=50, samples=500, progress_bar=False)
+    rows, X, Y = dagger(actor, obs, labels, env, LatticeAgent(env.obs_spec, H), params, seed=1, eval_seed=2)
+    assert [r["dataset"] for r in rows] == [130, 180] and X.shape[0] == Y.shape[0] == 180
+    np.testing.assert_array_equal(X[:80], obs)
