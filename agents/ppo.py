@@ -79,9 +79,8 @@ class PPOParams(StrictModel):
     target_kl: Optional[float] = pydantic.Field(None, gt=0)  # stop an update's epochs early above this
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
-    # + bc_coef x L1(actor mean - expert offsets) on a minibatch of the run's expert-labelled demonstrations
-    # per actor step (DAPG-style, Rajeswaran et al. 2018): a fine-tune stays near its teacher where PPO's
-    # return says nothing; 0 = plain PPO
+    # + bc_coef x L1(actor mean - expert offsets) on bc_batch demonstrations per actor step (DAPG-style, 0 = off):
+    # a fine-tune stays near its teacher where PPO's return says nothing (docs/nudging.md)
     bc_coef: float = pydantic.Field(0.0, ge=0)
     bc_batch: int = pydantic.Field(256, ge=1)  # demonstrations per BC minibatch
     bc_dataset: Optional[Path] = None  # default: the latest collect/dagger stage's data set of this run
@@ -229,8 +228,7 @@ def _mean(xs) -> float:
 
 def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
                 demo: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
-    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x the L1 to the expert on the `demo`
-    minibatch) on one minibatch; backward unless `backward` is False."""
+    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
     dist = agent.dist(batch.obs[mb])
     newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
     logratio = newlogprob - batch.logprobs[mb]
@@ -273,8 +271,7 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
     Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
     actor's terms in the actor and of the value term in the critic: the two backward passes are done
     apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
-    clipped step over all gradients, as CleanRL's joint loss. With `demos` (and p.bc_coef > 0) every
-    actor step adds the BC term on `bc_batch` demonstrations drawn with `shuffler`.
+    clipped step over all gradients, as CleanRL's joint loss; + the BC term on `demos` if p.bc_coef > 0.
     """
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
@@ -287,12 +284,9 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
             mb = torch.as_tensor(order[start:start + mb_size])
             optimizer.zero_grad(set_to_none=True)
             critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
-            demo = None
-            if use_demos:
-                pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch))
-                demo = (demos[0][pick], demos[1][pick])
-            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, backward=not critic_only,
-                                                                  demo=demo)
+            pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
+            demo = (demos[0][pick], demos[1][pick]) if use_demos else None
+            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo)
             v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
             nn.utils.clip_grad_norm_(params, p.max_grad_norm)
             optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
@@ -525,9 +519,8 @@ def save(run: Run, envs, out: Path, exp) -> None:
 def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
           on_update: Callable[[int, ActorCritic], None] | None = None,
           demos: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
-    """Run PPO for `exp` on the envs `env_fns` build (the app's ppo stage; tests use toy tasks);
-    returns the path of policy.pt. `on_update(update, agent)` is called after every train.csv row;
-    `demos` (observations, expert actions) feed the BC term when `bc_coef` > 0."""
+    """Run PPO for `exp` on the envs `env_fns` build (the app's ppo stage; tests use toy tasks); returns
+    policy.pt. `on_update(update, agent)` after every train.csv row; `demos` (obs, expert actions): the BC term."""
     p = params or PPOParams(**exp.stage_params("ppo"))
     if env_fns is None:
         raise ValueError("ppo.train needs env_fns (the app's ppo stage builds them from the experiment)")
@@ -544,8 +537,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
              f"{'parallel' if parallel else 'serial'} actor/critic update")
     try:
         run = start(exp, ctx, p, envs, out)
-        demo_tensors = None if demos is None else tuple(torch.as_tensor(np.asarray(a, dtype=np.float32))
-                                                        for a in demos)
+        demo_tensors = None if demos is None else tuple(torch.as_tensor(a, dtype=torch.float32) for a in demos)
         # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
         logger = TrainLog(out / CSV_NAME, TRAIN_COLUMNS, p.log, rows=run.rows)
         buffer = RolloutBuffer(p.num_steps, p.num_envs, envs.single_observation_space.shape[0],

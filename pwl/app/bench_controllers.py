@@ -8,7 +8,6 @@ cutting a 10-point horizon path ahead of the car every planning step with the pl
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
