@@ -32,6 +32,8 @@ class TrackConfig(StrictModel):
     name: Optional[str] = None
     pool: Optional[list[Path]] = None
     order: Literal["random", "cycle"] = "random"  # a pool's track per episode: seeded draw, or each in turn
+    # order random: relative draw weights by track (folder) name, 1 for a track not named ({skir: 8})
+    weights: dict[str, float] = {}
     clearance_margin: float = pydantic.Field(0.02, ge=0)  # m, car body to wall along the line (track check)
 
     @pydantic.model_validator(mode="before")

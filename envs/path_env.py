@@ -48,6 +48,7 @@ class PathPlanningEnv(gym.Env):
         else:
             self.tracks = [Track.load(map=tc.map, raceline=tc.raceline, centerline=tc.centerline, name=tc.name)]
         self._resets = -1  # resets so far that drew a track (order: cycle)
+        self._draw_p = self._track_weights(tc.weights)
         self._checkers = [FootprintChecker(t.occupancy, self.vehicle) if t.occupancy is not None else None
                           for t in self.tracks]
         for t, checker in zip(self.tracks, self._checkers):
@@ -139,6 +140,21 @@ class PathPlanningEnv(gym.Env):
         return layouts, size
 
 
+    def _track_weights(self, weights: dict[str, float]) -> np.ndarray | None:
+        """track.weights -> the pool's draw probabilities (None: uniform, the draws of before)."""
+        if not weights:
+            return None
+        names = [t.name for t in self.tracks]
+        unknown = sorted(set(weights) - set(names))
+        if unknown:
+            raise TrackError(f"track.weights: {', '.join(unknown)} not in the pool ({', '.join(names[:4])}, ...)")
+        if any(not (math.isfinite(w) and w >= 0) for w in weights.values()):
+            raise TrackError("track.weights: every weight must be finite and >= 0")
+        w = np.array([weights.get(n, 1.0) for n in names], dtype=float)
+        if w.sum() <= 0:
+            raise TrackError("track.weights: every track has weight 0")
+        return w / w.sum()
+
     @property
     def obs_spec(self) -> dict[str, Any]:
         """Every setting that changes what a policy sees or what its action means (checked on load)."""
@@ -159,7 +175,12 @@ class PathPlanningEnv(gym.Env):
             k = (options or {}).get("track")
             if k is None:
                 self._resets += 1
-                k = self._resets if self.cfg.track.order == "cycle" else rng.integers(len(self.tracks))
+                if self.cfg.track.order == "cycle":
+                    k = self._resets
+                elif self._draw_p is None:
+                    k = rng.integers(len(self.tracks))
+                else:
+                    k = rng.choice(len(self.tracks), p=self._draw_p)
             self._use_track(int(k) % len(self.tracks))
         start_s = self._clear_start(rng, None if cfg.random_start else 0.0)
         if oc.layout == "random":

@@ -162,3 +162,19 @@ def test_bad_config_errors():
         PathPlanningEnv({"obstacles": {"layout": "7obs"}})
     with pytest.raises(Exception, match="unknown controller"):
         PathPlanningEnv({"controller": {"name": "nope"}})
+
+
+def test_pool_weights_set_the_draw_frequencies_and_unknown_names_are_refused():
+    """track.weights {skir: 3}: skir is drawn ~3/4 of the resets of a 2-track pool (binomial bound), an
+    unnamed track keeps weight 1, and a name that is not in the pool is a one-line TrackError."""
+    from pwl.core.track import TrackError
+
+    pool = {"pool": ["assets/tracks/skir", "assets/tracks/heldout"]}
+    env = PathPlanningEnv({"track": {**pool, "weights": {"skir": 3.0}}})
+    draws = []
+    for k in range(400):
+        env.reset(seed=k)
+        draws.append(env.track.name == "skir")
+    assert abs(np.mean(draws) - 0.75) < 4 * np.sqrt(0.75 * 0.25 / 400)
+    with pytest.raises(TrackError, match="nowhere not in the pool"):
+        PathPlanningEnv({"track": {**pool, "weights": {"nowhere": 2.0}}})
