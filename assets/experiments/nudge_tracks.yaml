@@ -1,5 +1,5 @@
 # The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> DAgger -> PPO with a BC term, no pose,
-# random passable boxes) on a pool of skir + 16 generated tracks (issue 10; docs/tracks.md). The
+# random passable boxes) on a pool of skir (weight 8) + 16 generated tracks (issue 10; docs/tracks.md). The
 # tracks are 31-118 m long: `count_length_m: 31` makes `count: [2, 4]` a density (2-4 boxes per 31 m,
 # skir's length: 4-15 boxes on the long tracks; with 3 boxes per episode on every track the boxes were
 # too rare in the data and the L1 fit learned to ignore them). Evaluated with 2 boxes on the training
@@ -14,6 +14,7 @@ stages: [collect, bc, dagger, ppo, eval]
 track:
   pool: [../tracks/skir]
   generate: {count: 16, seed: 100}
+  weights: {skir: 8}  # skir is 31 m of ~1,600: drawn 8x as often (~14 % of the steps instead of ~2 %)
 obstacles:
   layout: random
   count: [2, 4]
