@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pwl.core.results import read_yaml
-from pwl.core.track import TrackError
+from pwl.core.track import TrackError, is_real
 from pwl.core.planning import ReferencePath, left_normals
 
 
@@ -37,21 +37,17 @@ def load_layouts(path: str | Path) -> tuple[dict[str, np.ndarray], tuple[float, 
             raise TrackError(f"{path}: layouts: {name!r} is not a usable layout name (reserved or not text)")
         pts = [] if pts is None else pts
         ok = isinstance(pts, list) and all(
-            isinstance(p, list) and len(p) == 2 and all(_is_real(v) for v in p) for p in pts)
+            isinstance(p, list) and len(p) == 2 and all(is_real(v) for v in p) for p in pts)
         if not ok:
             raise TrackError(f"{path}: layouts.{name}: expected a list of [x, y] box centres (finite numbers)")
         layouts[name] = np.asarray(pts, dtype=float).reshape(-1, 2)
     return layouts, size
 
 
-def _is_real(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
-
-
 def _box_size(path: Path, size) -> tuple[float, float]:
     """`size: s` or `size: [w, h]`: finite, > 0 and at most 10 m."""
     sides = [size] if not isinstance(size, list) else size
-    if len(sides) not in (1, 2) or not all(_is_real(v) and 0 < v <= 10 for v in sides):
+    if len(sides) not in (1, 2) or not all(is_real(v) and 0 < v <= 10 for v in sides):
         raise TrackError(f"{path}: size: expected s or [w, h] in metres, each in (0, 10], got {size!r}")
     return (float(sides[0]), float(sides[-1]))
 

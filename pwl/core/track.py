@@ -111,10 +111,15 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
 
 
+def is_real(v) -> bool:
+    """A finite int or float that is not a bool (YAML `true` is not a number here)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
 def _map_number(yaml_path: Path, meta: dict, key: str) -> float:
     """meta[key] as a finite float, else a TrackError naming the file and the key."""
     v = meta[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+    if not is_real(v):
         raise TrackError(f"{yaml_path}: {key}: expected a finite number, got {v!r}")
     return float(v)
 
