@@ -77,9 +77,14 @@ class MPCParams(StrictModel):
     def _rate_weights(cls, v, info):
         return _diagonal_weights(v, NU, info.field_name)
 
+    @property
+    def fixed_v_max(self) -> float | None:
+        """The speed bound known up front: v_max, else the fixed reference speed (None: the path's)."""
+        return self.v_max if self.v_max is not None else self.speed
+
     @model_validator(mode="after")
     def _speed_range(self):
-        v_max = self.v_max if self.v_max is not None else self.speed
+        v_max = self.fixed_v_max
         if v_max is not None and not v_max > self.v_min:
             raise ValueError(f"v_max ({v_max}) must be > v_min ({self.v_min})")
         return self
@@ -159,7 +164,7 @@ class KinematicMPC(Controller):
         self.max_dsteer = rate * p.dt_mpc
         self.max_daccel = p.max_jerk * p.dt_mpc
         # Speed bound: v_max, else the fixed reference speed, else the path's fastest v (set_path).
-        self._v_max_fixed = p.v_max if p.v_max is not None else p.speed
+        self._v_max_fixed = p.fixed_v_max
         self.v_max = self._v_max_fixed if self._v_max_fixed is not None else 2.0
         # Integer substep schedule: float time accumulates rounding and skips/doubles solves.
         self.period = max(1, round(1.0 / (p.rate_hz * self.dt)))
