@@ -80,18 +80,17 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
     data set (observations, expert labels), which a later `ppo` stage can regularise towards."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    X, Y = [obs], [labels]
+    X, Y = obs, labels  # the union so far
     summary = []
     for r in range(params.rounds):
         new_obs, new_lab, stats = rollout(env, actor, expert, params.steps, rng, params.beta)
-        X.append(new_obs)
-        Y.append(new_lab)
+        X, Y = np.concatenate([X, new_obs]), np.concatenate([Y, new_lab])
         bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
                       batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,
                       progress_bar=params.progress_bar)
         extra = {"round": r + 1, "rollout_lap_rate": stats["lap_rate"], "rollout_collision_rate": stats["collision_rate"],
-                 "rollout_episodes": stats["episodes"], "dataset": int(sum(len(x) for x in X))}
-        rows = train_bc(actor, np.concatenate(X), np.concatenate(Y), bc, generator, env if params.eval_episodes else None,
+                 "rollout_episodes": stats["episodes"], "dataset": len(X)}
+        rows = train_bc(actor, X, Y, bc, generator, env if params.eval_episodes else None,
                         eval_seed=eval_seed, log=_RoundLog(log, extra))
         summary.append({**extra, **rows[-1]})
-    return summary, np.concatenate(X), np.concatenate(Y)
+    return summary, X, Y

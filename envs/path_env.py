@@ -139,7 +139,6 @@ class PathPlanningEnv(gym.Env):
                              f"allowed: none, random, {', '.join(layouts)}")
         return layouts, size
 
-
     def _track_weights(self, weights: dict[str, float]) -> np.ndarray | None:
         """track.weights -> the pool's draw probabilities (None: uniform, the draws of before)."""
         if not weights:
@@ -220,12 +219,8 @@ class PathPlanningEnv(gym.Env):
         self.last_offsets = np.zeros(cfg.horizon)
         obs = self._observe()
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
-        # A count drawn per episode gives layouts of different sizes: a tuple of (2,) rows then, so that
-        # vector envs can batch the info (an object array) where they stack fixed-shape arrays.
-        varying = oc.layout == "random" and (len(oc.count_choices) > 1 or
-                                             (oc.count_length_m is not None and len(self.tracks) > 1))
-        return obs, {"s": self._s, "start_s": start_s, "track": self.track.name,
-                     "obstacles": tuple(obstacles.copy()) if varying else obstacles.copy()}
+        # Layouts of different sizes (a count drawn per episode) batch in the vector envs (agents/vector.py)
+        return obs, {"s": self._s, "start_s": start_s, "track": self.track.name, "obstacles": obstacles.copy()}
 
     def step(self, action):
         cfg, rew = self.cfg.env, self.cfg.env.reward
