@@ -278,6 +278,18 @@ def test_a_bc_term_without_demonstrations_is_refused_before_training(tmp_path, c
     assert_refused(capsys, path, expect=expect)
 
 
+@pytest.mark.parametrize("stages, train, expect", [
+    (["collect", "ppo"], {"ppo": {"bc_coef": 1.0}}, "stage collect records none"),  # collect without an expert
+    (["collect", "bc"], {"bc": {"target": "expert"}}, "stage collect records none"),
+    (["collect", "bc", "dagger"], {}, "stage collect records none"),
+    (["bc"], {}, "stage bc needs demonstrations"),
+])
+def test_demonstrations_without_what_a_stage_reads_are_refused_before_anything_runs(tmp_path, capsys, stages,
+                                                                                    train, expect):
+    path = experiment(tmp_path, stages=stages, agent={"name": "ppo"}, train=train)
+    assert_refused(capsys, path, expect=expect)
+
+
 # ------------------------------------------------------------------------------------ output folders
 
 def test_a_locked_folder_is_refused_and_left_intact(tmp_path, capsys):

@@ -71,6 +71,7 @@ def check_env(exp: Experiment, ctx) -> None:
 def check_checkpoints(exp: Experiment, env) -> None:
     """Load every policy/dataset the stages will read and compare its spec with `env`'s."""
     produced: set[str] = set()
+    source = None  # the stage that wrote the latest demonstrations so far
     spec = env.obs_spec
     for stage in exp.stages:
         if stage == "eval" and "checkpoint" not in produced and exp.agent.checkpoint is not None \
@@ -80,21 +81,38 @@ def check_checkpoints(exp: Experiment, env) -> None:
             _load_policy(exp.agent.init, spec, "agent.init")
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
-        if stage == "bc" and "dataset" not in produced and exp.stage_params("bc").get("dataset") is not None:
-            _load_dataset(Path(exp.stage_params("bc")["dataset"]), exp, env, "train.bc.dataset")
+        if stage == "bc":  # its own data set if given (it is the one used), else the latest of this run
+            bc = exp.stage_params("bc")
+            _check_demonstrations(exp, env, "stage bc", "train.bc.dataset", bc.get("dataset"),
+                                  bc.get("target") == "expert", source)
+        if stage == "dagger":
+            _check_demonstrations(exp, env, "stage dagger", None, None, True, source)
         if stage == "ppo" and exp.stage_params("ppo").get("bc_coef", 0) > 0:
-            dataset = exp.stage_params("ppo").get("bc_dataset")
-            if dataset is not None:
-                _load_dataset(Path(dataset), exp, env, "train.ppo.bc_dataset")
-            elif "dataset" not in produced:
-                from agents.policy import CheckpointError
-
-                raise CheckpointError("train.ppo.bc_coef > 0 needs expert demonstrations: run `collect` (with "
-                                      "train.collect.expert) or `dagger` before `ppo`, or set train.ppo.bc_dataset")
+            _check_demonstrations(exp, env, "train.ppo.bc_coef > 0", "train.ppo.bc_dataset",
+                                  exp.stage_params("ppo").get("bc_dataset"), True, source)
+        if "dataset" in getattr(registry.get("stage", stage), "produces", ()):
+            source = stage
         produced |= set(getattr(registry.get("stage", stage), "produces", ()))
 
 
-def _load_dataset(path: Path, exp: Experiment, env, key: str) -> None:
+def _check_demonstrations(exp: Experiment, env, who: str, key: str | None, given, expert: bool,
+                          source: str | None) -> None:
+    """The data set `who` will read: `given` (the file its `key` names), else the one stage `source`
+    of this run writes; `expert`: it must hold expert offsets (labels of train.collect.expert)."""
+    from agents.policy import CheckpointError
+
+    if given is not None:
+        _load_dataset(Path(given), exp, env, key, expert)
+    elif source is None:
+        also = f", or set {key}" if key else ""
+        raise CheckpointError(f"{who} needs {'expert ' if expert else ''}demonstrations: run `collect`"
+                              f"{' (with train.collect.expert)' if expert else ''} before it{also}")
+    elif expert and source == "collect" and exp.stage_params("collect").get("expert") is None:
+        raise CheckpointError(f"{who} needs expert offsets, but stage collect records none: set train.collect.expert "
+                              "(e.g. lattice)")
+
+
+def _load_dataset(path: Path, exp: Experiment, env, key: str, expert: bool) -> None:
     from agents.bc import dataset_meta, load_dataset
     from agents.policy import CheckpointError
 
@@ -104,7 +122,7 @@ def _load_dataset(path: Path, exp: Experiment, env, key: str) -> None:
         if isinstance(e, CheckpointError):
             raise CheckpointError(f"{key}: {e}") from None
         raise CheckpointError(f"{key}: {path}: not a readable dataset ({e.__class__.__name__})") from None
-    if key == "train.ppo.bc_dataset" and "expert" not in data:
+    if expert and "expert" not in data:
         raise CheckpointError(f"{key}: {path} has no expert offsets (collect it with train.collect.expert)")
 
 

@@ -189,14 +189,11 @@ def ppo_stage(exp, ctx) -> None:
     env_config = exp.env_config(ctx.raceline)
     env_fns = [partial(build_worker_env, env_config) for _ in range(params.num_envs)]
     demos = None
-    if params.bc_coef > 0:  # regularised towards the expert's labels of the latest demonstrations
+    if params.bc_coef > 0:  # regularised towards the expert's labels (checked by pwl/app/checks.py)
         dataset = params.bc_dataset or ctx.dataset
         if dataset is None:
-            raise CheckpointError("train.ppo.bc_coef > 0 needs expert demonstrations: run `collect` "
-                                  "(with train.collect.expert) or `dagger` before `ppo`, or set train.ppo.bc_dataset")
-        data, _ = load_dataset(dataset, expect=dataset_meta(exp, ctx.make_env(exp)))
-        if "expert" not in data:
-            raise CheckpointError(f"train.ppo.bc_dataset: {dataset} has no expert offsets (train.collect.expert)")
+            raise CheckpointError("train.ppo.bc_coef > 0 needs expert demonstrations (train.ppo.bc_dataset)")
+        data, _ = load_dataset(dataset)
         demos = (data["obs"], data["expert"])
         log.info(f"ppo: BC term x{params.bc_coef} on {len(demos[0])} expert-labelled observations of {dataset}")
     ctx.checkpoint = train(exp, ctx, params, env_fns=env_fns, demos=demos)
