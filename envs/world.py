@@ -226,18 +226,9 @@ class World:
         self._pose = (x, y, theta)  # plain floats for the per-substep clearance
 
     def move_car(self, x: float, y: float, theta: float) -> bool:
-        """`set_car_pose` then `car_touches`, in one call (the env's substep)."""
-        if _cp is not None:
-            _cp.cpBodySetPosition(self._cbody, (x, y))
-            _cp.cpBodySetAngle(self._cbody, theta)
-            self._pose = (x, y, theta)
-            _cp.cpSpaceShapeQuery(self._cspace, self._ccar, _cp.ext_cpSpaceShapeQueryFunc, self._touch_handle)
-            if self._touching:
-                self._touching.clear()
-                return True
-            return False
-        self.set_car_pose(x, y, theta)  # pragma: no cover
-        return self.car_touches()  # pragma: no cover
+        """`set_car_pose` then `car_touches` (the env's substep)."""
+        self.set_car_pose(x, y, theta)
+        return self.car_touches()
 
     def car_collides(self) -> bool:
         """True if the car footprint overlaps a wall or an obstacle (at the body's current pose).
