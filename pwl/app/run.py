@@ -19,6 +19,7 @@ from pwl.app.config import ConfigError, Experiment, load_experiments
 from pwl.app.errors import error_types, report
 from pwl.app.stages import RunContext, resuming
 from pwl.core import registry
+from pwl.core.interfaces import VehicleParams
 from pwl.core.results import RunLock, clean_temp_files, write_yaml
 
 log = logging.getLogger("pwl")
@@ -44,10 +45,10 @@ def prepare(exp: Experiment) -> RunContext:
         if exp.track.raceline == "optimize":
             from pwl.raceline import load_or_optimize
 
-            car = exp.env.vehicle  # the raceline keeps this car's body off the walls
+            car = VehicleParams(**exp.env.vehicle.model_dump())  # the raceline keeps this car's body off the walls
             ctx.raceline = load_or_optimize(exp.track.centerline, cache_dir=Path("results") / ".cache" / "raceline",
                                             map_path=exp.track.map, width_car=car.width, length_car=car.length,
-                                            rear_overhang=0.5 * (car.length - car.lf - car.lr))
+                                            rear_overhang=car.rear_overhang)
         from pwl.app.tracks import materialise_pools
 
         materialise_pools(exp)  # track pools `generate:` (cached) -> folders; eval.tracks checked
