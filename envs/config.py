@@ -6,7 +6,7 @@ The same sections appear in an experiment YAML (`track`, `obstacles`, `env`, `co
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import pydantic
 
@@ -33,7 +33,7 @@ class TrackConfig(StrictModel):
     pool: Optional[list[Path]] = None
     order: Literal["random", "cycle"] = "random"  # a pool's track per episode: seeded draw, or each in turn
     # order random: relative draw weights by track (folder) name, 1 for a track not named ({skir: 8})
-    weights: dict[str, float] = {}
+    weights: dict[str, Annotated[float, pydantic.Field(ge=0)]] = {}
     clearance_margin: float = pydantic.Field(0.02, ge=0)  # m, car body to wall along the line (track check)
 
     @pydantic.model_validator(mode="before")

@@ -147,8 +147,6 @@ class PathPlanningEnv(gym.Env):
         unknown = sorted(set(weights) - set(names))
         if unknown:
             raise TrackError(f"track.weights: {', '.join(unknown)} not in the pool ({', '.join(names[:4])}, ...)")
-        if any(not (math.isfinite(w) and w >= 0) for w in weights.values()):
-            raise TrackError("track.weights: every weight must be finite and >= 0")
         w = np.array([weights.get(n, 1.0) for n in names], dtype=float)
         if w.sum() <= 0:
             raise TrackError("track.weights: every track has weight 0")
