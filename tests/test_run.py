@@ -224,6 +224,20 @@ def test_set_track_to_a_pool_replaces_the_files_single_track():
     assert exp.track.map is None and [str(p) for p in exp.track.pool] == [str(heldout)]
 
 
+def test_set_one_pool_key_merges_into_the_files_pool():
+    """`--set track.generate.min_radius=2.5` on a pool file keeps its pool, generate seed and weights;
+    `--set track.map=...` on it drives that map alone."""
+    exp = load_experiment(ROOT / "assets" / "experiments" / "nudge_tracks.yaml",
+                          ["track.generate.min_radius=2.5", "track.weights.skir=16"])
+    assert [p.name for p in map(Path, exp.track.pool)] == ["skir"]
+    assert (exp.track.generate.seed, exp.track.generate.count, exp.track.generate.min_radius) == (100, 16, 2.5)
+    assert exp.track.weights == {"skir": 16}
+    heldout = ROOT / "assets" / "tracks" / "heldout"
+    exp = load_experiment(ROOT / "assets" / "experiments" / "nudge_tracks.yaml",
+                          [f"track.map={heldout / 'heldout_map.yaml'}", f"track.raceline={heldout / 'heldout_raceline.csv'}"])
+    assert exp.track.pool in (None, []) and exp.track.generate is None and Path(exp.track.map).name == "heldout_map.yaml"
+
+
 def test_resolved_config_with_path_params_is_plain_yaml(tmp_path):
     """Stage params that are paths (train.bc.dataset, train.ppo.bc_dataset) are written as strings."""
     from pwl.app.run import resolved_config

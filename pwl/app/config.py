@@ -278,11 +278,23 @@ def _read(path: str | Path, overrides: list[str] | None) -> tuple[dict, Path]:
     for assignment in overrides or []:
         apply_override(given, assignment)
     _resolve_paths(given, Path.cwd())
-    track = given.get("track")
-    if isinstance(track, dict) and ("pool" in track or "generate" in track):
-        data.pop("track", None)  # a pool given on the command line replaces the file's track (they exclude each other)
+    _drop_excluded_track_keys(data.get("track"), given.get("track"))
     _merge(data, given)
     return data, path
+
+
+SINGLE_TRACK_KEYS, POOL_KEYS = ("map", "raceline", "centerline"), ("pool", "generate", "weights")
+
+
+def _drop_excluded_track_keys(file_track: Any, given: Any) -> None:
+    """A pool given on the command line replaces the file's single track and a map its pool (they
+    exclude each other); a key of the same kind (`--set track.generate.seed=1`) merges into the file's."""
+    if not isinstance(file_track, dict) or not isinstance(given, dict):
+        return
+    for mine, theirs in ((POOL_KEYS, SINGLE_TRACK_KEYS), (SINGLE_TRACK_KEYS, POOL_KEYS)):
+        if any(given.get(k) is not None for k in mine[:2] if k in given):
+            for k in theirs:
+                file_track.pop(k, None)
 
 
 def _merge(into: dict, new: dict) -> None:
