@@ -238,6 +238,13 @@ def test_set_one_pool_key_merges_into_the_files_pool():
     assert exp.track.pool in (None, []) and exp.track.generate is None and Path(exp.track.map).name == "heldout_map.yaml"
 
 
+def test_set_an_empty_section_clears_the_files():
+    """`--set eval.tracks={}` evaluates on the training track only (was: merged into the file's, a no-op)."""
+    f = ROOT / "assets" / "experiments" / "nudge_tracks.yaml"
+    assert load_experiment(f).eval.tracks
+    assert not load_experiment(f, ["eval.tracks={}"]).eval.tracks
+
+
 def test_resolved_config_with_path_params_is_plain_yaml(tmp_path):
     """Stage params that are paths (train.bc.dataset, train.ppo.bc_dataset) are written as strings."""
     from pwl.app.run import resolved_config

@@ -298,9 +298,10 @@ def _drop_excluded_track_keys(file_track: Any, given: Any) -> None:
 
 
 def _merge(into: dict, new: dict) -> None:
-    """Deep-merge `new` into `into` (sections merged, values replaced)."""
+    """Deep-merge `new` into `into` (sections merged, values replaced; an empty section, e.g.
+    `--set eval.tracks={}`, replaces the file's)."""
     for k, v in new.items():
-        if isinstance(v, dict) and isinstance(into.get(k), dict):
+        if isinstance(v, dict) and v and isinstance(into.get(k), dict):
             _merge(into[k], v)
         else:
             into[k] = v
