@@ -98,6 +98,29 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     assert main(["generate", str(tmp_path / "out"), "--length", "90,40"]) == 2
     assert not (tmp_path / "out").exists()
+    capsys.readouterr()
+    assert main(["generate", str(tmp_path / "out"), "--corners", "2,8"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "corners" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_corner_count_range_reaches_the_polygon_loops():
+    """`corners` sets the star polygon's corner count: a 3-corner loop has fewer curvature peaks than a
+    30-corner one of the same length (runs of curvature above its mean, median over 6 seeds)."""
+    from pwl.app.tracks import _curvature, _polygon_loop, _resample
+
+    def peaks(corners):
+        counts = []
+        for seed in range(6):
+            xy = _polygon_loop(np.random.default_rng(seed), 4000, corners)
+            xy = xy * 300.0 / np.sum(np.hypot(*(np.roll(xy, -1, axis=0) - xy).T))
+            k = np.abs(_curvature(_resample(xy, 0.2)))
+            big = k > k.mean()
+            counts.append(int(np.sum(big & ~np.roll(big, 1))))
+        return np.median(counts)
+
+    assert peaks((3, 3)) <= 4 < 10 <= peaks((30, 30))
 
 
 def test_run_on_a_pool_with_eval_track_sets(generated, tmp_path, monkeypatch):

@@ -44,9 +44,10 @@ class GenerateParams(StrictModel):
     length: tuple[float, float] = (50.0, 120.0)  # m, lap length drawn uniformly
     width: tuple[float, float] = (2.0, 2.4)      # m, total track width drawn uniformly
     min_radius: float = pydantic.Field(3.0, gt=0)  # m, tightest centerline corner
+    corners: tuple[int, int] = (5, 10)  # corners of the polygon-style loops, drawn uniformly (many: F1-like)
     resolution: float = pydantic.Field(0.05, gt=0)  # m per map pixel
 
-    @pydantic.field_validator("length", "width", mode="before")
+    @pydantic.field_validator("length", "width", "corners", mode="before")
     @classmethod
     def _range(cls, v):
         if isinstance(v, (int, float)):
@@ -58,10 +59,12 @@ class GenerateParams(StrictModel):
 
     @pydantic.model_validator(mode="after")
     def _ordered(self):
-        for name in ("length", "width"):
+        for name in ("length", "width", "corners"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be a range lo,hi with 0 < lo <= hi, got {lo},{hi}")
+        if self.corners[0] < 3:
+            raise ValueError(f"corners {self.corners[0]}: a loop needs at least 3")
         if self.width[0] < 1.0:
             raise ValueError(f"width {self.width[0]} m leaves no room for a 0.31 m car and a margin")
         if self.length[0] < 8 * np.pi * self.min_radius / 4:
@@ -72,21 +75,21 @@ class GenerateParams(StrictModel):
 # --------------------------------------------------------------------------- geometry
 
 
-def _loop(rng: np.random.Generator, length: float, n: int = 4000) -> np.ndarray:
+def _loop(rng: np.random.Generator, length: float, corners: tuple[int, int] = (5, 10), n: int = 4000) -> np.ndarray:
     """A random simple closed curve (n, 2), counter-clockwise, `length` m long: half the draws
     flowing (harmonics), half corners and straights (a B-spline on a random star polygon)."""
-    xy = _harmonic_loop(rng, n) if rng.random() < 0.4 else _polygon_loop(rng, n)
+    xy = _harmonic_loop(rng, n) if rng.random() < 0.4 else _polygon_loop(rng, n, corners)
     phi = rng.uniform(0, 2 * np.pi)
     xy = xy @ np.array([[np.cos(phi), np.sin(phi)], [-np.sin(phi), np.cos(phi)]])
     return xy * length / np.sum(np.hypot(*(np.roll(xy, -1, axis=0) - xy).T))
 
 
-def _polygon_loop(rng: np.random.Generator, n: int) -> np.ndarray:
-    """Periodic cubic B-spline on a star polygon of 5-10 corners; some edges get two extra
+def _polygon_loop(rng: np.random.Generator, n: int, corners: tuple[int, int] = (5, 10)) -> np.ndarray:
+    """Periodic cubic B-spline on a star polygon of `corners` (5-10) corners; some edges get two extra
     collinear control points, which makes them straights (sharper corners at their ends)."""
     from scipy.interpolate import BSpline
 
-    k = int(rng.integers(5, 11))
+    k = int(rng.integers(corners[0], corners[1] + 1))
     angles = np.sort(rng.uniform(0, 2 * np.pi, k))
     while np.min(np.diff(np.append(angles, angles[0] + 2 * np.pi))) < 0.5 * np.pi / k:
         angles = np.sort(rng.uniform(0, 2 * np.pi, k))
@@ -150,7 +153,7 @@ def random_centerline(rng: np.random.Generator, p: GenerateParams, spacing: floa
     """Centerline (n, 4) `[x, y, w_right, w_left]`, counter-clockwise, from the generator `rng`."""
     for _ in range(attempts):
         length = rng.uniform(*p.length)
-        xy = _resample(_loop(rng, length), spacing)
+        xy = _resample(_loop(rng, length, p.corners, n=max(4000, int(length / 0.05))), spacing)
         if np.max(np.abs(_curvature(xy))) * p.min_radius > 1.0:
             continue
         s = np.arange(len(xy)) * spacing
@@ -384,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--length", default="50,120", help="lap length range lo,hi in m (default 50,120)")
     gen.add_argument("--width", default="2.0,2.4", help="track width range lo,hi in m (default 2.0,2.4)")
     gen.add_argument("--min-radius", type=float, default=3.0, help="tightest corner radius, m")
+    gen.add_argument("--corners", default="5,10", help="corner count range lo,hi of the polygon-style loops "
+                     "(default 5,10; e.g. 15,30 with --length 250,550 for F1-like circuits)")
     gen.add_argument("--plot", type=Path, help="PNG with a grid of the generated tracks")
     chk = sub.add_parser("check", help="run the load-time track checks on track folders")
     chk.add_argument("folders", nargs="+")
@@ -395,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         return check_folders(args.folders)
     try:
         p = GenerateParams(count=args.count, seed=args.seed, length=args.length, width=args.width,
-                           min_radius=args.min_radius)
+                           min_radius=args.min_radius, corners=args.corners)
         folders = generate(args.out, p)
     except pydantic.ValidationError as e:
         err = e.errors()[0]
