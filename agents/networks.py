@@ -67,23 +67,24 @@ class Actor(nn.Module):
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
 
 
-class NumpyActor:
-    """A frozen copy of an Actor's mean for one observation at a time, in numpy float32.
+class NumpyMLP:
+    """A frozen numpy float32 copy of an Actor's mean or a Critic's value (ObsNorm + tanh MLP).
 
-    Planning is one observation per step, where torch's per-operator dispatch costs more than the
-    arithmetic: this forward pass (the same affine maps and tanh, float32) is ~3x cheaper per call
-    and agrees with the torch actor to float32 rounding (tests/test_bc.py). Rebuild it after the
-    weights change."""
+    Planning is one observation per step and a rollout one small batch per step, where torch's
+    per-operator dispatch costs more than the arithmetic: this forward pass (the same affine maps
+    and tanh, float32) is ~3-8x cheaper per call and agrees with torch to float32 rounding
+    (tests/test_bc.py, tests/test_ppo.py). Rebuild it after the weights change."""
 
-    def __init__(self, actor: Actor):
-        linears = [m for m in actor.net if isinstance(m, nn.Linear)]
-        if len(linears) != actor.layers + 1 or not all(isinstance(m, (nn.Linear, nn.Tanh)) for m in actor.net):
-            raise TypeError("NumpyActor expects the tanh MLP of agents.networks.mlp")
+    def __init__(self, module: "Actor | Critic"):
+        linears = [m for m in module.net if isinstance(m, nn.Linear)]
+        if len(linears) != module.layers + 1 or not all(isinstance(m, (nn.Linear, nn.Tanh)) for m in module.net):
+            raise TypeError(f"{type(self).__name__} expects the tanh MLP of agents.networks.mlp")
         with torch.no_grad():
-            self.mean = actor.norm.mean.numpy().astype(np.float32)
-            self.std = actor.norm.std.numpy().astype(np.float32)
-            self.layers = [(m.weight.numpy().T.astype(np.float32), m.bias.numpy().astype(np.float32))
-                           for m in linears]
+            self.mean = module.norm.mean.numpy().astype(np.float32)
+            self.std = module.norm.std.numpy().astype(np.float32)
+            # C order: OpenBLAS multiplies by a transposed (Fortran-order) copy ~3x slower (8 rows: 37 vs 11 us)
+            self.layers = [(np.ascontiguousarray(m.weight.numpy().T, dtype=np.float32),
+                            m.bias.numpy().astype(np.float32)) for m in linears]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = (np.asarray(obs, dtype=np.float32) - self.mean) / self.std
@@ -96,11 +97,15 @@ class NumpyActor:
         return x
 
 
+NumpyActor = NumpyMLP  # the planning path's name (agents/policy.py)
+
+
 class Critic(nn.Module):
     """Observation -> state value; normalises with the actor's statistics."""
 
     def __init__(self, obs_dim: int, hidden: int = 256, layers: int = 4):
         super().__init__()
+        self.layers = layers
         self.norm = ObsNorm(obs_dim)
         self.net = mlp(obs_dim, 1, hidden, layers, out_std=1.0)
 

@@ -38,8 +38,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from agents.networks import Actor, Critic
+from agents.networks import Actor, Critic, NumpyMLP
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
+from agents.ppo_update import _mean, ppo_update
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
 from agents.train_log import TrainLog, check_backends
 from agents.vector import BatchedVectorEnv, make_vector_env, step_ended_infos
@@ -98,6 +99,8 @@ class PPOParams(StrictModel):
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
     log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True
+    # the update's float32 GEMMs: medium = bfloat16 products, float32 sums where the CPU has them (agents/ppo_update.py)
+    matmul_precision: Literal["highest", "high", "medium"] = "medium"
     torch_threads: int = pydantic.Field(1, ge=1)  # rollout inference (env workers have one core each)
     # the update's actor and critic passes in two threads (None: when the envs run batched, i.e. cores are free)
     parallel_update: Optional[bool] = None
@@ -141,6 +144,25 @@ class ActorCritic(nn.Module):
         action = mean + scale * torch.randn(mean.shape, generator=generator)
         logprob = -((action - mean) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
         return action, logprob.sum(-1), self.critic(obs)
+
+
+class RolloutPolicy:
+    """`ActorCritic.act` in numpy float32 (agents.networks.NumpyMLP) for the rollout's small batches:
+    the same numbers to float32 rounding (tests/test_ppo.py) at a fraction of torch's per-call cost
+    (8 rows: ~70 vs ~450 us here); the noise is drawn from the run's torch generator as before.
+    A frozen copy: build one per rollout."""
+
+    def __init__(self, agent: ActorCritic):
+        self.actor, self.critic = NumpyMLP(agent.actor), NumpyMLP(agent.critic)
+        with torch.no_grad():
+            self.scale = agent.actor.log_std.exp().numpy().astype(np.float32)
+        self.log_norm = (np.log(self.scale) + np.float32(math.log(math.sqrt(2 * math.pi)))).astype(np.float32)
+
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        mean = self.actor(obs)
+        action = mean + self.scale * torch.randn(mean.shape, generator=generator).numpy()
+        logprob = -((action - mean) ** 2) / (2 * self.scale ** 2) - self.log_norm
+        return action, logprob.sum(-1), self.critic(obs)[:, 0]
 
 
 def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None, obs_spec: dict,
@@ -216,90 +238,6 @@ def fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sa
         agent.actor.norm.set(mean, std)
     agent.critic.norm.load_state_dict(agent.actor.norm.state_dict())
     return count
-
-
-# ---------------------------------------------------------------------------------------------------- update
-
-
-def _mean(xs) -> float:
-    xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
-    return float(np.mean(xs)) if xs else math.nan
-
-
-def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
-                demo: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
-    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
-    dist = agent.dist(batch.obs[mb])
-    newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
-    logratio = newlogprob - batch.logprobs[mb]
-    ratio = logratio.exp()
-    with torch.no_grad():
-        kl = float(((ratio - 1) - logratio).mean())  # the k3 estimator (CleanRL)
-        clipfrac = float(((ratio - 1.0).abs() > p.clip_coef).float().mean())
-    mb_adv = batch.advantages[mb]
-    if p.norm_adv and len(mb) > 1:
-        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
-    entropy_loss = entropy.mean()
-    bc_loss = nn.functional.l1_loss(agent.actor(demo[0]), demo[1]) if demo is not None else None
-    if backward:
-        loss = pg_loss - p.ent_coef * entropy_loss
-        (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
-    return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
-
-
-def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor) -> float:
-    """Clipped value loss on one minibatch, backward (x vf_coef)."""
-    newvalue = agent.critic(batch.obs[mb])
-    returns, old_values = batch.returns[mb], batch.values[mb]
-    if p.clip_vloss:
-        v_unclipped = (newvalue - returns) ** 2
-        v_clipped = old_values + torch.clamp(newvalue - old_values, -p.clip_coef, p.clip_coef)
-        v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - returns) ** 2).mean()
-    else:
-        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
-    (v_loss * p.vf_coef).backward()
-    return v_loss.item()
-
-
-def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
-               shuffler: np.random.Generator, critic_only: bool = False,
-               pool: ThreadPoolExecutor | None = None,
-               demos: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
-    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up).
-
-    Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
-    actor's terms in the actor and of the value term in the critic: the two backward passes are done
-    apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
-    clipped step over all gradients, as CleanRL's joint loss; + the BC term on `demos` if p.bc_coef > 0.
-    """
-    n = len(batch)
-    mb_size = max(1, n // p.num_minibatches)
-    pg_losses, v_losses, entropies, kls, clipfracs, bc_losses = [], [], [], [], [], []
-    use_demos = demos is not None and p.bc_coef > 0 and not critic_only
-    params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
-    for _epoch in range(p.update_epochs):
-        order = shuffler.permutation(n)
-        for start in range(0, n - mb_size + 1, mb_size):
-            mb = torch.as_tensor(order[start:start + mb_size])
-            optimizer.zero_grad(set_to_none=True)
-            critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
-            pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
-            demo = (demos[0][pick], demos[1][pick]) if use_demos else None
-            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo)
-            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
-            nn.utils.clip_grad_norm_(params, p.max_grad_norm)
-            optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
-            pg_losses.append(pg_loss)
-            v_losses.append(v_loss)
-            entropies.append(entropy)
-            kls.append(kl)
-            clipfracs.append(clipfrac)
-            bc_losses.append(bc_loss)
-        if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
-            break
-    return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
-            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs), "bc_loss": _mean(bc_losses)}
 
 
 # ---------------------------------------------------------------------------------------------------- checkpoints
@@ -465,21 +403,23 @@ def collect_rollout(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTrack
 
     The model is that of the last update throughout, so a Ctrl-C (`Stop`) can leave at any step.
     """
-    obs_t = torch.as_tensor(run.next_obs, dtype=torch.float32)
+    policy = RolloutPolicy(run.agent)
+    obs = np.asarray(run.next_obs, dtype=np.float32)
     env_s = 0.0
     for step in range(buffer.num_steps):
         if interrupts.requested:
             raise Stop
         valid = ~autoreset  # after a done step comes the reset step: not a transition
-        action, logprob, value = run.agent.act(obs_t, run.sampler)
+        action, logprob, value = policy.act(obs, run.sampler)
         t = time.perf_counter()
-        next_obs, reward, term, trunc, infos = step_ended_infos(envs, action.numpy().astype(np.float32))
+        next_obs, reward, term, trunc, infos = step_ended_infos(envs, action)
         env_s += time.perf_counter() - t
-        buffer.add(step, obs_t, action, logprob, value.numpy(), valid, reward, term, trunc, infos)
+        buffer.add(step, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(logprob), value, valid,
+                   reward, term, trunc, infos)
         tracker.step(reward, valid, term | trunc, infos)
         run.global_step += int(valid.sum())
         autoreset = term | trunc
-        run.next_obs, obs_t = next_obs, torch.as_tensor(next_obs, dtype=torch.float32)
+        run.next_obs, obs = next_obs, np.asarray(next_obs, dtype=np.float32)
     return autoreset, env_s
 
 

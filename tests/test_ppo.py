@@ -564,3 +564,42 @@ def test_bc_term_pulls_the_actor_to_the_expert_and_only_when_asked(bc_coef):
     else:
         assert l1_after < 0.5 * l1_before
         assert stats["bc_loss"] > 0
+
+
+def test_numpy_rollout_policy_gives_torch_acts_numbers():
+    """RolloutPolicy (numpy float32) = ActorCritic.act (torch) on the same generator state: the same
+    noise, so actions, log-probs and values agree to float32 rounding, and the generators stay in step."""
+    torch.manual_seed(0)
+    p = ppo.PPOParams(log_std_init=-2.3)
+    agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
+    obs = np.random.default_rng(0).normal(size=(8, 12)).astype(np.float32)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a_t, lp_t, v_t = agent.act(torch.as_tensor(obs), g1)
+    a_n, lp_n, v_n = ppo.RolloutPolicy(agent).act(obs, g2)
+    assert a_n.dtype == np.float32 and a_n.shape == (8, 4) and lp_n.shape == (8,) and v_n.shape == (8,)
+    np.testing.assert_allclose(a_n, a_t.numpy(), atol=1e-6)
+    np.testing.assert_allclose(lp_n, lp_t.numpy(), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(v_n, v_t.numpy(), rtol=1e-5, atol=1e-5)
+    assert torch.equal(g1.get_state(), g2.get_state())
+
+
+@pytest.mark.parametrize("precision", ["highest", "medium"])
+def test_update_precision_is_scoped_and_an_unchanged_policy_reads_as_unchanged(precision):
+    """ppo_update runs at train.ppo.matmul_precision and restores torch's setting after; below
+    `highest` the rollout's log-probs are recomputed first, so the first minibatch of an unchanged
+    policy has ratio 1 (KL estimate ~0) whatever the GEMMs' rounding."""
+    torch.manual_seed(0)
+    p = ppo.PPOParams(update_epochs=1, num_minibatches=1, learning_rate=1e-12, matmul_precision=precision,
+                      log_std_init=-2.3)
+    agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
+    obs = torch.randn(256, 12, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        dist = agent.dist(obs)
+        actions = dist.sample()
+        logprobs = dist.log_prob(actions).sum(-1)  # at the default (highest) precision
+    zeros = torch.zeros(256)
+    batch = rollout.Batch(obs, actions, logprobs, torch.randn(256), zeros, zeros)
+    before = torch.get_float32_matmul_precision()
+    stats = ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-12), p, batch, np.random.default_rng(0))
+    assert torch.get_float32_matmul_precision() == before
+    assert abs(stats["approx_kl"]) < 1e-6 and stats["clipfrac"] == 0.0

@@ -1,0 +1,133 @@
+"""The PPO update: CleanRL's minibatch epochs on the clipped surrogate and clipped value loss.
+
+The update's float32 matrix products run at `train.ppo.matmul_precision` (torch's
+`set_float32_matmul_precision`): `medium` lets oneDNN multiply in bfloat16 with float32
+accumulation where the CPU has it (AMX / AVX-512-BF16: the update ~1.6x faster on this project's
+VM, docs/ppo.md), `highest` is plain float32. Elsewhere (rollout, eval) the precision is untouched.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.rollout import Batch
+
+if TYPE_CHECKING:
+    from agents.ppo import ActorCritic, PPOParams
+
+
+@contextlib.contextmanager
+def matmul_precision(level: str):
+    """torch's float32 matmul precision set to `level` inside the block, restored after."""
+    before = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision(level)
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(before)
+
+
+def _mean(xs) -> float:
+    xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
+                demo: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
+    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
+    dist = agent.dist(batch.obs[mb])
+    newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
+    logratio = newlogprob - batch.logprobs[mb]
+    ratio = logratio.exp()
+    with torch.no_grad():
+        kl = float(((ratio - 1) - logratio).mean())  # the k3 estimator (CleanRL)
+        clipfrac = float(((ratio - 1.0).abs() > p.clip_coef).float().mean())
+    mb_adv = batch.advantages[mb]
+    if p.norm_adv and len(mb) > 1:
+        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
+    entropy_loss = entropy.mean()
+    bc_loss = nn.functional.l1_loss(agent.actor(demo[0]), demo[1]) if demo is not None else None
+    if backward:
+        loss = pg_loss - p.ent_coef * entropy_loss
+        (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
+    return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
+
+
+def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor) -> float:
+    """Clipped value loss on one minibatch, backward (x vf_coef)."""
+    newvalue = agent.critic(batch.obs[mb])
+    returns, old_values = batch.returns[mb], batch.values[mb]
+    if p.clip_vloss:
+        v_unclipped = (newvalue - returns) ** 2
+        v_clipped = old_values + torch.clamp(newvalue - old_values, -p.clip_coef, p.clip_coef)
+        v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
+    (v_loss * p.vf_coef).backward()
+    return v_loss.item()
+
+
+def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
+               shuffler: np.random.Generator, critic_only: bool = False,
+               pool: ThreadPoolExecutor | None = None,
+               demos: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
+    """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up).
+
+    Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
+    actor's terms in the actor and of the value term in the critic: the two backward passes are done
+    apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
+    clipped step over all gradients, as CleanRL's joint loss; + the BC term on `demos` if p.bc_coef > 0.
+    """
+    with matmul_precision(p.matmul_precision):
+        if p.matmul_precision != "highest" and not critic_only:
+            batch = _relabel(agent, batch)
+        return _epochs(agent, optimizer, p, batch, shuffler, critic_only, pool, demos)
+
+
+def _relabel(agent: ActorCritic, batch: Batch) -> Batch:
+    """The rollout's log-probs again at the update's precision: in bfloat16 GEMMs the unchanged
+    policy's log-ratio is not 0 but noise (std ~0.06 at log-std -2.3, measured on a nudging data
+    set), which would read as policy change in the clip and the KL."""
+    with torch.no_grad():
+        logprobs = agent.dist(batch.obs).log_prob(batch.actions).sum(-1)
+    return dataclasses.replace(batch, logprobs=logprobs)
+
+
+def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
+            shuffler: np.random.Generator, critic_only: bool, pool: ThreadPoolExecutor | None,
+            demos: tuple[torch.Tensor, torch.Tensor] | None) -> dict:
+    n = len(batch)
+    mb_size = max(1, n // p.num_minibatches)
+    pg_losses, v_losses, entropies, kls, clipfracs, bc_losses = [], [], [], [], [], []
+    use_demos = demos is not None and p.bc_coef > 0 and not critic_only
+    params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
+    for _epoch in range(p.update_epochs):
+        order = shuffler.permutation(n)
+        for start in range(0, n - mb_size + 1, mb_size):
+            mb = torch.as_tensor(order[start:start + mb_size])
+            optimizer.zero_grad(set_to_none=True)
+            critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
+            pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
+            demo = (demos[0][pick], demos[1][pick]) if use_demos else None
+            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo)
+            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
+            nn.utils.clip_grad_norm_(params, p.max_grad_norm)
+            optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
+            pg_losses.append(pg_loss)
+            v_losses.append(v_loss)
+            entropies.append(entropy)
+            kls.append(kl)
+            clipfracs.append(clipfrac)
+            bc_losses.append(bc_loss)
+        if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
+            break
+    return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
+            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs), "bc_loss": _mean(bc_losses)}
