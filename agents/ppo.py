@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 import pydantic
 import torch
+from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm import tqdm
 
@@ -403,6 +404,12 @@ def collect_rollout(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTrack
 
     The model is that of the last update throughout, so a Ctrl-C (`Stop`) can leave at any step.
     """
+    with threadpool_limits(1, user_api="blas"):  # 8-row GEMMs: a second BLAS thread only spins on the envs' cores
+        return _collect(envs, run, buffer, tracker, autoreset, interrupts)
+
+
+def _collect(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
+             interrupts: Interrupts) -> tuple[np.ndarray, float]:
     policy = RolloutPolicy(run.agent)
     obs = np.asarray(run.next_obs, dtype=np.float32)
     env_s = 0.0
