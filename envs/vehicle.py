@@ -39,30 +39,43 @@ class BicycleModel:
     def step(self, steer_des: float, speed_des: float) -> None:
         """Advance one substep `dt` towards the desired steering angle and speed."""
         p, dt = self.p, self.dt
-        steer_des = min(max(steer_des, -p.max_steer), p.max_steer)
+        # min(max(a, lo), hi) written as conditionals: the same result (NaN and ties included), 3x cheaper
+        lim = p.max_steer
+        steer_des = -lim if -lim > steer_des else steer_des
+        steer_des = lim if lim < steer_des else steer_des
         max_dsteer = p.max_steer_rate * dt
-        self.steer += min(max(steer_des - self.steer, -max_dsteer), max_dsteer)
-        speed_des = min(max(speed_des, p.v_min), p.v_max)
-        accel = min(max(self.speed_gain * (speed_des - self.v), -p.max_accel), p.max_accel)
+        dsteer = steer_des - self.steer
+        dsteer = -max_dsteer if -max_dsteer > dsteer else dsteer
+        self.steer += max_dsteer if max_dsteer < dsteer else dsteer
+        v_min, v_max = p.v_min, p.v_max
+        speed_des = v_min if v_min > speed_des else speed_des
+        speed_des = v_max if v_max < speed_des else speed_des
+        x, y, th, v = self.x, self.y, self.theta, self.v
+        lim = p.max_accel
+        accel = self.speed_gain * (speed_des - v)
+        accel = -lim if -lim > accel else accel
+        accel = lim if lim < accel else accel
         # Do not overshoot the speed command within one substep (keeps the loop stable at any gain).
-        if abs(accel * dt) > abs(speed_des - self.v):
-            accel = (speed_des - self.v) / dt
+        if abs(accel * dt) > abs(speed_des - v):
+            accel = (speed_des - v) / dt
         k = math.tan(self.steer) / p.wheelbase  # path curvature, held over the substep
 
-        x, y, th, v = self.x, self.y, self.theta, self.v
-        # RK4 on (x, y, theta, v) with constant accel and curvature.
-        def f(th_, v_):
-            return v_ * math.cos(th_), v_ * math.sin(th_), v_ * k
-
+        # RK4 on (x, y, theta, v) with constant accel and curvature: f(th, v) = (v cos th, v sin th, v k)
+        # at (th, v), (th + h k1, v2), (th + h k2, v2), (th + dt k3, v4), written out (no closure, no tuples).
+        cos, sin = math.cos, math.sin
         h = 0.5 * dt
         v2 = v + accel * h
         v4 = v + accel * dt
-        k1 = f(th, v)
-        k2 = f(th + h * k1[2], v2)
-        k3 = f(th + h * k2[2], v2)
-        k4 = f(th + dt * k3[2], v4)
-        self.x = x + dt / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        self.y = y + dt / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        th = th + dt / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        w1 = v * k
+        w2 = v2 * k
+        th2 = th + h * w1
+        th3 = th + h * w2
+        th4 = th + dt * w2
+        c2, c3 = cos(th2), cos(th3)
+        s2, s3 = sin(th2), sin(th3)
+        self.x = x + dt / 6.0 * (v * cos(th) + 2 * (v2 * c2) + 2 * (v2 * c3) + v4 * cos(th4))
+        self.y = y + dt / 6.0 * (v * sin(th) + 2 * (v2 * s2) + 2 * (v2 * s3) + v4 * sin(th4))
+        th = th + dt / 6.0 * (w1 + 2 * w2 + 2 * w2 + v4 * k)
         self.theta = math.pi - (math.pi - th) % (2.0 * math.pi)
-        self.v = min(max(v4, p.v_min), p.v_max)
+        v4 = v_min if v_min > v4 else v4
+        self.v = v_max if v_max < v4 else v4

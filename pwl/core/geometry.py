@@ -74,18 +74,25 @@ class Polyline:
         path = np.asarray(path, dtype=float).reshape(-1, 4)
         if len(path) == 0:
             raise ValueError("a path needs at least one point")
-        path = drop_repeated_points(path)
-        d = np.diff(path[:, :2], axis=0)
-        len2 = d[:, 0] ** 2 + d[:, 1] ** 2
-        self._xy, self._d = path[:, :2], d
+        # Plain-float lists first: on ~10 points a list comprehension beats numpy's per-call overhead,
+        # and - * + and sqrt are correctly rounded either way (the same floats as numpy's diff, d ** 2).
+        x, y, v, _ = path.T.tolist()
+        dx = [b - a for a, b in zip(x, x[1:])]
+        dy = [b - a for a, b in zip(y, y[1:])]
+        len2 = [a * a + b * b for a, b in zip(dx, dy)]
+        # A repeated point has a segment shorter than 1e-9 (drop_repeated_points' hypot test); segments
+        # with len2 > 1e-16 are far above it, so only paths with a shorter one take numpy's exact test.
+        if not len2 or min(len2) <= 1e-16:
+            path = drop_repeated_points(path)
+            d = np.diff(path[:, :2], axis=0)
+            x, y, v, _ = path.T.tolist()
+            dx, dy = d.T.tolist()
+            len2 = (d[:, 0] ** 2 + d[:, 1] ** 2).tolist()
+        self._xy = path[:, :2]
         self.n_seg = len(path) - 1
-        self.x = path[:, 0].tolist()
-        self.y = path[:, 1].tolist()
-        self.v = path[:, 2].tolist()
-        self.dx = d[:, 0].tolist()
-        self.dy = d[:, 1].tolist()
-        self.len2 = len2.tolist()
-        self.seg_len = np.sqrt(len2).tolist()
+        self.x, self.y, self.v, self.dx, self.dy, self.len2 = x, y, v, dx, dy, len2
+        self.seg_len = [math.sqrt(a) for a in len2]
+        self._segs = list(zip(x, y, dx, dy, len2))  # one tuple per segment, for project
 
     # Heading and curvature are computed on first use: Pure Pursuit never needs them.
     @functools.cached_property
@@ -96,7 +103,7 @@ class Polyline:
     @functools.cached_property
     def kappa(self) -> list[float]:
         """Vertex curvatures: turning angle at a vertex over the mean length of its two segments."""
-        d, seg_len = self._d, np.asarray(self.seg_len)
+        d, seg_len = np.diff(self._xy, axis=0), np.asarray(self.seg_len)
         kappa = np.zeros(self.n_seg + 1)
         if self.n_seg > 1:
             seg_heading = np.arctan2(d[:, 1], d[:, 0])
@@ -108,9 +115,8 @@ class Polyline:
     def project(self, px: float, py: float) -> tuple[int, float, float]:
         """Closest point of the polyline to (px, py): (segment index, parameter in [0, 1], dist^2)."""
         best_i, best_t, best_d2 = 0, 0.0, math.inf
-        for i in range(self.n_seg):
-            ax, ay, dx, dy = self.x[i], self.y[i], self.dx[i], self.dy[i]
-            t = ((px - ax) * dx + (py - ay) * dy) / self.len2[i]
+        for i, (ax, ay, dx, dy, len2) in enumerate(self._segs):
+            t = ((px - ax) * dx + (py - ay) * dy) / len2
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
             ex, ey = ax + t * dx - px, ay + t * dy - py
             d2 = ex * ex + ey * ey

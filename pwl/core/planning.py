@@ -42,6 +42,11 @@ class ReferencePath:
         self._c, self._sn = np.cos(closed[:, 3]), np.sin(closed[:, 3])
         # Half-width of the local search window, in waypoints: ~3 m of track either way.
         self._window = int(min(self.n // 2, math.ceil(3.0 / max(self.seg_len.min(), 1e-3)) + 2))
+        # Contiguous copies and plain-float lists of the same numbers, for the per-step lookups.
+        self._wx, self._wy = np.ascontiguousarray(wp[:, 0]), np.ascontiguousarray(wp[:, 1])
+        self._segs = list(zip(wp[:, 0].tolist(), wp[:, 1].tolist(), self.seg_dir[:, 0].tolist(),
+                              self.seg_dir[:, 1].tolist(), self.seg_len.tolist(), self.s[:-1].tolist()))
+        self._linspaces: dict[tuple[float, int], np.ndarray] = {}
 
     # ---------------------------------------------------------------- closest point
 
@@ -53,9 +58,13 @@ class ReferencePath:
         """
         px, py = float(xy[0]), float(xy[1])
         if hint is None or 2 * self._window + 1 >= self.n:
-            d = (self.waypoints[:, 0] - px) ** 2 + (self.waypoints[:, 1] - py) ** 2
+            d = (self._wx - px) ** 2 + (self._wy - py) ** 2
             return int(np.argmin(d))
-        idx = np.arange(hint - self._window, hint + self._window + 1) % self.n
+        lo, hi = hint - self._window, hint + self._window + 1
+        if 0 <= lo and hi <= self.n:  # no wrap: the same points in the same order, as a slice
+            d = (self._wx[lo:hi] - px) ** 2 + (self._wy[lo:hi] - py) ** 2
+            return lo + int(np.argmin(d))
+        idx = np.arange(lo, hi) % self.n
         d = (self.waypoints[idx, 0] - px) ** 2 + (self.waypoints[idx, 1] - py) ** 2
         return int(idx[np.argmin(d)])
 
@@ -68,15 +77,15 @@ class ReferencePath:
         i = self.closest_index(xy, hint)
         px, py = float(xy[0]), float(xy[1])
         best = None
+        segs = self._segs
         for k in ((i - 1) % self.n, i):  # the two segments meeting at waypoint i
-            x0, y0 = self.waypoints[k, 0], self.waypoints[k, 1]
-            dx, dy = self.seg_dir[k]
-            t = min(max((px - x0) * dx + (py - y0) * dy, 0.0), self.seg_len[k])
+            x0, y0, dx, dy, seg_len, s0 = segs[k]
+            t = min(max((px - x0) * dx + (py - y0) * dy, 0.0), seg_len)
             fx, fy = x0 + t * dx, y0 + t * dy
             dist2 = (px - fx) ** 2 + (py - fy) ** 2
             if best is None or dist2 < best[0]:
                 # sign from cross(direction, point - foot): positive on the left
-                best = (dist2, self.s[k] + t, dx * (py - fy) - dy * (px - fx))
+                best = (dist2, s0 + t, dx * (py - fy) - dy * (px - fx))
         _, s, cross = best
         lateral = math.copysign(math.sqrt(best[0]), cross) if best[0] > 0 else 0.0
         return float(s % self.length), i, lateral
@@ -86,19 +95,26 @@ class ReferencePath:
     def sample(self, s: np.ndarray) -> np.ndarray:
         """Points (k, 4) `[x, y, v, theta]` at arc lengths `s` (any real numbers: they wrap)."""
         s = np.mod(s, self.length)
-        x = np.interp(s, self.s, self._x)
-        y = np.interp(s, self.s, self._y)
-        v = np.interp(s, self.s, self._v)
+        knots = self.s
+        out = np.empty((len(s), 4))  # filled column by column (what np.stack of the columns gives)
+        out[:, 0] = np.interp(s, knots, self._x)
+        out[:, 1] = np.interp(s, knots, self._y)
+        out[:, 2] = np.interp(s, knots, self._v)
         # Heading interpolated on the unit circle, so +-pi is not averaged to 0.
-        theta = np.arctan2(np.interp(s, self.s, self._sn), np.interp(s, self.s, self._c))
-        return np.stack([x, y, v, theta], axis=1)
+        np.arctan2(np.interp(s, knots, self._sn), np.interp(s, knots, self._c), out=out[:, 3])
+        return out
 
     def horizon(self, s0: float, distance: float, points: int, speed: float | None = None) -> np.ndarray:
         """Horizon path t_h: `points` samples evenly by arc length over [s0, s0 + distance].
 
         Both ends included. `speed` overrides the waypoints' v (the paper drives at a fixed 2 m/s).
         """
-        path = self.sample(s0 + np.linspace(0.0, distance, points))
+        key = (distance, points)
+        if key not in self._linspaces:  # the same few (distance, points) every step: made once
+            if len(self._linspaces) >= 8:
+                self._linspaces.clear()
+            self._linspaces[key] = np.linspace(0.0, distance, points)
+        path = self.sample(s0 + self._linspaces[key])
         if speed is not None:
             path[:, 2] = speed
         return path
@@ -139,7 +155,9 @@ def modified_path(horizon_path: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     out = horizon_path.copy()
     if not np.any(o):
         return out
-    out[:, 0:2] += o[:, None] * left_normals(horizon_path[:, 3])
+    theta = horizon_path[:, 3]  # += o * left normal (-sin, cos); x + o * -sin is x - o * sin exactly
+    out[:, 0] -= o * np.sin(theta)
+    out[:, 1] += o * np.cos(theta)
     out[:, 3] = path_heading(out[:, 0:2])
     return out
 
