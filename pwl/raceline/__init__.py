@@ -7,8 +7,7 @@ OSQP), `optimise` (reference line, Gauss-Newton loop), `speed` (speed profile), 
 (`optimize_raceline`), `from_map` (centerline from a map, driving direction), `cache`
 (`load_or_optimize`), `bench`, `cli`. See docs/raceline.md.
 """
-from pwl.raceline.bench import (bench_raceline, circuit_centerline, rasterise_track,
-                                 synthetic_centerline, write_track_files)
+from pwl.raceline.bench import bench_raceline, circuit_centerline, rasterise_track, synthetic_centerline
 from pwl.raceline.cache import load_or_optimize
 from pwl.raceline.cli import main, plot_raceline
 from pwl.raceline.corridor import Corridor, build_corridor, check_width, validate_centerline
@@ -30,5 +29,5 @@ __all__ = [
     "main", "make_reference", "min_curvature_alpha", "min_wall_distance", "node_geometry",
     "optimize_raceline", "plot_raceline", "rasterise_track", "residual_jacobians", "segment_excess", "smooth_closed",
     "solve_clarabel", "solve_osqp", "solve_piqp", "speed_profile", "spline_system",
-    "synthetic_centerline", "validate_centerline", "write_raceline", "write_track_files",
+    "synthetic_centerline", "validate_centerline", "write_raceline",
 ]

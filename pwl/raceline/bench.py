@@ -1,8 +1,6 @@
 """`bench_raceline` (for `python -m pwl.bench`) and the synthetic test tracks it runs on."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from pwl.core.track import OccupancyMap
@@ -44,21 +42,6 @@ def rasterise_track(xy: np.ndarray, half_width: float, resolution: float = 0.05,
     cv2.polylines(canvas, [px[:, None, :]], True, 0, 1, cv2.LINE_8, shift=4)
     dist = cv2.distanceTransform(canvas, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * resolution
     return OccupancyMap(dist > half_width, resolution, (float(origin[0]), float(origin[1]), 0.0))
-
-
-def write_track_files(folder: str | Path, name: str, centerline: np.ndarray, occ: OccupancyMap) -> None:
-    """`NAME_map.yaml` + `.png` and `NAME_centerline.csv` in `folder` (F1TENTH layout)."""
-    import cv2
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(folder / f"{name}_map.png"), np.where(occ.occupied, 0, 254).astype(np.uint8)[::-1])
-    (folder / f"{name}_map.yaml").write_text(
-        f"image: {name}_map.png\nmode: trinary\nresolution: {occ.resolution}\n"
-        f"origin: [{occ.origin[0]:.4f}, {occ.origin[1]:.4f}, 0.0]\nnegate: 0\n"
-        "occupied_thresh: 0.65\nfree_thresh: 0.25\n")
-    np.savetxt(folder / f"{name}_centerline.csv", centerline, fmt="%.4f", delimiter=",",
-               header="x_m,y_m,w_tr_right_m,w_tr_left_m", comments="#")
 
 
 def bench_raceline(length: float = 300.0, map_length: float | None = 550.0, **options) -> dict:
