@@ -238,22 +238,24 @@ class PathPlanningEnv(gym.Env):
         trajectory = self.trajectory = [] if self.record_trajectory else None
         poses = [] if self.record_frames else None  # substep poses, for smooth videos
         visited = [] if have_obstacles else None  # surviving substep poses, for the clearance stat
+        control, drive, move = controller.control, model.step, world.move_car  # bound once per step
         for k in range(self.substeps):
-            steer, speed = controller.control(model.state)
-            if k == 0 and self.record_frames:
+            steer, speed = control(model.state)
+            if k == 0 and poses is not None:  # poses is a list exactly when record_frames
                 self._frame = self._snapshot(o, modified)
-            model.step(steer, speed)
-            touching = world.move_car(model.x, model.y, model.theta)  # pose set, then the shape query
+            drive(steer, speed)
+            x, y, theta = model.x, model.y, model.theta
+            touching = move(x, y, theta)  # pose set, then the shape query
             if trajectory is not None:
-                trajectory.append((model.x, model.y))
+                trajectory.append((x, y))
             if poses is not None:
-                poses.append((model.x, model.y, model.theta, model.v))
+                poses.append((x, y, theta, model.v))
             if touching or (k == 0 and world.car_in_solid()):  # see World.car_touches
                 collided = True
                 break
             survived += 1
             if visited is not None:
-                visited.append((model.x, model.y, model.theta))
+                visited.append((x, y, theta))
         if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
             self._stats["min_clearance"] = world.min_clearance_along(visited, self._stats["min_clearance"])
         if poses is not None:

@@ -31,9 +31,9 @@ def left_normals(theta: np.ndarray) -> np.ndarray:
 def path_heading(xy: np.ndarray) -> np.ndarray:
     """Heading of an open polyline at its points: central differences inside, one-sided at the ends."""
     d = np.empty_like(xy)
-    d[1:-1] = xy[2:] - xy[:-2]
-    d[0] = xy[1] - xy[0]
-    d[-1] = xy[-1] - xy[-2]
+    np.subtract(xy[2:], xy[:-2], out=d[1:-1])
+    np.subtract(xy[1], xy[0], out=d[0])
+    np.subtract(xy[-1], xy[-2], out=d[-1])
     return np.arctan2(d[:, 1], d[:, 0])
 
 

@@ -134,7 +134,13 @@ def world_to_car(points: np.ndarray, pose) -> np.ndarray:
     c, s = math.cos(th), math.sin(th)
     dx = points[:, 0] - x
     dy = points[:, 1] - y
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+    out = np.empty((len(dx), 2), dx.dtype)  # [c dx + s dy, -s dx + c dy] in place (no np.stack)
+    u, v = out[:, 0], out[:, 1]
+    np.multiply(dx, c, out=u)
+    u += s * dy
+    np.multiply(dx, -s, out=v)
+    v += c * dy
+    return out
 
 
 def car_to_world(points: np.ndarray, pose) -> np.ndarray:
