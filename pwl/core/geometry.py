@@ -92,7 +92,9 @@ class Polyline:
         self.n_seg = len(path) - 1
         self.x, self.y, self.v, self.dx, self.dy, self.len2 = x, y, v, dx, dy, len2
         self.seg_len = [math.sqrt(a) for a in len2]
-        self._segs = list(zip(x, y, dx, dy, len2))  # one tuple per segment, for project
+        # One tuple per segment for project, with its midpoint and half length (the pruning bound).
+        self._segs = [(ax, ay, ux, uy, l2, ax + 0.5 * ux, ay + 0.5 * uy, 0.5 * sl)
+                      for ax, ay, ux, uy, l2, sl in zip(x, y, dx, dy, len2, self.seg_len)]
 
     # Heading and curvature are computed on first use: Pure Pursuit never needs them.
     @functools.cached_property
@@ -113,15 +115,24 @@ class Polyline:
         return kappa.tolist()
 
     def project(self, px: float, py: float) -> tuple[int, float, float]:
-        """Closest point of the polyline to (px, py): (segment index, parameter in [0, 1], dist^2)."""
+        """Closest point of the polyline to (px, py): (segment index, parameter in [0, 1], dist^2).
+
+        The first segment at the least distance. A segment whose midpoint is farther than the best
+        distance so far + its half length + 1e-6 m cannot be strictly closer (triangle inequality; the
+        margin covers rounding), so it is skipped: the same answer as visiting every segment."""
         best_i, best_t, best_d2 = 0, 0.0, math.inf
-        for i, (ax, ay, dx, dy, len2) in enumerate(self._segs):
+        reach = math.inf  # sqrt(best_d2) + 1e-6
+        for i, (ax, ay, dx, dy, len2, mx, my, half) in enumerate(self._segs):
+            qx, qy, r = mx - px, my - py, reach + half
+            if qx * qx + qy * qy > r * r:
+                continue
             t = ((px - ax) * dx + (py - ay) * dy) / len2
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
             ex, ey = ax + t * dx - px, ay + t * dy - py
             d2 = ex * ex + ey * ey
             if d2 < best_d2:
                 best_i, best_t, best_d2 = i, t, d2
+                reach = math.sqrt(d2) + 1e-6
         return best_i, best_t, best_d2
 
     def lateral_error(self, i: int, px: float, py: float) -> float:

@@ -159,7 +159,7 @@ def modified_path(horizon_path: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """
     o = np.asarray(offsets, dtype=float)
     out = horizon_path.copy()
-    if not np.any(o):
+    if not o.any():
         return out
     theta = horizon_path[:, 3]  # += o * left normal (-sin, cos); x + o * -sin is x - o * sin exactly
     out[:, 0] -= o * np.sin(theta)
