@@ -65,6 +65,7 @@ class Lidar:
                                       offset=at, strides=(size,))
             self._calls = [(self._ends[i], self._infos + i) for i in range(n)]
             self._origin = _ffi.new("cpVect *")
+            self._shift = np.zeros(2)
             self._filter = _ffi.new("cpShapeFilter *", {"group": LIDAR_FILTER.group,
                                                          "categories": LIDAR_FILTER.categories,
                                                          "mask": LIDAR_FILTER.mask})[0]
@@ -79,14 +80,12 @@ class Lidar:
             # End points ox + r cos(theta + a), oy + r sin(theta + a): the same float operations as one
             # beam at a time (numpy's float64 cos/sin agree with math's here; tests/test_world_fast.py).
             ends, phi = self._ends_xy, self.angles + theta
-            ex, ey = ends[:, 0], ends[:, 1]
-            np.cos(phi, out=ex)
-            np.sin(phi, out=ey)
-            ex *= r
-            ex += ox
-            ey *= r
-            ey += oy
-            o = self._origin
+            np.cos(phi, out=ends[:, 0])
+            np.sin(phi, out=ends[:, 1])
+            ends *= r
+            o, shift = self._origin, self._shift
+            shift[0], shift[1] = ox, oy
+            ends += shift  # x + ox, y + oy
             o.x, o.y = ox, oy
             query, space, origin, filt = _cp.cpSpaceSegmentQueryFirst, self.space._space, o[0], self._filter
             for end, info in self._calls:
