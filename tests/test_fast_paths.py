@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from envs.vehicle import BicycleModel
-from pwl.core.geometry import Polyline
+from pwl.core.geometry import Polyline, drop_repeated_points
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath
 
@@ -95,6 +95,13 @@ def test_polyline_lists_are_numpys_numbers_and_repeated_points_dropped():
     assert (repeated.x, repeated.y, repeated.len2) == (line.x, line.y, line.len2)
     single = Polyline(path[:1])  # one point: a 0.1 m segment along its heading
     assert single.n_seg == 1 and math.isclose(single.seg_len[0], 0.1)
+    for j in (0, 5, 11):  # a NaN point anywhere: the rows drop_repeated_points keeps, as numpy gives them
+        bad = path.copy()
+        bad[j, 0] = np.nan
+        kept = drop_repeated_points(bad)
+        line = Polyline(bad)
+        np.testing.assert_array_equal(np.array([line.x, line.y]), kept[:, :2].T)
+        np.testing.assert_array_equal(line.len2, np.diff(kept[:, 0]) ** 2 + np.diff(kept[:, 1]) ** 2)
 
 
 def test_reference_project_with_hint_equals_the_wrapped_window_search():

@@ -81,8 +81,9 @@ class Polyline:
         dy = [b - a for a, b in zip(y, y[1:])]
         len2 = [a * a + b * b for a, b in zip(dx, dy)]
         # A repeated point has a segment shorter than 1e-9 (drop_repeated_points' hypot test); segments
-        # with len2 > 1e-16 are far above it, so only paths with a shorter one take numpy's exact test.
-        if not len2 or min(len2) <= 1e-16:
+        # with len2 > 1e-16 are far above it, so only paths with a shorter one (or a NaN, which that
+        # test drops too) take numpy's exact test.
+        if not len2 or not min(len2) > 1e-16 or math.isnan(sum(len2)):
             path = drop_repeated_points(path)
             d = np.diff(path[:, :2], axis=0)
             x, y, v, _ = path.T.tolist()
