@@ -1,6 +1,7 @@
 """Generated tracks (pwl.tracks) and track pools: every track passes the checks and is lapped,
 pools switch tracks at reset (seeded), start poses never lie in a wall, bad input exits 2."""
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -148,3 +149,24 @@ def test_run_on_a_pool_with_eval_track_sets(generated, tmp_path, monkeypatch):
     both = pd.read_csv(tmp_path / "out" / "eval_both" / "episodes.csv")  # pool + generate: the union
     assert set(both.track) == {generated[2].name, "gen7_000"}
     assert len(resolved["eval"]["tracks"]["both"]["pool"]) == 2
+
+
+def test_generated_pool_paths_are_absolute(tmp_path, monkeypatch):
+    """The cache's folders come back absolute from a relative cache dir, so config.yaml (which lists
+    them) runs again from any working directory; the second call reuses the cache."""
+    import pwl.app.tracks as tracks
+
+    calls = []
+
+    def fake_generate(out, p):
+        calls.append(out)
+        for i in range(p.count):
+            (Path(out) / f"gen{p.seed}_{i:03d}").mkdir(parents=True)
+
+    monkeypatch.setattr(tracks, "generate", fake_generate)
+    monkeypatch.chdir(tmp_path)
+    first = tracks.generated_pool({"count": 2, "seed": 7}, "cache")
+    assert len(first) == 2 and all(f.is_absolute() and f.is_dir() for f in first)
+    assert all(tmp_path.resolve() / "cache" in f.parents for f in first)
+    monkeypatch.chdir("/")
+    assert tracks.generated_pool({"count": 2, "seed": 7}, tmp_path / "cache") == first and len(calls) == 1

@@ -1,9 +1,10 @@
 # The nudging recipe of nudge_random.yaml (lattice teacher -> BC -> DAgger -> PPO with a BC term, no pose,
-# random passable boxes) on a pool of skir (weight 8) + 16 generated tracks (issue 10; docs/tracks.md). The
-# tracks are 31-118 m long: `count_length_m: 31` makes `count: [2, 4]` a density (2-4 boxes per 31 m,
-# skir's length: 4-15 boxes on the long tracks; with 3 boxes per episode on every track the boxes were
-# too rare in the data and the L1 fit learned to ignore them). Evaluated with 2 boxes on the training
-# pool, on 20 generated tracks it never saw, on the held-out track (never seen) and on skir.
+# random passable boxes) on a pool of skir (draw weight 32) + 16 generated tracks with corners down to
+# 2.5 m (issue 10; docs/tracks.md). The tracks are 31-118 m long: `count_length_m: 31` makes
+# `count: [2, 4]` a density (2-4 boxes per 31 m, skir's length: 4-15 boxes on the long tracks; with 3
+# boxes per episode on every track the boxes were too rare in the data and the L1 fit learned to
+# ignore them). Evaluated with 2 boxes on the training pool, on 20 generated tracks it never saw, on
+# the held-out track (never seen) and on skir.
 # Without boxes / with 3 boxes (after the run):
 #   python -m pwl.run assets/experiments/nudge_tracks.yaml --set "stages=[eval]" \
 #     --set agent.checkpoint=results/nudge_tracks/policy.pt --set eval.obstacles.layout=none --set output=results/nudge_tracks_noboxes
@@ -13,8 +14,8 @@ seed: 0
 stages: [collect, bc, dagger, ppo, eval]
 track:
   pool: [../tracks/skir]
-  generate: {count: 16, seed: 100}
-  weights: {skir: 8}  # skir is 31 m of ~1,600: drawn 8x as often (~14 % of the steps instead of ~2 %)
+  generate: {count: 16, seed: 100, min_radius: 2.5}
+  weights: {skir: 32}  # skir is 31 m of ~1,600: drawn 32x as often (~39 % of the steps instead of ~2 %)
 obstacles:
   layout: random
   count: [2, 4]
@@ -29,7 +30,7 @@ agent:
   name: ppo
 train:
   collect:
-    steps: 60000
+    steps: 90000
     steer_noise: 0.05
     expert: lattice
     max_episode_steps: 300
@@ -40,9 +41,9 @@ train:
     eval_every: 500000
     eval_episodes: 4
   dagger:
-    rounds: 8
-    steps: 20000
-    samples: 1000000
+    rounds: 10
+    steps: 30000
+    samples: 2000000
   ppo:  # fine-tuning: small steps (nudge_random.yaml, docs/nudging.md)
     total_steps: 300000
     num_envs: 8

@@ -281,10 +281,11 @@ def generate(out: str | Path, p: GenerateParams) -> list[Path]:
 
 
 def generated_pool(params: dict | GenerateParams, cache_dir: str | Path) -> list[Path]:
-    """The folders of a `generate:` pool, generated once into a cache keyed by the parameters."""
+    """The folders of a `generate:` pool, generated once into a cache keyed by the parameters (absolute
+    paths: a results folder's config.yaml, which lists them, runs again from anywhere)."""
     p = params if isinstance(params, GenerateParams) else GenerateParams(**params)
     key = hashlib.sha256((json.dumps(p.model_dump(mode="json"), sort_keys=True) + GENERATOR_VERSION).encode())
-    root = Path(cache_dir) / f"gen{p.seed}_{p.count}_{key.hexdigest()[:12]}"
+    root = Path(cache_dir).resolve() / f"gen{p.seed}_{p.count}_{key.hexdigest()[:12]}"
     if not (root / "done").is_file():
         tmp = root.with_name(f".{root.name}.{os.getpid()}.tmp")
         shutil.rmtree(tmp, ignore_errors=True)
