@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from agents.networks import Actor, Critic, NumpyMLP
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
-from agents.ppo_update import _mean, ppo_update
+from agents.ppo_update import mean_of_numbers, ppo_update
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
 from agents.train_log import TrainLog, check_backends
 from agents.vector import BatchedVectorEnv, make_vector_env, step_ended_infos
@@ -438,17 +438,17 @@ def log_row(run: Run, episodes: list[dict], stats: dict, batch: Batch, lr: float
     var_y = float(np.var(y))
     return {
         "global_step": run.global_step,
-        "episodic_return": _mean(e["return"] for e in episodes),
-        "episodic_length": _mean(e["length"] for e in episodes),
-        "lap_rate": _mean(bool(e.get("lap_completed", False)) for e in episodes),
-        "collision_rate": _mean(bool(e.get("collided", False)) for e in episodes),
+        "episodic_return": mean_of_numbers(e["return"] for e in episodes),
+        "episodic_length": mean_of_numbers(e["length"] for e in episodes),
+        "lap_rate": mean_of_numbers(bool(e.get("lap_completed", False)) for e in episodes),
+        "collision_rate": mean_of_numbers(bool(e.get("collided", False)) for e in episodes),
         **stats,
         "sps": steps / max(now - times["start"], 1e-9),
         "wall_time_s": run.wall_offset + now - run.t0,
         "update": run.update,
         "episodes": len(episodes),
-        "lap_time_s": _mean(e.get("lap_time_s") for e in episodes),
-        "mean_abs_offset_m": _mean(e.get("mean_abs_offset_m") for e in episodes),
+        "lap_time_s": mean_of_numbers(e.get("lap_time_s") for e in episodes),
+        "mean_abs_offset_m": mean_of_numbers(e.get("mean_abs_offset_m") for e in episodes),
         "log_std": run.agent.actor.log_std.mean().item(),
         "explained_variance": math.nan if var_y == 0 else 1.0 - float(np.var(y - v)) / var_y,
         "learning_rate": lr,

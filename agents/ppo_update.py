@@ -34,7 +34,8 @@ def matmul_precision(level: str):
         torch.set_float32_matmul_precision(before)
 
 
-def _mean(xs) -> float:
+def mean_of_numbers(xs) -> float:
+    """The mean of the entries that are numbers (None and NaN skipped); NaN if there are none."""
     xs = [float(x) for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
     return float(np.mean(xs)) if xs else math.nan
 
@@ -104,6 +105,7 @@ def _relabel(agent: ActorCritic, batch: Batch) -> Batch:
 def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
             shuffler: np.random.Generator, critic_only: bool, pool: ThreadPoolExecutor | None,
             demos: tuple[torch.Tensor, torch.Tensor] | None) -> dict:
+    """The minibatch epochs of `ppo_update` (early stop above target_kl); the mean losses."""
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
     pg_losses, v_losses, entropies, kls, clipfracs, bc_losses = [], [], [], [], [], []
@@ -129,5 +131,6 @@ def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, 
             bc_losses.append(bc_loss)
         if p.target_kl is not None and not critic_only and np.mean(kls[-max(1, n // mb_size):]) > p.target_kl:
             break
-    return {"policy_loss": _mean(pg_losses), "value_loss": _mean(v_losses), "entropy": _mean(entropies),
-            "approx_kl": _mean(kls), "clipfrac": _mean(clipfracs), "bc_loss": _mean(bc_losses)}
+    columns = {"policy_loss": pg_losses, "value_loss": v_losses, "entropy": entropies, "approx_kl": kls,
+               "clipfrac": clipfracs, "bc_loss": bc_losses}
+    return {name: mean_of_numbers(values) for name, values in columns.items()}
