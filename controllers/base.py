@@ -37,7 +37,7 @@ class PolylineController(Controller):
         self._line = Polyline(self.path) if len(self.path) else None
 
     def control(self, state) -> tuple[float, float]:
-        x, y, v, th = (float(s) for s in state[:4])
+        x, y, v, th = float(state[0]), float(state[1]), float(state[2]), float(state[3])
         line = self._line
         if line is None:
             return 0.0, 0.0

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from pydantic import Field
 
 from controllers.base import PolylineController, TrackingParams
@@ -28,7 +27,7 @@ class PurePursuit(PolylineController):
             lx, ly = line.x[i] + t * line.dx[i], line.y[i] + t * line.dy[i]
         else:
             lx, ly = line.circle_exit(i, t, x, y, lookahead)
-        self.debug["lookahead_point"] = np.array([lx, ly])
+        self.debug["lookahead_point"] = (lx, ly)  # what the renderer draws (an array in frame data)
         return self.steering_to(x, y, th, lx, ly), i, t
 
     def steering_to(self, x: float, y: float, th: float, lx: float, ly: float) -> float:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from pydantic import Field
 
 from controllers.base import PolylineController, TrackingParams
@@ -36,5 +35,5 @@ class Stanley(PolylineController):
         p = self.params
         steer = heading_error - math.atan(p.gain * e / (p.softening + abs(v)))
         nx, ny = -line.dy[i] / line.seg_len[i], line.dx[i] / line.seg_len[i]  # left normal
-        self.debug["front_axle_target"] = np.array([fx - e * nx, fy - e * ny])
+        self.debug["front_axle_target"] = (fx - e * nx, fy - e * ny)
         return steer, i, t
