@@ -237,6 +237,33 @@ def test_shipped_tracks_pass_and_checker_field_is_signed(skir):
     assert np.all(checker.field(tr.waypoints[:, :2]) > 0)
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.4])
+def test_is_clear_quick_accept_gives_the_full_footprint_answer(skir, tmp_path, yaw):
+    """is_clear's one-lookup accept never disagrees with the whole footprint's clearance: 3,000 poses
+    over the map (free, near walls, in walls, off the image), 3 margins, a rotated map origin too."""
+    from pwl.core.track import OccupancyMap
+
+    tr = Track.load(map=skir / "skir_map.yaml", raceline=skir / "skir_raceline.csv")
+    occ = tr.occupancy
+    occ = OccupancyMap(occ.occupied, occ.resolution, (occ.origin[0], occ.origin[1], yaw))
+    checker = FootprintChecker(occ, CAR)
+    rng = np.random.default_rng(1)
+    rows, cols = occ.occupied.shape
+    cr = np.column_stack([rng.uniform(-20, cols + 20, 3000), rng.uniform(-20, rows + 20, 3000)])
+    xy = occ.pixel_to_world(cr[:, 0], cr[:, 1])
+    theta = rng.uniform(-np.pi, np.pi, 3000)
+    poses = np.column_stack([xy, theta])
+    full = checker.clearance(poses)
+    whole = checker.clearance
+    calls = []
+    checker.clearance = lambda p: calls.append(1) or whole(p)  # counts the poses the quick accept left
+    for margin in (0.0, 0.05, 0.3):
+        got = np.array([checker.is_clear(x, y, t, margin) for x, y, t in poses])
+        np.testing.assert_array_equal(got, full >= margin)
+    assert np.sum(full >= 0.05) > 300 and np.sum(full < 0) > 300  # both answers were asked for
+    assert 100 < 3 * len(poses) - len(calls) < 3 * np.sum(full >= 0.0)  # the quick accept took some, not all
+
+
 def test_track_section_defaults_only_when_absent(tmp_path):
     from envs.config import TrackConfig
 

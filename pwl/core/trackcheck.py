@@ -11,6 +11,7 @@ to within half a pixel.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +66,12 @@ class FootprintChecker:
         ys = np.linspace(-hw, hw, max(int(np.ceil(2 * hw / step)) + 1, 2))
         X, Y = np.meshgrid(xs, ys)
         self.local = np.column_stack([X.ravel(), Y.ravel()])  # outline and interior, body frame
+        # `is_clear`'s quick accept: the samples of `sdf` differ by at most one pixel per pixel along
+        # rows and columns (an exact distance transform), so its bilinear interpolant is sqrt(2)-Lipschitz
+        # and no footprint point lies deeper than `reach` below the value at the pose
+        self.reach = float(np.hypot(self.local[:, 0], self.local[:, 1]).max())
+        self._deep = np.sqrt(2.0) * self.reach
+        self._finite = bool(np.isfinite(self.sdf).all())
 
     def field(self, xy: np.ndarray) -> np.ndarray:
         """Signed distance at world points (n, 2), bilinear; -inf outside the image."""
@@ -91,6 +98,19 @@ class FootprintChecker:
         return d.min(axis=1)
 
     def is_clear(self, x: float, y: float, theta: float, margin: float = 0.0) -> bool:
+        """clearance(pose) >= margin; a pose deep in free space is accepted from one lookup at the pose
+        (the same answer, tests/test_track.py), the others by the whole footprint."""
+        if self._finite:
+            ox, oy, yaw = self.occ.origin
+            c, s, res = math.cos(yaw), math.sin(yaw), self.occ.resolution
+            col = (c * (x - ox) + s * (y - oy)) / res - 0.5  # pixel-centre coordinates, as in `field`
+            row = (-s * (x - ox) + c * (y - oy)) / res - 0.5
+            rows, cols = self.sdf.shape
+            room = self.reach / res + 2.0  # every footprint point inside the image
+            if room <= col <= cols - 1 - room and room <= row <= rows - 1 - room:
+                i, j = int(row), int(col)  # the bilinear value at the pose is >= its 4 samples' minimum
+                if self.sdf[i:i + 2, j:j + 2].min() >= self._deep + margin:
+                    return True
         return bool(self.clearance(np.array([[x, y, theta]]))[0] >= margin)
 
     def along(self, waypoints: np.ndarray, spacing: float = 0.1) -> LineClearance:
