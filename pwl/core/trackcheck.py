@@ -11,7 +11,6 @@ to within half a pixel.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,12 +100,9 @@ class FootprintChecker:
         """clearance(pose) >= margin; a pose deep in free space is accepted from one lookup at the pose
         (the same answer, tests/test_track.py), the others by the whole footprint."""
         if self._finite:
-            ox, oy, yaw = self.occ.origin
-            c, s, res = math.cos(yaw), math.sin(yaw), self.occ.resolution
-            col = (c * (x - ox) + s * (y - oy)) / res - 0.5  # pixel-centre coordinates, as in `field`
-            row = (-s * (x - ox) + c * (y - oy)) / res - 0.5
+            col, row = self.occ.world_to_pixel(np.array([x, y], dtype=float)) - 0.5  # pixel centres, as in `field`
             rows, cols = self.sdf.shape
-            room = self.reach / res + 2.0  # every footprint point inside the image
+            room = self.reach / self.occ.resolution + 2.0  # every footprint point inside the image
             if room <= col <= cols - 1 - room and room <= row <= rows - 1 - room:
                 i, j = int(row), int(col)  # the bilinear value at the pose is >= its 4 samples' minimum
                 if self.sdf[i:i + 2, j:j + 2].min() >= self._deep + margin:
