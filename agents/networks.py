@@ -97,9 +97,6 @@ class NumpyMLP:
         return x
 
 
-NumpyActor = NumpyMLP  # the planning path's name (agents/policy.py)
-
-
 class Critic(nn.Module):
     """Observation -> state value; normalises with the actor's statistics."""
 

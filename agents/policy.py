@@ -13,7 +13,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from agents.networks import Actor, NumpyActor
+from agents.networks import Actor, NumpyMLP
 from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
 from pwl.core.results import atomic_write_bytes
@@ -112,7 +112,7 @@ class PolicyAgent(Agent):
         if self.params.checkpoint is None:
             raise CheckpointError(f"agent {self.name!r} needs agent.checkpoint (a policy.pt)")
         self.actor, self.blob = load_policy(self.params.checkpoint, obs_spec)
-        self.forward = NumpyActor(self.actor)  # one observation per step: numpy is cheaper than torch
+        self.forward = NumpyMLP(self.actor)  # one observation per step: numpy is cheaper than torch
         self.generator = torch.Generator().manual_seed(seed)
 
     name = "policy"

@@ -5,7 +5,7 @@ import torch
 
 from agents.bc import BCParams, CollectParams, closed_loop_eval, collect, expert_path_labels, load_dataset, \
     save_dataset, train_bc
-from agents.networks import Actor, NumpyActor
+from agents.networks import Actor, NumpyMLP
 from agents.policy import CheckpointError, load_policy, save_policy
 from envs.path_env import PathPlanningEnv
 from pwl.app.config import validate
@@ -72,7 +72,7 @@ def test_numpy_forward_equals_the_torch_actor(layers, hidden):
     torch.manual_seed(0)
     actor = Actor(130, 10, hidden=hidden, layers=layers, out_std=1.0)
     actor.norm.set(np.linspace(-1, 3, 130), np.linspace(0.2, 2.0, 130))
-    fast = NumpyActor(actor)
+    fast = NumpyMLP(actor)
     obs = np.random.default_rng(0).normal(1.0, 2.0, (50, 130)).astype(np.float32)
     with torch.no_grad():
         want = actor(torch.as_tensor(obs)).numpy()

@@ -1,6 +1,6 @@
 """Per-planning-step cost of the planners (part of `python -m pwl.bench`): the lattice planner
 (agents/lattice.py) and the learned policy (the 4 x 256 tanh actor) on one observation each, the
-way the agents run them (the policy through agents.networks.NumpyActor, as PolicyAgent.act; the
+way the agents run them (the policy through agents.networks.NumpyMLP, as PolicyAgent.act; the
 torch forward pass of the same actor is reported as `policy_act_torch_us`).
 
 Observations are recorded from one lattice-driven lap of skir with 3 random boxes and the
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from agents.lattice import LatticeAgent
-from agents.networks import Actor, NumpyActor
+from agents.networks import Actor, NumpyMLP
 from envs.path_env import PathPlanningEnv
 
 NUDGE_ENV = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
@@ -65,7 +65,7 @@ def bench_planners(rounds: int = 5) -> dict:
             return actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0].numpy()
 
         torch_us = _per_call_us(act, observations, rounds)
-        policy_us = _per_call_us(NumpyActor(actor), observations, rounds)
+        policy_us = _per_call_us(NumpyMLP(actor), observations, rounds)
     finally:
         torch.set_num_threads(threads)
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
