@@ -150,7 +150,7 @@ class ActorCritic(nn.Module):
 class RolloutPolicy:
     """`ActorCritic.act` in numpy float32 (agents.networks.NumpyMLP) for the rollout's small batches:
     the same numbers to float32 rounding (tests/test_ppo.py) at a fraction of torch's per-call cost
-    (8 rows: ~70 vs ~450 us here); the noise is drawn from the run's torch generator as before.
+    (8 rows: ~160 vs ~320 us here); the noise is drawn from the run's torch generator as before.
     A frozen copy: build one per rollout."""
 
     def __init__(self, agent: ActorCritic):

@@ -291,10 +291,14 @@ def _drop_excluded_track_keys(file_track: Any, given: Any) -> None:
     exclude each other); a key of the same kind (`--set track.generate.seed=1`) merges into the file's."""
     if not isinstance(file_track, dict) or not isinstance(given, dict):
         return
-    for mine, theirs in ((POOL_KEYS, SINGLE_TRACK_KEYS), (SINGLE_TRACK_KEYS, POOL_KEYS)):
-        if any(given.get(k) is not None for k in mine[:2] if k in given):
-            for k in theirs:
-                file_track.pop(k, None)
+    if given.get("pool") is not None or given.get("generate") is not None:
+        dropped = SINGLE_TRACK_KEYS
+    elif given.get("map") is not None or given.get("raceline") is not None:
+        dropped = POOL_KEYS
+    else:
+        return
+    for k in dropped:
+        file_track.pop(k, None)
 
 
 def _merge(into: dict, new: dict) -> None:
