@@ -41,10 +41,10 @@ from tqdm import tqdm
 
 from agents.networks import Actor, Critic, NumpyMLP
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
-from agents.ppo_update import mean_of_numbers, ppo_update
+from agents.ppo_update import mean_of_numbers, ppo_update, resolve_precision
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
 from agents.train_log import TrainLog, check_backends
-from agents.vector import BatchedVectorEnv, make_vector_env, step_ended_infos
+from agents.vector import BatchedVectorEnv, env_groups, group_stepper, make_vector_env
 from pwl.core.interfaces import StrictModel
 from pwl.core.results import atomic_write_bytes
 
@@ -95,13 +95,17 @@ class PPOParams(StrictModel):
     layers: int = pydantic.Field(4, ge=1)
     # auto: batched when > 1 core is free, else sync; batched = `workers` processes x k envs (agents/vector.py)
     vector: Literal["auto", "sync", "async", "batched"] = "auto"
-    workers: Optional[int] = pydantic.Field(None, ge=1)  # batched: processes (default: the free cores)
+    workers: Optional[int] = pydantic.Field(None, ge=1)  # batched: processes (default: the free cores, <= groups)
+    # the rollout acts on and steps the envs in this many groups, each as soon as its actions are ready
+    # (batched: a group per worker, no lockstep); the numbers depend on num_envs and groups, not on vector/workers
+    groups: int = pydantic.Field(2, ge=1)
     checkpoint_every: int = pydantic.Field(10, ge=1)  # updates between checkpoints
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
     log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True
-    # the update's float32 GEMMs: medium = bfloat16 products, float32 sums where the CPU has them (agents/ppo_update.py)
-    matmul_precision: Literal["highest", "high", "medium"] = "medium"
+    # the update's products: auto = bfloat16 hidden layers where the CPU has bfloat16 arithmetic, else
+    # highest (float32); highest / high / medium: torch's float32 matmul precision (agents/ppo_update.py)
+    matmul_precision: Literal["auto", "bfloat16", "highest", "high", "medium"] = "auto"
     torch_threads: int = pydantic.Field(1, ge=1)  # rollout inference (env workers have one core each)
     # the update's actor and critic passes in two threads (None: when the envs run batched, i.e. cores are free)
     parallel_update: Optional[bool] = None
@@ -136,34 +140,33 @@ class ActorCritic(nn.Module):
             action = dist.loc + dist.scale * torch.randn(dist.loc.shape, generator=generator)
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(obs)
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Rollout inference: (action, log-prob, value), the numbers of `get_action_and_value`
-        (Normal's own formulas) without building a distribution or its entropy every step."""
-        mean = self.actor(obs)
-        scale = self.actor.log_std.expand_as(mean).exp()
-        action = mean + scale * torch.randn(mean.shape, generator=generator)
-        logprob = -((action - mean) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
-        return action, logprob.sum(-1), self.critic(obs)
-
 
 class RolloutPolicy:
-    """`ActorCritic.act` in numpy float32 (agents.networks.NumpyMLP) for the rollout's small batches:
-    the same numbers to float32 rounding (tests/test_ppo.py) at a fraction of torch's per-call cost
-    (8 rows: ~160 vs ~320 us here); the noise is drawn from the run's torch generator as before.
+    """The rollout's actions in numpy float32 (agents.networks.NumpyMLP): mean + std x noise and its
+    log-prob under Normal(mean, std), the numbers of torch's `Normal` to float32 rounding
+    (tests/test_ppo.py) at a fraction of torch's per-call cost on a group's few rows. The values
+    are not needed to act: the critic runs once over the whole rollout afterwards (`rollout_values`).
     A frozen copy: build one per rollout."""
 
     def __init__(self, agent: ActorCritic):
-        self.actor, self.critic = NumpyMLP(agent.actor), NumpyMLP(agent.critic)
+        self.actor = NumpyMLP(agent.actor)
         with torch.no_grad():
             self.scale = agent.actor.log_std.exp().numpy().astype(np.float32)
         self.log_norm = (np.log(self.scale) + np.float32(math.log(math.sqrt(2 * math.pi)))).astype(np.float32)
 
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(action, log-prob) for `obs` (n, obs_dim) with standard normal `noise` (n, act_dim)."""
         mean = self.actor(obs)
-        action = mean + self.scale * torch.randn(mean.shape, generator=generator).numpy()
+        action = mean + self.scale * noise
         logprob = -((action - mean) ** 2) / (2 * self.scale ** 2) - self.log_norm
-        return action, logprob.sum(-1), self.critic(obs)[:, 0]
+        return action, logprob.sum(-1)
+
+
+@torch.no_grad()
+def rollout_values(agent: ActorCritic, obs: torch.Tensor) -> np.ndarray:
+    """V(obs) in float32 for a (..., obs_dim) batch (one forward pass), as float64 (..., )."""
+    flat = obs.reshape(-1, obs.shape[-1])
+    return agent.critic(flat).double().numpy().reshape(obs.shape[:-1])
 
 
 def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None, obs_spec: dict,
@@ -226,9 +229,10 @@ def fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sa
     From scratch the fresh actor simply gets the statistics; a BC actor is `renormalise`d (same actions).
     """
     seen, count, nxt = [first_obs], 0, first_obs
+    policy = RolloutPolicy(agent)
     while count < steps:
-        action, _, _ = agent.act(torch.as_tensor(nxt, dtype=torch.float32), sampler)
-        nxt, _, _, _, _ = envs.step(action.numpy().astype(np.float32))
+        action, _ = policy.act(nxt, torch.randn((len(nxt), agent.actor.act_dim), generator=sampler).numpy())
+        nxt, _, _, _, _ = envs.step(action)
         seen.append(nxt)
         count += len(nxt)
     data = np.concatenate(seen)
@@ -398,35 +402,61 @@ def _keep_init_policy(init: Path, out: Path) -> Path:
     return kept
 
 
-def collect_rollout(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
+def collect_rollout(stepper, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
                     interrupts: Interrupts) -> tuple[np.ndarray, float]:
-    """Fill `buffer` with `num_steps` vector steps of the current policy; returns (autoreset, env seconds).
+    """Fill `buffer` with `num_steps` steps of every env under the current policy, group by group
+    (`stepper`: agents.vector.group_stepper); returns (autoreset, seconds spent waiting for the envs).
 
-    The model is that of the last update throughout, so a Ctrl-C (`Stop`) can leave at any step.
+    Each group of envs is stepped as soon as its own actions are ready, so a group in a slow reset
+    holds up only itself. The numbers do not depend on the order the groups finish in: the noise of
+    (step, env) is drawn up front, a group's actions come from its own observations, and the buffer
+    and the episode log are indexed by (step, env). The model is that of the last update throughout,
+    so a Ctrl-C (`Stop`) can leave at any step.
     """
-    with threadpool_limits(1, user_api="blas"):  # 8-row GEMMs: a second BLAS thread only spins on the envs' cores
-        return _collect(envs, run, buffer, tracker, autoreset, interrupts)
+    with threadpool_limits(1, user_api="blas"):  # few-row GEMMs: a second BLAS thread only spins on the envs' cores
+        try:
+            return _collect(stepper, run, buffer, tracker, autoreset, interrupts)
+        except BaseException:
+            stepper.drain()  # the workers' pending steps, so that the checkpoint's attribute calls follow cleanly
+            raise
 
 
-def _collect(envs, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
+def _collect(stepper, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
              interrupts: Interrupts) -> tuple[np.ndarray, float]:
     policy = RolloutPolicy(run.agent)
-    obs = np.asarray(run.next_obs, dtype=np.float32)
-    env_s = 0.0
-    for step in range(buffer.num_steps):
+    T, groups = buffer.num_steps, stepper.groups
+    noise = torch.randn((T, buffer.num_envs, buffer.actions.shape[-1]), generator=run.sampler).numpy()
+    obs, autoreset = np.array(run.next_obs, dtype=np.float32), autoreset.copy()
+    steps = [0] * len(groups)
+
+    def submit(g: int) -> None:
+        (lo, hi), t = groups[g], steps[g]
+        action, logprob = policy.act(obs[lo:hi], noise[t, lo:hi])
+        buffer.add_action(t, lo, obs[lo:hi], action, logprob, ~autoreset[lo:hi])  # a reset step is no transition
+        stepper.submit(g, action)
+
+    for g in range(len(groups)):
+        submit(g)
+    running, env_s = len(groups), 0.0
+    while running:
         if interrupts.requested:
             raise Stop
-        valid = ~autoreset  # after a done step comes the reset step: not a transition
-        action, logprob, value = policy.act(obs, run.sampler)
-        t = time.perf_counter()
-        next_obs, reward, term, trunc, infos = step_ended_infos(envs, action)
-        env_s += time.perf_counter() - t
-        buffer.add(step, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(logprob), value, valid,
-                   reward, term, trunc, infos)
-        tracker.step(reward, valid, term | trunc, infos)
+        t0 = time.perf_counter()
+        g, (next_obs, reward, term, trunc, infos) = stepper.wait()
+        env_s += time.perf_counter() - t0
+        (lo, hi), t = groups[g], steps[g]
+        valid = buffer.valid[t, lo:hi]
+        buffer.add_result(t, lo, reward, term, trunc, infos)
+        tracker.step(reward, valid, term | trunc, infos, lo, t)
         run.global_step += int(valid.sum())
-        autoreset = term | trunc
-        run.next_obs, obs = next_obs, np.asarray(next_obs, dtype=np.float32)
+        autoreset[lo:hi] = term | trunc
+        obs[lo:hi] = next_obs
+        steps[g] += 1
+        if steps[g] < T:
+            submit(g)
+        else:
+            running -= 1
+    run.next_obs = obs
     return autoreset, env_s
 
 
@@ -476,12 +506,16 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     out = Path(ctx.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(p.torch_threads)
-    envs = make_vector_env(env_fns, p.vector, p.workers)
+    envs = make_vector_env(env_fns, p.vector, p.workers, p.groups)
+    stepper = group_stepper(envs, env_groups(p.num_envs, p.groups))
     parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
     pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-critic") if parallel else None
     workers = envs.num_workers if isinstance(envs, BatchedVectorEnv) else 1
-    log.info(f"ppo: {p.num_envs} envs, {type(envs).__name__} ({workers} process{'es' * (workers > 1)}), "
-             f"{'parallel' if parallel else 'serial'} actor/critic update")
+    level = resolve_precision(p.matmul_precision)
+    log.info(f"ppo: {p.num_envs} envs, {type(envs).__name__} ({workers} process{'es' * (workers > 1)}, "
+             f"{len(stepper.groups)} group{'s' * (len(stepper.groups) > 1)} of envs"
+             f"{' stepped on their own' if stepper is envs else ' in lockstep'}), "
+             f"{'parallel' if parallel else 'serial'} actor/critic update in {level}")
     try:
         run = start(exp, ctx, p, envs, out)
         demo_tensors = None if demos is None else tuple(torch.as_tensor(a, dtype=torch.float32) for a in demos)
@@ -501,13 +535,14 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                     for group in run.optimizer.param_groups:
                         group["lr"] = lr
 
-                    autoreset, env_s = collect_rollout(envs, run, buffer, tracker, autoreset, interrupts)
+                    autoreset, env_s = collect_rollout(stepper, run, buffer, tracker, autoreset, interrupts)
                     bar.update(min(run.global_step, p.total_steps) - min(steps_before, p.total_steps))
                     t_rollout = time.perf_counter()
 
-                    with torch.no_grad():  # GAE, bootstrapping V(s_final) on truncation
-                        next_value = run.agent.get_value(torch.as_tensor(run.next_obs, dtype=torch.float32))
-                    buffer.compute_returns_and_advantage(next_value.numpy(), p.gamma, p.gae_lambda)
+                    # the critic over the rollout and the last observations, then GAE (V(s_final) on truncation)
+                    buffer.set_values(rollout_values(run.agent, buffer.obs))
+                    next_value = rollout_values(run.agent, torch.as_tensor(run.next_obs, dtype=torch.float32))
+                    buffer.compute_returns_and_advantage(next_value, p.gamma, p.gae_lambda)
                     batch = buffer.batch()  # the valid transitions (reset steps dropped)
                     warmup = run.update < p.critic_warmup
                     stats = ppo_update(run.agent, run.optimizer, p, batch, run.shuffler, critic_only=warmup, pool=pool,

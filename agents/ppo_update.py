@@ -1,9 +1,14 @@
 """The PPO update: CleanRL's minibatch epochs on the clipped surrogate and clipped value loss.
 
-The update's float32 matrix products run at `train.ppo.matmul_precision` (torch's
-`set_float32_matmul_precision`): `medium` lets oneDNN multiply in bfloat16 with float32
-accumulation where the CPU has it (AMX / AVX-512-BF16: the update ~1.6x faster on this project's
-VM, docs/ppo.md), `highest` is plain float32. Elsewhere (rollout, eval) the precision is untouched.
+The update's matrix products run at `train.ppo.matmul_precision`:
+- `bfloat16` (`auto`'s choice where the CPU multiplies bfloat16 natively: AMX or AVX-512-BF16):
+  the hidden layers under torch's CPU autocast (bfloat16 products and activations, float32 sums),
+  the ObsNorm and the output layers (mean offsets, value) in float32. One minibatch step of the two
+  4 x 256 networks runs ~1.6x faster than float32 on an EPYC (AVX-512-BF16) and a Xeon (AMX);
+- `highest` / `high` / `medium`: every product in float32 at torch's `set_float32_matmul_precision`
+  (`medium` lets oneDNN round the operands to bfloat16; it converts them on every call, so on a CPU
+  without AMX it gains little). `auto` on a CPU without bfloat16 arithmetic is `highest`.
+Elsewhere (rollout, eval) everything stays float32.
 """
 from __future__ import annotations
 
@@ -17,10 +22,46 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.networks import Critic
 from agents.rollout import Batch
 
 if TYPE_CHECKING:
     from agents.ppo import ActorCritic, PPOParams
+
+
+def bf16_supported() -> bool:
+    """Whether oneDNN multiplies bfloat16 natively on this CPU (elsewhere it emulates it, slower than float32)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # pragma: no cover  (a torch build without oneDNN)
+        return False
+
+
+def resolve_precision(level: str) -> str:
+    """`train.ppo.matmul_precision` as run: `auto` -> `bfloat16` where the CPU has it, else `highest`."""
+    if level == "auto":
+        return "bfloat16" if bf16_supported() else "highest"
+    return level
+
+
+def forward(module: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
+    """`module(obs)` for an agents.networks Actor (mean) or Critic (value); with `bf16`, the hidden
+    layers under CPU autocast and the output layer in float32 (a value or mean offset keeps its
+    float32 resolution; only the features it reads are rounded)."""
+    if not bf16:
+        return module(obs)
+    x = module.norm(obs)
+    *hidden, head = module.net
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for layer in hidden:
+            x = layer(x)
+    out = head(x.float())
+    return out.squeeze(-1) if isinstance(module, Critic) else out
+
+
+def _dist(agent: ActorCritic, obs: torch.Tensor, bf16: bool) -> torch.distributions.Normal:
+    mean = forward(agent.actor, obs, bf16)
+    return torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp())
 
 
 @contextlib.contextmanager
@@ -41,9 +82,9 @@ def mean_of_numbers(xs) -> float:
 
 
 def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
-                demo: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
+                demo: tuple[torch.Tensor, torch.Tensor] | None = None, bf16: bool = False) -> tuple:
     """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
-    dist = agent.dist(batch.obs[mb])
+    dist = _dist(agent, batch.obs[mb], bf16)
     newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
     logratio = newlogprob - batch.logprobs[mb]
     ratio = logratio.exp()
@@ -55,16 +96,16 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
     pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
     entropy_loss = entropy.mean()
-    bc_loss = nn.functional.l1_loss(agent.actor(demo[0]), demo[1]) if demo is not None else None
+    bc_loss = nn.functional.l1_loss(forward(agent.actor, demo[0], bf16), demo[1]) if demo is not None else None
     if backward:
         loss = pg_loss - p.ent_coef * entropy_loss
         (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
     return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
 
 
-def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor) -> float:
+def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, bf16: bool = False) -> float:
     """Clipped value loss on one minibatch, backward (x vf_coef)."""
-    newvalue = agent.critic(batch.obs[mb])
+    newvalue = forward(agent.critic, batch.obs[mb], bf16)
     returns, old_values = batch.returns[mb], batch.values[mb]
     if p.clip_vloss:
         v_unclipped = (newvalue - returns) ** 2
@@ -87,24 +128,26 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParam
     apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
     clipped step over all gradients, as CleanRL's joint loss; + the BC term on `demos` if p.bc_coef > 0.
     """
-    with matmul_precision(p.matmul_precision):
-        if p.matmul_precision != "highest" and not critic_only:
-            batch = _relabel(agent, batch)
-        return _epochs(agent, optimizer, p, batch, shuffler, critic_only, pool, demos)
+    level = resolve_precision(p.matmul_precision)
+    bf16 = level == "bfloat16"
+    with matmul_precision("highest" if bf16 else level):
+        if level != "highest" and not critic_only:
+            batch = _relabel(agent, batch, bf16)
+        return _epochs(agent, optimizer, p, batch, shuffler, critic_only, pool, demos, bf16)
 
 
-def _relabel(agent: ActorCritic, batch: Batch) -> Batch:
+def _relabel(agent: ActorCritic, batch: Batch, bf16: bool) -> Batch:
     """The rollout's log-probs again at the update's precision: in bfloat16 GEMMs the unchanged
     policy's log-ratio is not 0 but noise (std ~0.06 at log-std -2.3, measured on a nudging data
     set), which would read as policy change in the clip and the KL."""
     with torch.no_grad():
-        logprobs = agent.dist(batch.obs).log_prob(batch.actions).sum(-1)
+        logprobs = _dist(agent, batch.obs, bf16).log_prob(batch.actions).sum(-1)
     return dataclasses.replace(batch, logprobs=logprobs)
 
 
 def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
             shuffler: np.random.Generator, critic_only: bool, pool: ThreadPoolExecutor | None,
-            demos: tuple[torch.Tensor, torch.Tensor] | None) -> dict:
+            demos: tuple[torch.Tensor, torch.Tensor] | None, bf16: bool = False) -> dict:
     """The minibatch epochs of `ppo_update` (early stop above target_kl); the mean losses."""
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
@@ -116,11 +159,11 @@ def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, 
         for start in range(0, n - mb_size + 1, mb_size):
             mb = torch.as_tensor(order[start:start + mb_size])
             optimizer.zero_grad(set_to_none=True)
-            critic = pool.submit(_critic_loss, agent, p, batch, mb) if pool is not None else None
+            critic = pool.submit(_critic_loss, agent, p, batch, mb, bf16) if pool is not None else None
             pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
             demo = (demos[0][pick], demos[1][pick]) if use_demos else None
-            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo)
-            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb)
+            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo, bf16)
+            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb, bf16)
             nn.utils.clip_grad_norm_(params, p.max_grad_norm)
             optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
             pg_losses.append(pg_loss)

@@ -72,8 +72,10 @@ class Batch:
 class RolloutBuffer:
     """(T, N) arrays of one rollout; `valid` is False on NEXT_STEP reset steps.
 
-    `add` stores one vector step; `compute_returns_and_advantage` runs GAE; `batch` returns the
-    valid transitions. Rewards are stored scaled (`reward_scale`), only for valid steps.
+    `add_action` / `add_result` store one step of a group of envs (groups step on their own,
+    agents/vector.py), `set_values` the critic's values after the rollout;
+    `compute_returns_and_advantage` runs GAE; `batch` returns the valid transitions. Rewards are
+    stored scaled (`reward_scale`), only for valid steps.
     """
 
     def __init__(self, num_steps: int, num_envs: int, obs_dim: int, act_dim: int, reward_scale: float = 1.0,
@@ -92,13 +94,28 @@ class RolloutBuffer:
         self.advantages = np.zeros((T, N))
         self.returns = np.zeros((T, N))
 
-    def add(self, step: int, obs: torch.Tensor, action: torch.Tensor, logprob: torch.Tensor, value: np.ndarray,
-            valid: np.ndarray, reward: np.ndarray, term: np.ndarray, trunc: np.ndarray, infos: dict) -> None:
-        """Store step `step`: taken from `obs` (valid where not a reset step), env returned the rest."""
-        self.obs[step], self.actions[step], self.logprobs[step], self.values[step] = obs, action, logprob, value
-        self.valid[step] = valid
-        self.rewards[step] = np.where(valid, reward, 0.0) * self.reward_scale
-        self.terminated[step], self.truncated[step] = episode_ends(term, trunc, infos, valid, self.bootstrap_on_lap)
+    def add_action(self, step: int, lo: int, obs: np.ndarray, action: np.ndarray, logprob: np.ndarray,
+                   valid: np.ndarray) -> None:
+        """Store what envs lo.. did at step `step`: taken from `obs` (valid where not a reset step)."""
+        hi = lo + len(obs)
+        self.obs[step, lo:hi] = torch.from_numpy(obs)
+        self.actions[step, lo:hi] = torch.from_numpy(action)
+        self.logprobs[step, lo:hi] = torch.from_numpy(logprob)
+        self.valid[step, lo:hi] = valid
+
+    def add_result(self, step: int, lo: int, reward: np.ndarray, term: np.ndarray, trunc: np.ndarray,
+                   infos: dict) -> None:
+        """Store what envs lo.. returned for step `step` (after `add_action`)."""
+        hi = lo + len(reward)
+        valid = self.valid[step, lo:hi]
+        self.rewards[step, lo:hi] = np.where(valid, reward, 0.0) * self.reward_scale
+        self.terminated[step, lo:hi], self.truncated[step, lo:hi] = episode_ends(
+            term, trunc, infos, valid, self.bootstrap_on_lap)
+
+    def set_values(self, values: np.ndarray) -> None:
+        """V(obs) of every stored step, (T, N): computed after the rollout in one batch (the
+        rollout's actions need only the actor)."""
+        self.values = np.asarray(values, dtype=np.float64).reshape(self.num_steps, self.num_envs)
 
     def compute_returns_and_advantage(self, next_value: np.ndarray, gamma: float, lam: float) -> None:
         self.advantages, self.returns = compute_gae(self.rewards, self.values, next_value, self.terminated,
@@ -118,24 +135,28 @@ def _flat(a, keep: np.ndarray) -> torch.Tensor:
 
 
 class EpisodeTracker:
-    """Raw (unscaled) returns and lengths per env; the episodes finished since the last `pop`."""
+    """Raw (unscaled) returns and lengths per env; the episodes finished since the last `pop`, in
+    (step, env) order whatever order the groups of envs reported them in."""
 
     def __init__(self, num_envs: int):
         self.ret = np.zeros(num_envs)
         self.len = np.zeros(num_envs, dtype=np.int64)
-        self.finished: list[dict[str, Any]] = []
+        self.finished: list[tuple[tuple[int, int], dict[str, Any]]] = []
 
-    def step(self, rewards: np.ndarray, valid: np.ndarray, done: np.ndarray, infos: dict) -> None:
-        self.ret += np.where(valid, rewards, 0.0)
-        self.len += valid
+    def step(self, rewards: np.ndarray, valid: np.ndarray, done: np.ndarray, infos: dict, lo: int = 0,
+             step: int = 0) -> None:
+        """Envs lo..lo+len(rewards)-1 took rollout step `step`."""
+        hi = lo + len(rewards)
+        self.ret[lo:hi] += np.where(valid, rewards, 0.0)
+        self.len[lo:hi] += valid
         stats, mask = infos.get("episode_stats", {}), infos.get("_episode_stats", np.zeros(len(done), bool))
         for i in np.flatnonzero(done & valid):
-            ep = {"return": float(self.ret[i]), "length": int(self.len[i])}
+            ep = {"return": float(self.ret[lo + i]), "length": int(self.len[lo + i])}
             if mask[i]:
                 ep.update({k: v[i] for k, v in stats.items() if not k.startswith("_")})
-            self.finished.append(ep)
-            self.ret[i], self.len[i] = 0.0, 0
+            self.finished.append(((step, lo + i), ep))
+            self.ret[lo + i], self.len[lo + i] = 0.0, 0
 
     def pop(self) -> list[dict[str, Any]]:
-        out, self.finished = self.finished, []
-        return out
+        out, self.finished = sorted(self.finished, key=lambda item: item[0]), []
+        return [ep for _, ep in out]

@@ -13,6 +13,7 @@ identical rollouts (tested), the batched one on several cores.
 from __future__ import annotations
 
 import multiprocessing as mp
+from multiprocessing import connection as mp_connection
 import os
 import signal
 import time
@@ -55,11 +56,12 @@ def _idle_total() -> tuple[int, int]:
 
 
 def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "sync",
-                    workers: int | None = None) -> gym.vector.VectorEnv:
+                    workers: int | None = None, groups: int | None = None) -> gym.vector.VectorEnv:
     """`sync`, `async` (gymnasium, one process per env, shared memory), `batched` or `auto`.
 
     All in gymnasium's NEXT_STEP autoreset mode (handled by the trainer). `workers` (batched):
-    processes, default the free cores (at least 2, at most one per env).
+    processes, default the free cores (at least 2, at most one per env or per group); `groups`
+    (batched): env slices stepped on their own (default one per worker).
     """
     cores = free_cores() if vector == "auto" or (vector == "batched" and workers is None) else None  # 0.2 s: once
     if vector == "auto":
@@ -69,7 +71,8 @@ def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "syn
     if vector == "batched":
         if workers is None:
             workers = max(2, int(cores))
-        return BatchedVectorEnv(env_fns, workers=min(workers, len(env_fns)))
+        workers = min(workers, len(env_fns), groups or len(env_fns))
+        return BatchedVectorEnv(env_fns, workers=workers, groups=groups)
     return SyncVectorEnv(list(env_fns))
 
 
@@ -120,6 +123,50 @@ def step_ended_infos(envs: gym.vector.VectorEnv, actions: np.ndarray):
     return envs.step(actions)
 
 
+class LockstepGroups:
+    """`BatchedVectorEnv`'s `submit` / `wait` over any vector env: once every group has its actions,
+    one step of all the envs, then the groups' results in group order. Each env's step depends only
+    on its own action, so the envs see what they would see stepped group by group."""
+
+    def __init__(self, envs: gym.vector.VectorEnv, groups: list[tuple[int, int]]):
+        self.envs, self.groups = envs, groups
+        self._act = np.zeros(envs.action_space.shape, dtype=envs.action_space.dtype)
+        self._submitted: set[int] = set()
+        self._ready: list[tuple[int, tuple]] = []
+
+    def submit(self, group: int, actions) -> None:
+        lo, hi = self.groups[group]
+        self._act[lo:hi] = actions
+        self._submitted.add(group)
+
+    def wait(self) -> tuple[int, tuple]:
+        if not self._ready:
+            if len(self._submitted) < len(self.groups):
+                raise RuntimeError("LockstepGroups.wait before every group submitted its actions")
+            obs, rew, term, trunc, infos = step_ended_infos(self.envs, self._act.copy())
+            self._ready = [(g, (obs[lo:hi], rew[lo:hi], term[lo:hi], trunc[lo:hi], slice_infos(infos, lo, hi)))
+                           for g, (lo, hi) in enumerate(self.groups)][::-1]
+            self._submitted.clear()
+        return self._ready.pop()
+
+    def drain(self) -> None:
+        self._submitted.clear()
+        self._ready = []
+
+
+def group_stepper(envs: gym.vector.VectorEnv, groups: list[tuple[int, int]]):
+    """`envs` itself where it steps these groups on their own (a `BatchedVectorEnv` built with them),
+    else `LockstepGroups`: the same results either way."""
+    if isinstance(envs, BatchedVectorEnv) and envs.groups == groups:
+        return envs
+    return LockstepGroups(envs, groups)
+
+
+def slice_infos(infos: dict, lo: int, hi: int) -> dict:
+    """Envs lo..hi-1 of a batched info dict (gymnasium's `_key` masks and nested dicts included)."""
+    return {k: slice_infos(v, lo, hi) if isinstance(v, dict) else v[lo:hi] for k, v in infos.items()}
+
+
 def _object_rows(batch: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     """(n,) object array of the rows of `batch` (None where `mask` says the env had no value)."""
     out = np.full(len(batch), None, dtype=object)
@@ -163,30 +210,43 @@ def _view(buf, dtype, shape) -> np.ndarray:
     return np.frombuffer(buf, dtype=dtype).reshape(shape)
 
 
-def _worker(payload: bytes, lo: int, hi: int, pipe, parent_pipe, bufs: dict) -> None:
-    """Step envs lo..hi-1 as one SyncVectorEnv; results into shared memory, infos through the pipe."""
+def _worker(payload: bytes, groups: list[tuple[int, int]], pipe, parent_pipe, bufs: dict) -> None:
+    """Step each of `groups` (env slices lo..hi-1) as its own SyncVectorEnv, on command; results
+    into shared memory, infos through the pipe. Broadcast commands (reset, attributes) concern all
+    the worker's groups, concatenated in env order."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer checkpoints on Ctrl-C and closes us
     parent_pipe.close()
-    envs = None
+    envs = {}
     try:
         env_fns = cloudpickle.loads(payload) if cloudpickle is not None else payload
-        envs = SyncVectorEnv(env_fns[lo:hi], copy=False)  # the results are copied into shared memory
-        obs, act = (_view(*bufs[k])[lo:hi] for k in ("obs", "act"))
-        rew, term, trunc = (_view(*bufs[k])[lo:hi] for k in ("rew", "term", "trunc"))
+        views = {k: _view(*bufs[k]) for k in ("obs", "act", "rew", "term", "trunc")}
+        for g, (lo, hi) in groups:  # copy=False: the results are copied into shared memory
+            envs[g] = (SyncVectorEnv(env_fns[lo:hi], copy=False), {k: v[lo:hi] for k, v in views.items()})
+        sizes = [hi - lo for _, (lo, hi) in groups]
         while True:
             cmd, data = pipe.recv()
             if cmd == "step":
-                o, r, te, tr, info = envs.step(act.copy(), infos=data)
-                obs[:], rew[:], term[:], trunc[:] = o, r, te, tr
-                pipe.send((True, info))
+                g, infos = data
+                vec, out = envs[g]
+                o, r, te, tr, info = vec.step(out["act"].copy(), infos=infos)
+                out["obs"][:], out["rew"][:], out["term"][:], out["trunc"][:] = o, r, te, tr
+                pipe.send((True, (g, info)))
             elif cmd == "reset":
-                o, info = envs.reset(seed=data["seed"], options=data["options"])
-                obs[:] = o
-                pipe.send((True, info))
+                infos = []
+                for g, (lo, _) in groups:
+                    vec, out = envs[g]
+                    seed = data["seed"]
+                    seed = seed + lo if isinstance(seed, int) else (None if seed is None else seed[lo:lo + len(out["obs"])])
+                    o, info = vec.reset(seed=seed, options=data["options"])
+                    out["obs"][:] = o
+                    infos.append(info)
+                pipe.send((True, merge_infos(infos, sizes)))
             elif cmd == "get_attr":
-                pipe.send((True, envs.get_attr(data)))
+                pipe.send((True, [v for g, _ in groups for v in envs[g][0].get_attr(data)]))
             elif cmd == "set_attr":
-                envs.set_attr(*data)
+                name, values = data
+                for g, (lo, hi) in groups:
+                    envs[g][0].set_attr(name, values[lo:hi] if isinstance(values, list) else values)
                 pipe.send((True, None))
             elif cmd == "close":
                 pipe.send((True, None))
@@ -196,14 +256,22 @@ def _worker(payload: bytes, lo: int, hi: int, pipe, parent_pipe, bufs: dict) -> 
     except Exception:  # noqa: BLE001  (sent to the parent, which raises it)
         pipe.send((False, traceback.format_exc()))
     finally:
-        if envs is not None:
-            envs.close()
+        for vec, _ in envs.values():
+            vec.close()
+
+
+def env_groups(num_envs: int, groups: int) -> list[tuple[int, int]]:
+    """`groups` contiguous env slices (lo, hi) of near-equal size (fewer if there are fewer envs)."""
+    bounds = np.linspace(0, num_envs, min(groups, num_envs) + 1).round().astype(int)
+    return [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
 
 
 class BatchedVectorEnv(gym.vector.VectorEnv):
-    """N envs in `workers` processes of ~N/workers envs each; see the module docstring."""
+    """N envs in `groups` env slices (default one per worker) hosted by `workers` processes; see the
+    module docstring. `submit(g, actions)` / `wait()` step one group without waiting for the others."""
 
-    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], workers: int = 2, context: str = "spawn"):
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], workers: int = 2, context: str = "spawn",
+                 groups: int | None = None):
         self.num_envs = len(env_fns)
         dummy = env_fns[0]()  # the spaces (gymnasium's AsyncVectorEnv does the same)
         self.single_observation_space, self.single_action_space = dummy.observation_space, dummy.action_space
@@ -221,18 +289,23 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                       "trunc": (ctx.RawArray("b", n), np.bool_, (n,))}
         self._obs, self._act, self._rew, self._term, self._trunc = (
             _view(*self._bufs[k]) for k in ("obs", "act", "rew", "term", "trunc"))
-        bounds = np.linspace(0, n, workers + 1).round().astype(int)
-        self._slices = [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
+        self.groups = env_groups(n, groups if groups is not None else workers)
+        hosts = env_groups(len(self.groups), workers)  # contiguous runs of groups per worker
+        self._slices = [(self.groups[a][0], self.groups[b - 1][1]) for a, b in hosts]
+        self._host = [w for w, (a, b) in enumerate(hosts) for _ in range(a, b)]  # group -> worker
         payload = cloudpickle.dumps(list(env_fns)) if cloudpickle is not None else list(env_fns)
         self._pipes, self._procs = [], []
-        for lo, hi in self._slices:
+        for a, b in hosts:
+            lo, hi = self.groups[a][0], self.groups[b - 1][1]
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(payload, lo, hi, child, parent, self._bufs), daemon=True,
+            mine = [(g, self.groups[g]) for g in range(a, b)]
+            proc = ctx.Process(target=_worker, args=(payload, mine, child, parent, self._bufs), daemon=True,
                                name=f"pwl-envs-{lo}-{hi - 1}")
             proc.start()
             child.close()
             self._pipes.append(parent)
             self._procs.append(proc)
+        self._pending = [0] * len(self._pipes)  # group steps submitted and not yet collected, per worker
         self._closed = False
 
     @property
@@ -241,37 +314,66 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     # ---- commands to every worker
     def _call(self, cmd: str, datas: list) -> list:
+        if any(self._pending):
+            raise RuntimeError(f"{cmd} while group steps are pending: wait() for them first")
         for pipe, data in zip(self._pipes, datas):
             pipe.send((cmd, data))
-        results = []
-        for pipe in self._pipes:
-            try:
-                ok, payload = pipe.recv()
-            except EOFError:
-                raise RuntimeError("a vector-env worker died") from None
-            if not ok:
-                raise RuntimeError(f"vector-env worker failed:\n{payload}")
-            results.append(payload)
-        return results
+        return [self._recv(pipe) for pipe in self._pipes]
+
+    @staticmethod
+    def _recv(pipe):
+        try:
+            ok, payload = pipe.recv()
+        except EOFError:
+            raise RuntimeError("a vector-env worker died") from None
+        if not ok:
+            raise RuntimeError(f"vector-env worker failed:\n{payload}")
+        return payload
 
     def _sizes(self) -> list[int]:
         return [hi - lo for lo, hi in self._slices]
 
+    # ---- one group at a time
+    def submit(self, group: int, actions, infos: str = "ends") -> None:
+        """Start group `group`'s step with `actions` (its envs' rows); collect it with `wait`."""
+        lo, hi = self.groups[group]
+        self._act[lo:hi] = np.asarray(actions, dtype=self._act.dtype).reshape(self._act[lo:hi].shape)
+        w = self._host[group]
+        self._pipes[w].send(("step", (group, infos)))
+        self._pending[w] += 1
+
+    def wait(self) -> tuple[int, tuple]:
+        """The next group step to finish: (group, (obs, rewards, terminated, truncated, infos)) of its envs."""
+        busy = [pipe for pipe, k in zip(self._pipes, self._pending) if k]
+        if not busy:
+            raise RuntimeError("wait() with no group step submitted")
+        pipe = mp_connection.wait(busy)[0]
+        self._pending[self._pipes.index(pipe)] -= 1
+        group, info = self._recv(pipe)
+        lo, hi = self.groups[group]
+        return group, (self._obs[lo:hi].copy(), self._rew[lo:hi].copy(), self._term[lo:hi].copy(),
+                       self._trunc[lo:hi].copy(), info)
+
+    def drain(self) -> None:
+        """Collect (and drop) every pending group step, so that broadcast commands can follow."""
+        while any(self._pending):
+            self.wait()
+
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
-        if seed is None or isinstance(seed, int):
-            seeds = [None if seed is None else seed + lo for lo, _ in self._slices]
-        else:
-            seeds = [list(seed[lo:hi]) for lo, hi in self._slices]
-        infos = self._call("reset", [{"seed": s, "options": options} for s in seeds])
+        seed = list(seed) if seed is not None and not isinstance(seed, int) else seed
+        infos = self._call("reset", [{"seed": seed, "options": options}] * len(self._pipes))
         return self._obs.copy(), merge_infos(infos, self._sizes())
 
     def step(self, actions, infos: str = "all"):
-        """gymnasium's step; `infos="ends"`: only the infos of the envs whose step ended an episode
-        (what PPO reads: `lap_completed`, `episode_stats`), so most steps pickle no info at all."""
-        self._act[:] = np.asarray(actions, dtype=self._act.dtype).reshape(self._act.shape)
-        infos = self._call("step", [infos] * len(self._slices))
+        """gymnasium's step (every group, then all results); `infos="ends"`: only the infos of the envs
+        whose step ended an episode (what PPO reads: `lap_completed`, `episode_stats`), so most steps
+        pickle no info at all."""
+        actions = np.asarray(actions, dtype=self._act.dtype).reshape(self._act.shape)
+        for g, (lo, hi) in enumerate(self.groups):
+            self.submit(g, actions[lo:hi], infos)
+        parts = dict(self.wait() for _ in self.groups)
         return (self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(),
-                merge_infos(infos, self._sizes()))
+                merge_infos([parts[g][4] for g in range(len(self.groups))], [hi - lo for lo, hi in self.groups]))
 
     def get_attr(self, name: str) -> tuple:
         return tuple(v for part in self._call("get_attr", [name] * len(self._slices)) for v in part)
@@ -280,10 +382,8 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         if isinstance(values, (list, tuple)):
             if len(values) != self.num_envs:
                 raise ValueError(f"set_attr {name!r}: {len(values)} values for {self.num_envs} envs")
-            datas = [(name, list(values[lo:hi])) for lo, hi in self._slices]
-        else:
-            datas = [(name, values)] * len(self._slices)
-        self._call("set_attr", datas)
+            values = list(values)
+        self._call("set_attr", [(name, values)] * len(self._slices))
 
     def close_extras(self, **kwargs: Any) -> None:
         if self._closed:

@@ -293,6 +293,65 @@ def test_batched_vector_env_gives_the_sync_run_exactly(tmp_path):
     assert len(logs["sync"]) == 3 and logs["batched"] == logs["sync"]
 
 
+class JitterReachEnv(ReachEnv):
+    """ReachEnv whose time limit is drawn per episode (10-30 steps) and whose steps take a random,
+    unseeded 0-1 ms: groups of envs finish their steps in a different order on every run."""
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        self.time_limit = int(self.np_random.integers(10, 31))
+        return obs, info
+
+    def step(self, action):
+        import time
+        time.sleep(os.urandom(1)[0] / 255e3)
+        return super().step(action)
+
+
+def test_groups_stepped_on_their_own_give_the_lockstep_run_exactly(tmp_path):
+    """4 groups of envs in 2 workers (2 groups each) or 1, each group stepped as soon as its own actions
+    are ready, finishing in a random order: train.csv is that of the sync (lockstep) run."""
+    logs = {}
+    for name, vector, workers in (("sync", "sync", None), ("w2", "batched", 2), ("w1", "batched", 1)):
+        exp = toy_exp(tmp_path / name, total_steps=512, num_steps=64, vector=vector, workers=workers, groups=4)
+        ppo.train(exp, RunContext(out_dir=tmp_path / name), env_fns=[JitterReachEnv for _ in range(4)])
+        logs[name] = [{k: v for k, v in r.items() if k not in TIMING} for r in rows(tmp_path / name / "train.csv")]
+    assert len(logs["sync"]) >= 2 and int(logs["sync"][-1]["episodes"]) > 0
+    assert logs["w2"] == logs["sync"] and logs["w1"] == logs["sync"]
+
+
+def test_grouped_stepping_matches_a_full_step_and_survives_a_drain():
+    """BatchedVectorEnv.submit/wait per group = step() of all envs; drain() leaves it ready for resets."""
+    from agents.vector import BatchedVectorEnv, LockstepGroups, SyncVectorEnv, env_groups
+
+    assert env_groups(5, 2) == [(0, 2), (2, 5)] and env_groups(2, 4) == [(0, 1), (1, 2)]
+    batched = BatchedVectorEnv(toy_fns(5), workers=2, groups=3)
+    sync = LockstepGroups(SyncVectorEnv(toy_fns(5)), batched.groups)
+    try:
+        assert batched.groups == [(0, 2), (2, 3), (3, 5)] and batched.num_workers == 2
+        ob, _ = batched.reset(seed=4)
+        os_, _ = sync.envs.reset(seed=4)
+        np.testing.assert_array_equal(ob, os_)
+        for t in range(25):
+            acts = np.random.default_rng(t).uniform(-1, 1, (5, 1)).astype(np.float32)
+            for g, (lo, hi) in reversed(list(enumerate(batched.groups))):
+                batched.submit(g, acts[lo:hi])
+                sync.submit(g, acts[lo:hi])
+            got = dict(batched.wait() for _ in batched.groups)
+            want = dict(sync.wait() for _ in batched.groups)
+            for g in got:
+                for x, y in zip(got[g][:4], want[g][:4]):
+                    np.testing.assert_array_equal(x, y)
+        batched.submit(0, np.zeros((2, 1), np.float32))
+        with pytest.raises(RuntimeError, match="pending"):
+            batched.get_attr("time_limit")
+        batched.drain()
+        assert batched.get_attr("time_limit") == (20,) * 5
+    finally:
+        batched.close()
+        sync.envs.close()
+
+
 def test_batched_vector_env_infos_and_attributes():
     from agents.vector import BatchedVectorEnv, merge_infos
 
@@ -566,24 +625,29 @@ def test_bc_term_pulls_the_actor_to_the_expert_and_only_when_asked(bc_coef):
         assert stats["bc_loss"] > 0
 
 
-def test_numpy_rollout_policy_gives_torch_acts_numbers():
-    """RolloutPolicy (numpy float32) = ActorCritic.act (torch) on the same generator state: the same
-    noise, so actions, log-probs and values agree to float32 rounding, and the generators stay in step."""
+def test_numpy_rollout_policy_gives_torch_normals_numbers():
+    """RolloutPolicy (numpy float32) = torch's Normal(actor(obs), exp(log_std)) on the same noise:
+    actions, log-probs (and the critic's values in one batch) agree to float32 rounding."""
     torch.manual_seed(0)
     p = ppo.PPOParams(log_std_init=-2.3)
     agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
     obs = np.random.default_rng(0).normal(size=(8, 12)).astype(np.float32)
-    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    a_t, lp_t, v_t = agent.act(torch.as_tensor(obs), g1)
-    a_n, lp_n, v_n = ppo.RolloutPolicy(agent).act(obs, g2)
-    assert a_n.dtype == np.float32 and a_n.shape == (8, 4) and lp_n.shape == (8,) and v_n.shape == (8,)
+    noise = np.random.default_rng(1).normal(size=(8, 4)).astype(np.float32)
+    with torch.no_grad():
+        dist = agent.dist(torch.as_tensor(obs))
+        a_t = dist.loc + dist.scale * torch.as_tensor(noise)
+        lp_t = dist.log_prob(a_t).sum(-1)
+        v_t = agent.critic(torch.as_tensor(obs))
+    a_n, lp_n = ppo.RolloutPolicy(agent).act(obs, noise)
+    assert a_n.dtype == np.float32 and a_n.shape == (8, 4) and lp_n.shape == (8,)
     np.testing.assert_allclose(a_n, a_t.numpy(), atol=1e-6)
     np.testing.assert_allclose(lp_n, lp_t.numpy(), rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(v_n, v_t.numpy(), rtol=1e-5, atol=1e-5)
-    assert torch.equal(g1.get_state(), g2.get_state())
+    values = ppo.rollout_values(agent, torch.as_tensor(obs).reshape(2, 4, 12))
+    assert values.shape == (2, 4) and values.dtype == np.float64
+    np.testing.assert_allclose(values.reshape(-1), v_t.numpy(), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("precision", ["highest", "medium"])
+@pytest.mark.parametrize("precision", ["highest", "medium", "bfloat16"])
 def test_update_precision_is_scoped_and_an_unchanged_policy_reads_as_unchanged(precision):
     """ppo_update runs at train.ppo.matmul_precision and restores torch's setting after; below
     `highest` the rollout's log-probs are recomputed first, so the first minibatch of an unchanged
