@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from agents.networks import Actor
-from agents.policy import CheckpointError, check_obs_spec, save_policy
+from agents.policy import CheckpointError, check_obs_spec
 from pwl.core.interfaces import Controller, StrictModel
 from pwl.core.planning import lateral_offsets
 from pwl.core.results import CsvLog, atomic_write_bytes

@@ -12,7 +12,9 @@ one log row. The actor is the BC `Actor` (4 x 256 tanh, state-independent log-st
   (and a completed lap, `bootstrap_on_lap`) bootstraps with V(s_final) (agents/rollout.py);
 - checkpoints every N updates and on Ctrl-C (model, optimiser, RNG states, counters), and
   `train.ppo.resume: true` continues a run, rewriting train.csv without gaps or duplicates;
-- the envs on every free core (`vector: auto`, agents/vector.py), TensorBoard if asked (`log`).
+- the envs on every free core (`vector: auto`, agents/vector.py), each group of envs stepped as soon
+  as its own actions are ready (`groups`); the update in bfloat16 where the CPU has it
+  (`matmul_precision: auto`, agents/ppo_update.py); TensorBoard if asked (`log`).
 
 The budget `total_steps` is counted in planning steps (one env step = 0.1 s of simulation).
 """
@@ -125,9 +127,6 @@ class ActorCritic(nn.Module):
     def __init__(self, actor: Actor, critic: Critic):
         super().__init__()
         self.actor, self.critic = actor, critic
-
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(obs)
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.actor(obs)

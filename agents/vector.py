@@ -1,24 +1,27 @@
-"""Vector envs for PPO: `sync`, gymnasium's `async`, and `batched` (W processes x k envs, shared memory).
+"""Vector envs for PPO: `sync`, gymnasium's `async`, and `batched` (W processes, shared memory).
 
 gymnasium's `AsyncVectorEnv` runs one env per process: every step costs each env a pipe round trip
-and a process wake-up, and the parent merges the N info dicts. `BatchedVectorEnv` starts one worker
-per free core; each steps its k envs with a `SyncVectorEnv` (so NEXT_STEP autoreset, seeding and
-info batching are gymnasium's own) and writes observations, rewards and end flags into shared
-memory; the pipe carries the command and the worker's already-batched info dict. Env i is the
-same env, seeded the same way (`seed + i`), as in a `SyncVectorEnv` of all N: the two give
-identical rollouts (tested), the batched one on several cores.
+and a process wake-up, and the parent merges the N info dicts. `BatchedVectorEnv` splits the N
+envs into groups (contiguous slices, `env_groups`) hosted by one worker per free core; each group
+is a `SyncVectorEnv` (so NEXT_STEP autoreset, seeding and info batching are gymnasium's own) that
+writes observations, rewards and end flags into shared memory; the pipe carries the command and,
+at episode ends, the infos. `submit(g, actions)` / `wait()` step one group without waiting for
+the others: PPO's rollout (agents/ppo.py) keeps both workers busy instead of stepping all N in
+lockstep, where each vector step waits for the slower worker. `LockstepGroups` gives any other
+vector env the same protocol. Env i is the same env, seeded the same way (`seed + i`), as in a
+`SyncVectorEnv` of all N: the two give identical rollouts (tested).
 
 `vector: auto` picks `batched` when more than one core is free (`free_cores`), else `sync`.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
-from multiprocessing import connection as mp_connection
 import os
 import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from multiprocessing import connection as mp_connection
 from typing import Any
 
 import gymnasium as gym

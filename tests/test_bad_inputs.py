@@ -484,3 +484,12 @@ def test_a_damaged_ppo_checkpoint_is_refused_before_resuming(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "train.ppo.resume" in err and "Traceback" not in err
     assert sorted(p.name for p in out.iterdir()) == ["ppo_checkpoint.pt"]
+
+
+@pytest.mark.parametrize("ppo, expect", [
+    ({"matmul_precision": "fp8"}, "train.ppo.matmul_precision"),
+    ({"groups": 0}, "train.ppo.groups"),
+])
+def test_bad_ppo_speed_settings_are_refused_before_training(tmp_path, capsys, ppo, expect):
+    path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo"}, train={"ppo": ppo})
+    assert_refused(capsys, path, expect=expect)
