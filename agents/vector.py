@@ -358,9 +358,13 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                        self._trunc[lo:hi].copy(), info)
 
     def drain(self) -> None:
-        """Collect (and drop) every pending group step, so that broadcast commands can follow."""
+        """Collect (and drop) every pending group step, so that broadcast commands can follow; a failed
+        worker's are dropped (its error has been raised already, or is raised by the next command)."""
         while any(self._pending):
-            self.wait()
+            try:
+                self.wait()
+            except RuntimeError:
+                self._pending = [0] * len(self._pipes)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         seed = list(seed) if seed is not None and not isinstance(seed, int) else seed

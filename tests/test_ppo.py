@@ -458,10 +458,24 @@ class CtrlCEnv(ReachEnv):
         return super().step(action)
 
 
-def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path):
-    exp = toy_exp(tmp_path, total_steps=10_000, vector="sync")  # the env signals its own process: the trainer's
+class CtrlCParentEnv(CtrlCEnv):
+    """CtrlCEnv in a batched worker (which ignores SIGINT): presses Ctrl-C in the trainer's process."""
+
+    def step(self, action):
+        self.count = getattr(self, "count", 0) + 1
+        if self.count == 300:
+            os.kill(os.getppid(), signal.SIGINT)
+        return ReachEnv.step(self, action)
+
+
+@pytest.mark.parametrize("vector", ["sync", "batched"])
+def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path, vector):
+    """Also with the other group's step still pending in its worker (batched): it is collected before
+    the checkpoint asks the workers for their RNG states."""
+    exp = toy_exp(tmp_path, total_steps=10_000, vector=vector, workers=2)
+    env = CtrlCEnv if vector == "sync" else CtrlCParentEnv  # sync: the env signals its own process, the trainer's
     with pytest.raises(KeyboardInterrupt):
-        ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=[CtrlCEnv] + toy_fns(3))
+        ppo.train(exp, RunContext(out_dir=tmp_path), env_fns=[env] + toy_fns(3))
     log = rows(tmp_path / "train.csv")
     blob = ppo.load_checkpoint(tmp_path / ppo.CHECKPOINT_NAME)
     assert len(log) == 2 and blob["update"] == 2
