@@ -74,8 +74,7 @@ def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "syn
     if vector == "batched":
         if workers is None:
             workers = max(2, int(cores))
-        workers = min(workers, len(env_fns), groups or len(env_fns))
-        return BatchedVectorEnv(env_fns, workers=workers, groups=groups)
+        return BatchedVectorEnv(env_fns, workers=workers, groups=groups)  # at most one worker per group
     return SyncVectorEnv(list(env_fns))
 
 
@@ -236,10 +235,10 @@ def _worker(payload: bytes, groups: list[tuple[int, int]], pipe, parent_pipe, bu
                 pipe.send((True, (g, info)))
             elif cmd == "reset":
                 infos = []
-                for g, (lo, _) in groups:
+                for g, (lo, hi) in groups:
                     vec, out = envs[g]
                     seed = data["seed"]
-                    seed = seed + lo if isinstance(seed, int) else (None if seed is None else seed[lo:lo + len(out["obs"])])
+                    seed = seed + lo if isinstance(seed, int) else (None if seed is None else seed[lo:hi])
                     o, info = vec.reset(seed=seed, options=data["options"])
                     out["obs"][:] = o
                     infos.append(info)
@@ -298,8 +297,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         self._host = [w for w, (a, b) in enumerate(hosts) for _ in range(a, b)]  # group -> worker
         payload = cloudpickle.dumps(list(env_fns)) if cloudpickle is not None else list(env_fns)
         self._pipes, self._procs = [], []
-        for a, b in hosts:
-            lo, hi = self.groups[a][0], self.groups[b - 1][1]
+        for (a, b), (lo, hi) in zip(hosts, self._slices):
             parent, child = ctx.Pipe()
             mine = [(g, self.groups[g]) for g in range(a, b)]
             proc = ctx.Process(target=_worker, args=(payload, mine, child, parent, self._bufs), daemon=True,
@@ -315,11 +313,11 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
     def num_workers(self) -> int:
         return len(self._slices)
 
-    # ---- commands to every worker
-    def _call(self, cmd: str, datas: list) -> list:
+    # ---- commands to every worker (each picks its groups' part of `data`)
+    def _call(self, cmd: str, data: Any) -> list:
         if any(self._pending):
             raise RuntimeError(f"{cmd} while group steps are pending: wait() for them first")
-        for pipe, data in zip(self._pipes, datas):
+        for pipe in self._pipes:
             pipe.send((cmd, data))
         return [self._recv(pipe) for pipe in self._pipes]
 
@@ -368,7 +366,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         seed = list(seed) if seed is not None and not isinstance(seed, int) else seed
-        infos = self._call("reset", [{"seed": seed, "options": options}] * len(self._pipes))
+        infos = self._call("reset", {"seed": seed, "options": options})
         return self._obs.copy(), merge_infos(infos, self._sizes())
 
     def step(self, actions, infos: str = "all"):
@@ -383,14 +381,14 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                 merge_infos([parts[g][4] for g in range(len(self.groups))], [hi - lo for lo, hi in self.groups]))
 
     def get_attr(self, name: str) -> tuple:
-        return tuple(v for part in self._call("get_attr", [name] * len(self._slices)) for v in part)
+        return tuple(v for part in self._call("get_attr", name) for v in part)
 
     def set_attr(self, name: str, values: Any) -> None:
         if isinstance(values, (list, tuple)):
             if len(values) != self.num_envs:
                 raise ValueError(f"set_attr {name!r}: {len(values)} values for {self.num_envs} envs")
             values = list(values)
-        self._call("set_attr", [(name, values)] * len(self._slices))
+        self._call("set_attr", (name, values))
 
     def close_extras(self, **kwargs: Any) -> None:
         if self._closed:
