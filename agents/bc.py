@@ -22,7 +22,7 @@ import pydantic
 import torch
 from tqdm import tqdm
 
-from agents.networks import Actor
+from agents.networks import Actor, adam
 from agents.policy import CheckpointError, check_obs_spec
 from pwl.core.interfaces import Controller, StrictModel
 from pwl.core.planning import lateral_offsets
@@ -240,7 +240,7 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
     Y = torch.as_tensor(labels, dtype=torch.float32)
     mean, std = X[train_idx].mean(0), X[train_idx].std(0)
     actor.norm.set(mean.numpy(), std.numpy())
-    opt = torch.optim.Adam([p for name, p in actor.named_parameters() if name != "log_std"], lr=params.lr)
+    opt = adam([p for name, p in actor.named_parameters() if name != "log_std"], params.lr)
     loss_fn = torch.nn.functional.l1_loss if params.loss == "l1" else torch.nn.functional.mse_loss
     rows: list[dict[str, float]] = []
     seen, next_eval, t0 = 0, params.eval_every, time.perf_counter()

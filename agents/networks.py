@@ -29,6 +29,12 @@ def mlp(inp: int, out: int, hidden: int = 256, layers: int = 4, out_std: float =
     return nn.Sequential(*mods)
 
 
+def adam(params, lr: float, eps: float = 1e-8) -> torch.optim.Adam:
+    """torch's Adam with its fused CPU kernel: one pass over all tensors per step, ~5x faster than the
+    per-tensor loop that is torch's CPU default (the same update, to float32 rounding)."""
+    return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+
+
 class ObsNorm(nn.Module):
     """Fixed affine observation normalisation (mean, std) stored with the weights."""
 

@@ -12,9 +12,10 @@ one log row. The actor is the BC `Actor` (4 x 256 tanh, state-independent log-st
   (and a completed lap, `bootstrap_on_lap`) bootstraps with V(s_final) (agents/rollout.py);
 - checkpoints every N updates and on Ctrl-C (model, optimiser, RNG states, counters), and
   `train.ppo.resume: true` continues a run, rewriting train.csv without gaps or duplicates;
-- the envs on every free core (`vector: auto`, agents/vector.py), each group of envs stepped as soon
-  as its own actions are ready (`groups`); the update in bfloat16 where the CPU has it
-  (`matmul_precision: auto`, agents/ppo_update.py); TensorBoard if asked (`log`).
+- the envs on every free core (`vector: auto`, agents/vector.py), each worker acting and stepping
+  its groups of envs through the whole rollout with a numpy copy of the actor (`groups`,
+  agents/rollout.py); the update in bfloat16 where the CPU has it (`matmul_precision: auto`,
+  agents/ppo_update.py), fused Adam; TensorBoard if asked (`log`).
 
 The budget `total_steps` is counted in planning steps (one env step = 0.1 s of simulation).
 """
@@ -41,12 +42,12 @@ from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm import tqdm
 
-from agents.networks import Actor, Critic, NumpyMLP
+from agents.networks import Actor, Critic, NumpyMLP, adam
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
 from agents.ppo_update import mean_of_numbers, ppo_update, resolve_precision
-from agents.rollout import Batch, EpisodeTracker, RolloutBuffer
+from agents.rollout import Batch, EpisodeTracker, RolloutBuffer, lockstep_rollout, run_group
 from agents.train_log import TrainLog, check_backends
-from agents.vector import BatchedVectorEnv, env_groups, group_stepper, make_vector_env
+from agents.vector import BatchedVectorEnv, env_groups, make_vector_env
 from pwl.core.interfaces import StrictModel
 from pwl.core.results import atomic_write_bytes
 
@@ -98,8 +99,8 @@ class PPOParams(StrictModel):
     # auto: batched when > 1 core is free, else sync; batched = `workers` processes x k envs (agents/vector.py)
     vector: Literal["auto", "sync", "async", "batched"] = "auto"
     workers: Optional[int] = pydantic.Field(None, ge=1)  # batched: processes (default: the free cores, <= groups)
-    # the rollout acts on and steps the envs in this many groups, each as soon as its actions are ready
-    # (batched: a group per worker, no lockstep); the numbers depend on num_envs and groups, not on vector/workers
+    # the rollout acts on and steps the envs in this many groups (batched: each group's whole rollout in
+    # its worker, no round trip per step); the numbers depend on num_envs and groups, not on vector/workers
     groups: int = pydantic.Field(2, ge=1)
     checkpoint_every: int = pydantic.Field(10, ge=1)  # updates between checkpoints
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
@@ -300,8 +301,8 @@ class Stop(Exception):
 class Interrupts:
     """First Ctrl-C asks to stop at the next safe point (checkpoint written); a second one aborts."""
 
-    def __init__(self):
-        self.requested = False
+    def __init__(self, on_request: Callable[[], None] | None = None):
+        self.requested, self._on_request = False, on_request  # on_request: tell the env workers at once
         self._old = None
 
     def __enter__(self) -> "Interrupts":
@@ -313,6 +314,8 @@ class Interrupts:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
+        if self._on_request is not None:
+            self._on_request()
         log.warning("\nppo: Ctrl-C, writing a checkpoint and stopping (Ctrl-C again to abort)")
 
     def __exit__(self, *exc) -> None:
@@ -360,7 +363,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
     if p.resume and ckpt.is_file():
         blob = load_checkpoint(ckpt)
         agent = agent_from_checkpoint(blob, obs_spec)
-        run = Run(agent, torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5), sampler, shuffler,
+        run = Run(agent, adam(agent.parameters(), p.learning_rate, eps=1e-5), sampler, shuffler,
                   obs_spec, blob["init"], update=blob["update"], global_step=blob["global_step"],
                   wall_offset=blob["wall_time_s"], rows=list(blob["rows"]))
         run.optimizer.load_state_dict(blob["optimizer"])
@@ -379,7 +382,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
             log.info(f"ppo: actor initialised from {init}")
         torch.manual_seed(exp.seed)  # fresh weights: the same for a seed whatever ran before in the process
         agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if init else None, obs_spec)
-        run = Run(agent, torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5), sampler, shuffler,
+        run = Run(agent, adam(agent.parameters(), p.learning_rate, eps=1e-5), sampler, shuffler,
                   obs_spec, str(init) if init else None)
         run.next_obs, _ = envs.reset(seed=exp.seed)
         if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:
@@ -401,62 +404,36 @@ def _keep_init_policy(init: Path, out: Path) -> Path:
     return kept
 
 
-def collect_rollout(stepper, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
-                    interrupts: Interrupts) -> tuple[np.ndarray, float]:
-    """Fill `buffer` with `num_steps` steps of every env under the current policy, group by group
-    (`stepper`: agents.vector.group_stepper); returns (autoreset, seconds spent waiting for the envs).
+def collect_rollout(envs, groups: list[tuple[int, int]], run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker,
+                    autoreset: np.ndarray, interrupts: Interrupts) -> tuple[np.ndarray, float]:
+    """Fill `buffer` with `num_steps` steps of every env under the current policy, group by group;
+    returns (autoreset, seconds the envs stepped: a worker's mean where they ran batched).
 
-    Each group of envs is stepped as soon as its own actions are ready, so a group in a slow reset
-    holds up only itself. The numbers do not depend on the order the groups finish in: the noise of
-    (step, env) is drawn up front, a group's actions come from its own observations, and the buffer
-    and the episode log are indexed by (step, env). The model is that of the last update throughout,
-    so a Ctrl-C (`Stop`) can leave at any step.
+    A `BatchedVectorEnv` runs each group's whole rollout in its worker (agents/rollout.py
+    `run_group`); other vector envs step all the groups in lockstep here (`lockstep_rollout`). The
+    numbers are the same: the noise of (step, env) is drawn up front, a group's actions come from
+    its own observations, and the buffer and the episode log are indexed by (step, env). A Ctrl-C
+    stops the rollout within a step (`Stop`); its steps are discarded.
     """
-    with threadpool_limits(1, user_api="blas"):  # few-row GEMMs: a second BLAS thread only spins on the envs' cores
-        try:
-            return _collect(stepper, run, buffer, tracker, autoreset, interrupts)
-        except BaseException:
-            stepper.drain()  # the workers' pending steps, so that the checkpoint's attribute calls follow cleanly
-            raise
-
-
-def _collect(stepper, run: Run, buffer: RolloutBuffer, tracker: EpisodeTracker, autoreset: np.ndarray,
-             interrupts: Interrupts) -> tuple[np.ndarray, float]:
     policy = RolloutPolicy(run.agent)
-    T, groups = buffer.num_steps, stepper.groups
-    noise = torch.randn((T, buffer.num_envs, buffer.actions.shape[-1]), generator=run.sampler).numpy()
-    obs, autoreset = np.array(run.next_obs, dtype=np.float32), autoreset.copy()
-    steps = [0] * len(groups)
-
-    def submit(g: int) -> None:
-        (lo, hi), t = groups[g], steps[g]
-        action, logprob = policy.act(obs[lo:hi], noise[t, lo:hi])
-        buffer.add_action(t, lo, obs[lo:hi], action, logprob, ~autoreset[lo:hi])  # a reset step is no transition
-        stepper.submit(g, action)
-
-    for g in range(len(groups)):
-        submit(g)
-    running, env_s = len(groups), 0.0
-    while running:
-        if interrupts.requested:
-            raise Stop
-        t0 = time.perf_counter()
-        g, (next_obs, reward, term, trunc, infos) = stepper.wait()
-        env_s += time.perf_counter() - t0
-        (lo, hi), t = groups[g], steps[g]
-        valid = buffer.valid[t, lo:hi]
-        buffer.add_result(t, lo, reward, term, trunc, infos)
-        tracker.step(reward, valid, term | trunc, infos, lo, t)
-        run.global_step += int(valid.sum())
-        autoreset[lo:hi] = term | trunc
-        obs[lo:hi] = next_obs
-        steps[g] += 1
-        if steps[g] < T:
-            submit(g)
+    T, N, A = buffer.num_steps, buffer.num_envs, buffer.actions.shape[-1]
+    noise = torch.randn((T, N, A), generator=run.sampler).numpy()
+    obs = np.asarray(run.next_obs, dtype=np.float32)
+    with threadpool_limits(1, user_api="blas"):  # few-row GEMMs: a second BLAS thread only spins on the envs' cores
+        if isinstance(envs, BatchedVectorEnv):
+            rolls = envs.map_groups(run_group, [(policy, noise[:, lo:hi], obs[lo:hi], autoreset[lo:hi])
+                                                for lo, hi in groups])
+            env_s = sum(roll.env_s for roll in rolls) / envs.num_workers
         else:
-            running -= 1
-    run.next_obs = obs
-    return autoreset, env_s
+            rolls, env_s = lockstep_rollout(envs, groups, policy, noise, obs, autoreset, lambda: interrupts.requested)
+    if interrupts.requested:
+        raise Stop
+    for (lo, _), roll in zip(groups, rolls):
+        buffer.add_group(lo, roll)
+        tracker.add_group(lo, roll)
+    run.global_step += int(buffer.valid.sum())
+    run.next_obs = np.concatenate([roll.next_obs for roll in rolls])
+    return np.concatenate([roll.autoreset for roll in rolls]), env_s
 
 
 def log_row(run: Run, episodes: list[dict], stats: dict, batch: Batch, lr: float, steps: int,
@@ -506,14 +483,14 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(p.torch_threads)
     envs = make_vector_env(env_fns, p.vector, p.workers, p.groups)
-    stepper = group_stepper(envs, env_groups(p.num_envs, p.groups))
+    groups = envs.groups if isinstance(envs, BatchedVectorEnv) else env_groups(p.num_envs, p.groups)
     parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
     pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-critic") if parallel else None
     workers = envs.num_workers if isinstance(envs, BatchedVectorEnv) else 1
     level = resolve_precision(p.matmul_precision)
     log.info(f"ppo: {p.num_envs} envs, {type(envs).__name__} ({workers} process{'es' * (workers > 1)}, "
-             f"{len(stepper.groups)} group{'s' * (len(stepper.groups) > 1)} of envs"
-             f"{' stepped on their own' if stepper is envs else ' in lockstep'}), "
+             f"{len(groups)} group{'s' * (len(groups) > 1)} of envs"
+             f"{', each rolled out in its worker' if isinstance(envs, BatchedVectorEnv) else ' in lockstep'}), "
              f"{'parallel' if parallel else 'serial'} actor/critic update in {level}")
     try:
         run = start(exp, ctx, p, envs, out)
@@ -526,7 +503,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
         bar = tqdm(total=p.total_steps, initial=min(run.global_step, p.total_steps), desc=f"ppo {exp.name}",
                    unit="step", disable=not p.progress_bar, dynamic_ncols=True, smoothing=0.05)
         try:
-            with Interrupts() as interrupts:
+            with Interrupts(envs.abort if isinstance(envs, BatchedVectorEnv) else None) as interrupts:
                 while run.global_step < p.total_steps:
                     t_start, steps_before = time.perf_counter(), run.global_step
                     lr = p.learning_rate * max(1.0 - run.global_step / p.total_steps, 0.0) if p.anneal_lr \
@@ -534,7 +511,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                     for group in run.optimizer.param_groups:
                         group["lr"] = lr
 
-                    autoreset, env_s = collect_rollout(stepper, run, buffer, tracker, autoreset, interrupts)
+                    autoreset, env_s = collect_rollout(envs, groups, run, buffer, tracker, autoreset, interrupts)
                     bar.update(min(run.global_step, p.total_steps) - min(steps_before, p.total_steps))
                     t_rollout = time.perf_counter()
 

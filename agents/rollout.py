@@ -1,4 +1,12 @@
-"""PPO's rollout storage and its bookkeeping: `RolloutBuffer` (SB3's is the model), GAE, episode ends.
+"""PPO's rollout: one group of envs acting and stepping (`GroupRollout`, `run_group`,
+`lockstep_rollout`), the storage (`RolloutBuffer`, SB3's is the model), GAE and episode ends.
+
+A rollout is run group by group: a group's actions come from one forward pass over its own
+observations, with noise drawn up front per (step, env), so each env's trajectory depends only on
+its own group. `run_group` runs a group's whole rollout where its envs live (a vector-env worker,
+agents/vector.py `BatchedVectorEnv.map_groups`): no round trip to the trainer per step.
+`lockstep_rollout` runs the same groups in the trainer's process over any vector env, one step of
+all envs at a time; the two give the same numbers.
 
 gymnasium 1.x vector envs auto-reset on the step *after* an episode ends (NEXT_STEP mode): that
 reset step ignores the action and is not a transition. The buffer stores it with `valid = False`
@@ -7,11 +15,99 @@ observation, so its value is V(s_final), which a truncation bootstraps from (`co
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
+
+from agents.vector import slice_infos, step_ended_infos
+
+
+class Policy(Protocol):
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions, log-probs) of (n, obs_dim) float32 observations with standard normal noise (n, act_dim)."""
+
+
+@dataclass
+class GroupRollout:
+    """What one group of n envs did over a rollout of T steps: (T, n) arrays filled step by step
+    (`act`, then `record`), the infos of the steps that ended an episode, and where it left off."""
+
+    obs: np.ndarray  # (T, n, obs_dim) float32: what each step acted on
+    actions: np.ndarray  # (T, n, act_dim) float32
+    logprobs: np.ndarray  # (T, n) float32
+    valid: np.ndarray  # (T, n): False on a NEXT_STEP reset step
+    rewards: np.ndarray  # (T, n) float64, raw
+    terminated: np.ndarray  # (T, n), as the envs returned them
+    truncated: np.ndarray
+    next_obs: np.ndarray  # (n, obs_dim) float32: the observations after the last step
+    autoreset: np.ndarray  # (n,): the next step of that env is a reset step
+    ends: dict[int, dict] = field(default_factory=dict)  # step -> infos of the envs whose step ended
+    steps: int = 0  # steps done (fewer than T if stopped)
+    env_s: float = 0.0  # seconds in the envs' step
+
+    @classmethod
+    def start(cls, obs: np.ndarray, autoreset: np.ndarray, num_steps: int, act_dim: int) -> "GroupRollout":
+        n, T = len(obs), num_steps
+        return cls(obs=np.zeros((T, n, obs.shape[-1]), np.float32), actions=np.zeros((T, n, act_dim), np.float32),
+                   logprobs=np.zeros((T, n), np.float32), valid=np.zeros((T, n), bool), rewards=np.zeros((T, n)),
+                   terminated=np.zeros((T, n), bool), truncated=np.zeros((T, n), bool),
+                   next_obs=np.array(obs, dtype=np.float32), autoreset=np.array(autoreset, dtype=bool))
+
+    def act(self, policy: Policy, noise: np.ndarray) -> np.ndarray:
+        """The actions of the next step (stored with the observations they were taken from)."""
+        t = self.steps
+        action, logprob = policy.act(self.next_obs, noise)
+        self.obs[t], self.actions[t], self.logprobs[t] = self.next_obs, action, logprob
+        self.valid[t] = ~self.autoreset  # a reset step is no transition
+        return action
+
+    def record(self, obs, reward, term, trunc, infos: dict) -> None:
+        """What the envs returned for the step `act` started."""
+        t = self.steps
+        self.rewards[t], self.terminated[t], self.truncated[t] = reward, term, trunc
+        self.autoreset = np.array(term, dtype=bool) | trunc
+        if self.autoreset.any():
+            self.ends[t] = infos
+        self.next_obs = np.array(obs, dtype=np.float32)
+        self.steps += 1
+
+
+def run_group(envs, stop: Callable[[], bool], policy: Policy, noise: np.ndarray, obs: np.ndarray,
+              autoreset: np.ndarray) -> GroupRollout:
+    """A group's rollout of len(noise) steps on its own vector env (agents/vector.py SyncVectorEnv),
+    where the envs live; `stop()` ends it early (Ctrl-C in the trainer)."""
+    roll = GroupRollout.start(obs, autoreset, len(noise), noise.shape[-1])
+    for t in range(len(noise)):
+        if stop():
+            break
+        action = roll.act(policy, noise[t])
+        t0 = time.perf_counter()
+        result = envs.step(action, infos="ends")
+        roll.env_s += time.perf_counter() - t0
+        roll.record(*result)
+    return roll
+
+
+def lockstep_rollout(envs, groups: Sequence[tuple[int, int]], policy: Policy, noise: np.ndarray, obs: np.ndarray,
+                     autoreset: np.ndarray, stop: Callable[[], bool]) -> tuple[list[GroupRollout], float]:
+    """`run_group` for every group of a vector env that steps all its envs at once (sync, async):
+    each step, every group's actions, then one step of all envs. (rollouts, seconds in the envs)."""
+    rolls = [GroupRollout.start(obs[lo:hi], autoreset[lo:hi], len(noise), noise.shape[-1]) for lo, hi in groups]
+    env_s = 0.0
+    for t in range(len(noise)):
+        if stop():
+            break
+        actions = np.concatenate([roll.act(policy, noise[t, lo:hi]) for roll, (lo, hi) in zip(rolls, groups)])
+        t0 = time.perf_counter()
+        o, r, te, tr, infos = step_ended_infos(envs, actions)
+        env_s += time.perf_counter() - t0
+        for roll, (lo, hi) in zip(rolls, groups):
+            roll.record(o[lo:hi], r[lo:hi], te[lo:hi], tr[lo:hi], slice_infos(infos, lo, hi))
+    return rolls, env_s
 
 
 def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: np.ndarray, terminated: np.ndarray,
@@ -72,8 +168,7 @@ class Batch:
 class RolloutBuffer:
     """(T, N) arrays of one rollout; `valid` is False on NEXT_STEP reset steps.
 
-    `add_action` / `add_result` store one step of a group of envs (groups step on their own,
-    agents/vector.py), `set_values` the critic's values after the rollout;
+    `add_group` stores a group's `GroupRollout`, `set_values` the critic's values after the rollout;
     `compute_returns_and_advantage` runs GAE; `batch` returns the valid transitions. Rewards are
     stored scaled (`reward_scale`), only for valid steps.
     """
@@ -94,23 +189,19 @@ class RolloutBuffer:
         self.advantages = np.zeros((T, N))
         self.returns = np.zeros((T, N))
 
-    def add_action(self, step: int, lo: int, obs: np.ndarray, action: np.ndarray, logprob: np.ndarray,
-                   valid: np.ndarray) -> None:
-        """Store what envs lo.. did at step `step`: taken from `obs` (valid where not a reset step)."""
-        hi = lo + len(obs)
-        self.obs[step, lo:hi] = torch.from_numpy(obs)
-        self.actions[step, lo:hi] = torch.from_numpy(action)
-        self.logprobs[step, lo:hi] = torch.from_numpy(logprob)
-        self.valid[step, lo:hi] = valid
-
-    def add_result(self, step: int, lo: int, reward: np.ndarray, term: np.ndarray, trunc: np.ndarray,
-                   infos: dict) -> None:
-        """Store what envs lo.. returned for step `step` (after `add_action`)."""
-        hi = lo + len(reward)
-        valid = self.valid[step, lo:hi]
-        self.rewards[step, lo:hi] = np.where(valid, reward, 0.0) * self.reward_scale
-        self.terminated[step, lo:hi], self.truncated[step, lo:hi] = episode_ends(
-            term, trunc, infos, valid, self.bootstrap_on_lap)
+    def add_group(self, lo: int, roll: GroupRollout) -> None:
+        """Store the rollout of envs lo..lo+n-1; rewards scaled, only on valid steps."""
+        hi = lo + roll.valid.shape[1]
+        self.obs[:, lo:hi] = torch.from_numpy(roll.obs)
+        self.actions[:, lo:hi] = torch.from_numpy(roll.actions)
+        self.logprobs[:, lo:hi] = torch.from_numpy(roll.logprobs)
+        self.valid[:, lo:hi] = valid = roll.valid
+        self.rewards[:, lo:hi] = np.where(valid, roll.rewards, 0.0) * self.reward_scale
+        lap = np.zeros_like(valid)
+        for t, infos in roll.ends.items():
+            lap[t] = np.asarray(infos.get("lap_completed", False), dtype=bool)
+        self.terminated[:, lo:hi], self.truncated[:, lo:hi] = episode_ends(
+            roll.terminated, roll.truncated, {"lap_completed": lap}, valid, self.bootstrap_on_lap)
 
     def set_values(self, values: np.ndarray) -> None:
         """V(obs) of every stored step, (T, N): computed after the rollout in one batch (the
@@ -156,6 +247,11 @@ class EpisodeTracker:
                 ep.update({k: v[i] for k, v in stats.items() if not k.startswith("_")})
             self.finished.append(((step, lo + i), ep))
             self.ret[lo + i], self.len[lo + i] = 0.0, 0
+
+    def add_group(self, lo: int, roll: GroupRollout) -> None:
+        """The steps of a group's rollout (envs lo..)."""
+        for t in range(roll.steps):
+            self.step(roll.rewards[t], roll.valid[t], roll.terminated[t] | roll.truncated[t], roll.ends.get(t, {}), lo, t)
 
     def pop(self) -> list[dict[str, Any]]:
         out, self.finished = sorted(self.finished, key=lambda item: item[0]), []

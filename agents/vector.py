@@ -5,11 +5,11 @@ and a process wake-up, and the parent merges the N info dicts. `BatchedVectorEnv
 envs into groups (contiguous slices, `env_groups`) hosted by one worker per free core; each group
 is a `SyncVectorEnv` (so NEXT_STEP autoreset, seeding and info batching are gymnasium's own) that
 writes observations, rewards and end flags into shared memory; the pipe carries the command and,
-at episode ends, the infos. `submit(g, actions)` / `wait()` step one group without waiting for
-the others: PPO's rollout (agents/ppo.py) keeps both workers busy instead of stepping all N in
-lockstep, where each vector step waits for the slower worker. `LockstepGroups` gives any other
-vector env the same protocol. Env i is the same env, seeded the same way (`seed + i`), as in a
-`SyncVectorEnv` of all N: the two give identical rollouts (tested).
+at episode ends, the infos. `map_groups(fn, args)` runs `fn` on each group's vector env inside
+its worker: PPO's rollout (agents/rollout.py `run_group`) acts and steps a whole rollout there,
+each worker on its own, with no round trip to the trainer per step; `abort()` asks a running
+`fn` to stop. Env i is the same env, seeded the same way (`seed + i`), as in a `SyncVectorEnv` of
+all N: the two give identical rollouts (tested).
 
 `vector: auto` picks `batched` when more than one core is free (`free_cores`), else `sync`.
 """
@@ -21,12 +21,12 @@ import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from multiprocessing import connection as mp_connection
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
+from threadpoolctl import threadpool_limits
 
 try:  # gymnasium depends on cloudpickle: env factories may be closures or lambdas
     import cloudpickle
@@ -125,45 +125,6 @@ def step_ended_infos(envs: gym.vector.VectorEnv, actions: np.ndarray):
     return envs.step(actions)
 
 
-class LockstepGroups:
-    """`BatchedVectorEnv`'s `submit` / `wait` over any vector env: once every group has its actions,
-    one step of all the envs, then the groups' results in group order. Each env's step depends only
-    on its own action, so the envs see what they would see stepped group by group."""
-
-    def __init__(self, envs: gym.vector.VectorEnv, groups: list[tuple[int, int]]):
-        self.envs, self.groups = envs, groups
-        self._act = np.zeros(envs.action_space.shape, dtype=envs.action_space.dtype)
-        self._submitted: set[int] = set()
-        self._ready: list[tuple[int, tuple]] = []
-
-    def submit(self, group: int, actions) -> None:
-        lo, hi = self.groups[group]
-        self._act[lo:hi] = actions
-        self._submitted.add(group)
-
-    def wait(self) -> tuple[int, tuple]:
-        if not self._ready:
-            if len(self._submitted) < len(self.groups):
-                raise RuntimeError("LockstepGroups.wait before every group submitted its actions")
-            obs, rew, term, trunc, infos = step_ended_infos(self.envs, self._act.copy())
-            self._ready = [(g, (obs[lo:hi], rew[lo:hi], term[lo:hi], trunc[lo:hi], slice_infos(infos, lo, hi)))
-                           for g, (lo, hi) in enumerate(self.groups)][::-1]
-            self._submitted.clear()
-        return self._ready.pop()
-
-    def drain(self) -> None:
-        self._submitted.clear()
-        self._ready = []
-
-
-def group_stepper(envs: gym.vector.VectorEnv, groups: list[tuple[int, int]]):
-    """`envs` itself where it steps these groups on their own (a `BatchedVectorEnv` built with them),
-    else `LockstepGroups`: the same results either way."""
-    if isinstance(envs, BatchedVectorEnv) and envs.groups == groups:
-        return envs
-    return LockstepGroups(envs, groups)
-
-
 def slice_infos(infos: dict, lo: int, hi: int) -> dict:
     """Envs lo..hi-1 of a batched info dict (gymnasium's `_key` masks and nested dicts included)."""
     return {k: slice_infos(v, lo, hi) if isinstance(v, dict) else v[lo:hi] for k, v in infos.items()}
@@ -218,6 +179,8 @@ def _worker(payload: bytes, groups: list[tuple[int, int]], pipe, parent_pipe, bu
     the worker's groups, concatenated in env order."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer checkpoints on Ctrl-C and closes us
     parent_pipe.close()
+    threadpool_limits(1)  # one core per worker: a BLAS thread pool would only spin on the other workers' cores
+    abort = bufs["abort"]
     envs = {}
     try:
         env_fns = cloudpickle.loads(payload) if cloudpickle is not None else payload
@@ -228,11 +191,14 @@ def _worker(payload: bytes, groups: list[tuple[int, int]], pipe, parent_pipe, bu
         while True:
             cmd, data = pipe.recv()
             if cmd == "step":
-                g, infos = data
-                vec, out = envs[g]
-                o, r, te, tr, info = vec.step(out["act"].copy(), infos=infos)
-                out["obs"][:], out["rew"][:], out["term"][:], out["trunc"][:] = o, r, te, tr
-                pipe.send((True, (g, info)))
+                infos = {}
+                for g, (vec, out) in envs.items():
+                    o, r, te, tr, infos[g] = vec.step(out["act"].copy(), infos=data)
+                    out["obs"][:], out["rew"][:], out["term"][:], out["trunc"][:] = o, r, te, tr
+                pipe.send((True, infos))
+            elif cmd == "map":
+                fn, args = data
+                pipe.send((True, {g: fn(envs[g][0], lambda: abort.value != 0, *a) for g, a in args.items()}))
             elif cmd == "reset":
                 infos = []
                 for g, (lo, hi) in groups:
@@ -270,7 +236,7 @@ def env_groups(num_envs: int, groups: int) -> list[tuple[int, int]]:
 
 class BatchedVectorEnv(gym.vector.VectorEnv):
     """N envs in `groups` env slices (default one per worker) hosted by `workers` processes; see the
-    module docstring. `submit(g, actions)` / `wait()` step one group without waiting for the others."""
+    module docstring. `map_groups(fn, args)` runs a function of each group's envs in its worker."""
 
     def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], workers: int = 2, context: str = "spawn",
                  groups: int | None = None):
@@ -288,7 +254,8 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                       "act": _shared(ctx, self.single_action_space, n),
                       "rew": (ctx.RawArray("d", n), np.float64, (n,)),
                       "term": (ctx.RawArray("b", n), np.bool_, (n,)),
-                      "trunc": (ctx.RawArray("b", n), np.bool_, (n,))}
+                      "trunc": (ctx.RawArray("b", n), np.bool_, (n,)),
+                      "abort": ctx.RawValue("b", 0)}
         self._obs, self._act, self._rew, self._term, self._trunc = (
             _view(*self._bufs[k]) for k in ("obs", "act", "rew", "term", "trunc"))
         self.groups = env_groups(n, groups if groups is not None else workers)
@@ -306,7 +273,6 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             child.close()
             self._pipes.append(parent)
             self._procs.append(proc)
-        self._pending = [0] * len(self._pipes)  # group steps submitted and not yet collected, per worker
         self._closed = False
 
     @property
@@ -315,17 +281,35 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     # ---- commands to every worker (each picks its groups' part of `data`)
     def _call(self, cmd: str, data: Any) -> list:
-        if any(self._pending):
-            raise RuntimeError(f"{cmd} while group steps are pending: wait() for them first")
+        """Send every worker the same command; their answers (a failed worker's error raised after
+        every worker has answered, so that the pipes stay in step)."""
         for pipe in self._pipes:
-            pipe.send((cmd, data))
-        return [self._recv(pipe) for pipe in self._pipes]
+            self._send(pipe, (cmd, data))
+        return self._answers()
+
+    @staticmethod
+    def _send(pipe, message) -> None:
+        try:
+            pipe.send(message)
+        except ConnectionError:  # BrokenPipeError too
+            raise RuntimeError("a vector-env worker died") from None
+
+    def _answers(self) -> list:
+        answers, errors = [], []
+        for pipe in self._pipes:
+            try:
+                answers.append(self._recv(pipe))
+            except RuntimeError as e:
+                errors.append(e)
+        if errors:
+            raise errors[0]
+        return answers
 
     @staticmethod
     def _recv(pipe):
         try:
             ok, payload = pipe.recv()
-        except EOFError:
+        except (EOFError, ConnectionError):
             raise RuntimeError("a vector-env worker died") from None
         if not ok:
             raise RuntimeError(f"vector-env worker failed:\n{payload}")
@@ -334,35 +318,23 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
     def _sizes(self) -> list[int]:
         return [hi - lo for lo, hi in self._slices]
 
-    # ---- one group at a time
-    def submit(self, group: int, actions, infos: str = "ends") -> None:
-        """Start group `group`'s step with `actions` (its envs' rows); collect it with `wait`."""
-        lo, hi = self.groups[group]
-        self._act[lo:hi] = np.asarray(actions, dtype=self._act.dtype).reshape(self._act[lo:hi].shape)
-        w = self._host[group]
-        self._pipes[w].send(("step", (group, infos)))
-        self._pending[w] += 1
+    # ---- a function of each group's envs, in its worker
+    def map_groups(self, fn: Callable, args: Sequence[tuple]) -> list:
+        """[fn(group g's SyncVectorEnv, stop, *args[g]) for every group g], each run in its worker
+        (the workers in parallel, a worker's groups one after the other). `fn` must pickle (a module's
+        function); `stop()` turns True once `abort()` is called. A failed worker's error is raised
+        after every worker has answered."""
+        if len(args) != len(self.groups):
+            raise ValueError(f"map_groups: {len(args)} argument tuples for {len(self.groups)} groups")
+        self._bufs["abort"].value = 0
+        for w, pipe in enumerate(self._pipes):
+            self._send(pipe, ("map", (fn, {g: tuple(args[g]) for g in range(len(self.groups)) if self._host[g] == w})))
+        results = {g: out for answer in self._answers() for g, out in answer.items()}
+        return [results[g] for g in range(len(self.groups))]
 
-    def wait(self) -> tuple[int, tuple]:
-        """The next group step to finish: (group, (obs, rewards, terminated, truncated, infos)) of its envs."""
-        busy = [pipe for pipe, k in zip(self._pipes, self._pending) if k]
-        if not busy:
-            raise RuntimeError("wait() with no group step submitted")
-        pipe = mp_connection.wait(busy)[0]
-        self._pending[self._pipes.index(pipe)] -= 1
-        group, info = self._recv(pipe)
-        lo, hi = self.groups[group]
-        return group, (self._obs[lo:hi].copy(), self._rew[lo:hi].copy(), self._term[lo:hi].copy(),
-                       self._trunc[lo:hi].copy(), info)
-
-    def drain(self) -> None:
-        """Collect (and drop) every pending group step, so that broadcast commands can follow; a failed
-        worker's are dropped (its error has been raised already, or is raised by the next command)."""
-        while any(self._pending):
-            try:
-                self.wait()
-            except RuntimeError:
-                self._pending = [0] * len(self._pipes)
+    def abort(self) -> None:
+        """Ask the `map_groups` function running in the workers to stop (safe in a signal handler)."""
+        self._bufs["abort"].value = 1
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         seed = list(seed) if seed is not None and not isinstance(seed, int) else seed
@@ -370,15 +342,13 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         return self._obs.copy(), merge_infos(infos, self._sizes())
 
     def step(self, actions, infos: str = "all"):
-        """gymnasium's step (every group, then all results); `infos="ends"`: only the infos of the envs
+        """gymnasium's step (each worker steps its groups); `infos="ends"`: only the infos of the envs
         whose step ended an episode (what PPO reads: `lap_completed`, `episode_stats`), so most steps
         pickle no info at all."""
-        actions = np.asarray(actions, dtype=self._act.dtype).reshape(self._act.shape)
-        for g, (lo, hi) in enumerate(self.groups):
-            self.submit(g, actions[lo:hi], infos)
-        parts = dict(self.wait() for _ in self.groups)
+        self._act[:] = np.asarray(actions, dtype=self._act.dtype).reshape(self._act.shape)
+        parts = {g: info for part in self._call("step", infos) for g, info in part.items()}
         return (self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(),
-                merge_infos([parts[g][4] for g in range(len(self.groups))], [hi - lo for lo, hi in self.groups]))
+                merge_infos([parts[g] for g in range(len(self.groups))], [hi - lo for lo, hi in self.groups]))
 
     def get_attr(self, name: str) -> tuple:
         return tuple(v for part in self._call("get_attr", name) for v in part)

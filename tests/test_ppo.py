@@ -320,36 +320,60 @@ def test_groups_stepped_on_their_own_give_the_lockstep_run_exactly(tmp_path):
     assert logs["w2"] == logs["sync"] and logs["w1"] == logs["sync"]
 
 
-def test_grouped_stepping_matches_a_full_step_and_survives_a_drain():
-    """BatchedVectorEnv.submit/wait per group = step() of all envs; drain() leaves it ready for resets."""
-    from agents.vector import BatchedVectorEnv, LockstepGroups, SyncVectorEnv, env_groups
+def _steps_of(envs, stop, actions):
+    """map_groups' function: the step results of a group's envs under `actions` (T, n, 1), copied
+    (a worker's SyncVectorEnv returns its own observation buffer)."""
+    return [tuple(np.copy(x) for x in envs.step(a)[:4]) for a in actions]
+
+
+def _fail_in_group(envs, stop, group):
+    if group == 0:
+        raise ZeroDivisionError("group 0")
+    return group
+
+
+def _until_stopped(envs, stop):
+    import time
+    t0 = time.perf_counter()
+    while not stop() and time.perf_counter() - t0 < 30:
+        time.sleep(0.005)
+    return stop()
+
+
+def test_map_groups_runs_each_groups_function_in_its_worker():
+    """map_groups = the same function on each group's own SyncVectorEnv in this process; abort() stops
+    a running function; a failing group is raised after every worker answered."""
+    import threading
+
+    from agents.vector import BatchedVectorEnv, SyncVectorEnv, env_groups
 
     assert env_groups(5, 2) == [(0, 2), (2, 5)] and env_groups(2, 4) == [(0, 1), (1, 2)]
     batched = BatchedVectorEnv(toy_fns(5), workers=2, groups=3)
-    sync = LockstepGroups(SyncVectorEnv(toy_fns(5)), batched.groups)
+    sync = [SyncVectorEnv(toy_fns(hi - lo)) for lo, hi in batched.groups]
     try:
         assert batched.groups == [(0, 2), (2, 3), (3, 5)] and batched.num_workers == 2
-        ob, _ = batched.reset(seed=4)
-        os_, _ = sync.envs.reset(seed=4)
-        np.testing.assert_array_equal(ob, os_)
-        for t in range(25):
-            acts = np.random.default_rng(t).uniform(-1, 1, (5, 1)).astype(np.float32)
-            for g, (lo, hi) in reversed(list(enumerate(batched.groups))):
-                batched.submit(g, acts[lo:hi])
-                sync.submit(g, acts[lo:hi])
-            got = dict(batched.wait() for _ in batched.groups)
-            want = dict(sync.wait() for _ in batched.groups)
-            for g in got:
-                for x, y in zip(got[g][:4], want[g][:4]):
-                    np.testing.assert_array_equal(x, y)
-        batched.submit(0, np.zeros((2, 1), np.float32))
-        with pytest.raises(RuntimeError, match="pending"):
-            batched.get_attr("time_limit")
-        batched.drain()
+        batched.reset(seed=4)
+        for s, (lo, _) in zip(sync, batched.groups):
+            s.reset(seed=4 + lo)
+        acts = np.random.default_rng(0).uniform(-1, 1, (25, 5, 1)).astype(np.float32)
+        got = batched.map_groups(_steps_of, [(acts[:, lo:hi],) for lo, hi in batched.groups])
+        want = [_steps_of(s, None, acts[:, lo:hi]) for s, (lo, hi) in zip(sync, batched.groups)]
+        for g_got, g_want in zip(got, want):
+            for x, y in zip(g_got, g_want):
+                for a, b in zip(x, y):
+                    np.testing.assert_array_equal(a, b)
+        threading.Timer(0.3, batched.abort).start()
+        assert batched.map_groups(_until_stopped, [()] * 3) == [True] * 3
+        assert batched.map_groups(_fail_in_group, [(g + 1,) for g in range(3)]) == [1, 2, 3]  # unaborted again
         assert batched.get_attr("time_limit") == (20,) * 5
+        with pytest.raises(RuntimeError, match="ZeroDivisionError: group 0"):
+            batched.map_groups(_fail_in_group, [(g,) for g in range(3)])
+        with pytest.raises(RuntimeError, match="worker died"):  # a failed worker has exited
+            batched.get_attr("time_limit")
     finally:
         batched.close()
-        sync.envs.close()
+        for s in sync:
+            s.close()
 
 
 def test_batched_vector_env_infos_and_attributes():
