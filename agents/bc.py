@@ -75,6 +75,8 @@ class CollectParams(StrictModel):
     expert: Optional[str] = pydantic.Field(None, description="an agent that plans the offsets (e.g. lattice); "
                                            "labels `expert` = its offsets. None: zero offsets")
     expert_params: dict[str, Any] = {}
+    streams: int = pydantic.Field(1, ge=1, le=64, description="independent streams of steps / streams, run on "
+                                  "the free cores (the numbers depend on this, not on the cores)")
     progress_bar: bool = True
 
 
@@ -85,8 +87,35 @@ def dataset_meta(exp, env) -> dict[str, Any]:
             "obs_spec": env.obs_spec}
 
 
-def collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
-    """Roll out the noisy expert; returns obs, expert_path labels and their validity mask."""
+def collect(exp, env, params: CollectParams, seed: int, stream_envs=None) -> dict[str, np.ndarray]:
+    """Roll out the noisy expert; returns obs, expert_path labels and their validity mask.
+
+    `streams: S > 1`: S independent streams of steps / S (seeds drawn from `seed`), each on its own
+    env in the worker processes of `stream_envs` (agents.vector.BatchedVectorEnv, one env per
+    stream), concatenated in stream order: the numbers depend on S, not on the processes."""
+    if params.streams == 1:
+        return _collect(exp, env, params, seed)
+    if stream_envs is None or stream_envs.num_envs != params.streams:
+        raise ValueError(f"collect streams {params.streams}: needs a vector env of {params.streams} envs")
+    seeds = np.random.default_rng(seed).integers(2**63 - 1, size=params.streams)
+    parts = stream_envs.map_groups(_collect_stream, [
+        (exp, params.model_copy(update={"steps": n, "streams": 1, "progress_bar": False}), int(s))
+        for n, s in zip(split_steps(params.steps, params.streams), seeds)])
+    return {k: np.sum([p[k] for p in parts]) if k == "episodes" else np.concatenate([p[k] for p in parts])
+            for k in parts[0]}
+
+
+def split_steps(steps: int, streams: int) -> list[int]:
+    """`steps` as `streams` near-equal parts (the first ones one larger)."""
+    return [steps // streams + (i < steps % streams) for i in range(streams)]
+
+
+def _collect_stream(envs, stop, exp, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
+    """One stream, in a worker (BatchedVectorEnv.map_groups: its group is one env)."""
+    return _collect(exp, envs.envs[0], params, seed)
+
+
+def _collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     expert = env.controller
     noisy = NoisyController(expert, rng, params.steer_noise)

@@ -6,6 +6,11 @@ offsets; with probability `beta` per step the expert's offsets are executed inst
 visited observation with the expert's offsets (the expert plans alongside, keeping its own plan
 memory), adds them to the data set and continues training the same actor on the union. The env
 is handed in by the app (agents never import envs).
+
+`streams: S > 1` rolls each round out as S independent streams of steps / S (each with its own
+env, expert copy and random stream), run in the worker processes of a `BatchedVectorEnv` the
+app hands in (one env per stream), concatenated in stream order: the numbers depend on S, not on
+how many processes ran the streams. `streams: 1` is the one serial rollout.
 """
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ import numpy as np
 import pydantic
 import torch
 
-from agents.bc import BCParams, train_bc
+from agents.bc import BCParams, split_steps, train_bc
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -33,12 +38,15 @@ class DaggerParams(StrictModel):
     lr: float = pydantic.Field(1e-4, gt=0)
     batch_size: int = pydantic.Field(256, ge=1)
     eval_episodes: int = pydantic.Field(0, ge=0, description="closed-loop episodes after each round")
+    streams: int = pydantic.Field(1, ge=1, le=64, description="independent rollout streams per round, run on "
+                                  "the free cores (the numbers depend on this, not on the cores)")
     progress_bar: bool = True
 
 
 def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generator, beta: float
-            ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """`steps` planning steps of the policy (expert with prob. beta); observations, expert labels, lap stats."""
+            ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """`steps` planning steps of the policy (expert with prob. beta); observations, expert labels,
+    and the counts of finished episodes, laps and collisions."""
     obs_l, lab_l = [], []
     laps = episodes = collisions = 0
     actor.eval()
@@ -59,8 +67,31 @@ def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generat
                 laps += int(info["episode_stats"]["lap_completed"])
                 collisions += int(info["episode_stats"]["collided"])
     actor.train()
-    return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "lap_rate": laps / max(episodes, 1),
-                                                  "collision_rate": collisions / max(episodes, 1)}
+    return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "laps": laps, "collisions": collisions}
+
+
+def _stream(envs, stop, actor: Actor, expert: Agent, steps: int, seed: int, beta: float):
+    """One stream of a round, in a worker (agents.vector.BatchedVectorEnv.map_groups: its group is one env)."""
+    return rollout(envs.envs[0], actor, expert, steps, np.random.default_rng(seed), beta)
+
+
+def round_rollout(env, actor: Actor, expert: Agent, params: DaggerParams, rng: np.random.Generator,
+                  stream_envs=None) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """One round's rollouts: serial on `env` (streams 1), else in `stream_envs`' workers (one env per
+    stream); observations, labels, and the episodes with their lap and collision rates."""
+    if params.streams == 1:
+        obs, labels, counts = rollout(env, actor, expert, params.steps, rng, params.beta)
+    else:
+        if stream_envs is None or stream_envs.num_envs != params.streams:
+            raise ValueError(f"dagger streams {params.streams}: needs a vector env of {params.streams} envs")
+        seeds = rng.integers(2**63 - 1, size=params.streams)
+        parts = stream_envs.map_groups(_stream, [(actor, expert, n, int(seed), params.beta) for n, seed
+                                                 in zip(split_steps(params.steps, params.streams), seeds)])
+        obs, labels = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        counts = {k: sum(p[2][k] for p in parts) for k in ("episodes", "laps", "collisions")}
+    episodes = counts["episodes"]
+    return obs, labels, {"episodes": episodes, "lap_rate": counts["laps"] / max(episodes, 1),
+                         "collision_rate": counts["collisions"] / max(episodes, 1)}
 
 
 class _RoundLog:
@@ -75,15 +106,16 @@ class _RoundLog:
 
 
 def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent, params: DaggerParams,
-           seed: int, eval_seed: int, log=None) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+           seed: int, eval_seed: int, log=None, stream_envs=None) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
     """Run the rounds in place on `actor`; returns one summary row per round and the aggregated
-    data set (observations, expert labels), which a later `ppo` stage can regularise towards."""
+    data set (observations, expert labels), which a later `ppo` stage can regularise towards.
+    `stream_envs`: the vector env of `params.streams` envs the streams run in (streams > 1)."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
     X, Y = obs, labels  # the union so far
     summary = []
     for r in range(params.rounds):
-        new_obs, new_lab, stats = rollout(env, actor, expert, params.steps, rng, params.beta)
+        new_obs, new_lab, stats = round_rollout(env, actor, expert, params, rng, stream_envs)
         X, Y = np.concatenate([X, new_obs]), np.concatenate([Y, new_lab])
         bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
                       batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,

@@ -35,6 +35,20 @@ def adam(params, lr: float, eps: float = 1e-8) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
 
 
+def normalised_mlp(norm: nn.Module, net: nn.Sequential, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """net(norm(obs)); with `bf16`, the hidden layers under CPU bfloat16 autocast and the output layer
+    in float32 (a mean offset or value keeps its float32 resolution; only the features it reads are
+    rounded: PPO's update, agents/ppo_update.py)."""
+    x = norm(obs)
+    if not bf16:
+        return net(x)
+    *hidden, head = net
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for layer in hidden:
+            x = layer(x)
+    return head(x.float())
+
+
 class ObsNorm(nn.Module):
     """Fixed affine observation normalisation (mean, std) stored with the weights."""
 
@@ -66,8 +80,8 @@ class Actor(nn.Module):
         self.net = mlp(obs_dim, act_dim, hidden, layers, out_std=out_std)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.norm(obs))
+    def forward(self, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        return normalised_mlp(self.norm, self.net, obs, bf16)
 
     def arch(self) -> dict:
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
@@ -112,5 +126,5 @@ class Critic(nn.Module):
         self.norm = ObsNorm(obs_dim)
         self.net = mlp(obs_dim, 1, hidden, layers, out_std=1.0)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.norm(obs)).squeeze(-1)
+    def forward(self, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        return normalised_mlp(self.norm, self.net, obs, bf16).squeeze(-1)

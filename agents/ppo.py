@@ -419,12 +419,12 @@ def collect_rollout(envs, groups: list[tuple[int, int]], run: Run, buffer: Rollo
     T, N, A = buffer.num_steps, buffer.num_envs, buffer.actions.shape[-1]
     noise = torch.randn((T, N, A), generator=run.sampler).numpy()
     obs = np.asarray(run.next_obs, dtype=np.float32)
-    with threadpool_limits(1, user_api="blas"):  # few-row GEMMs: a second BLAS thread only spins on the envs' cores
-        if isinstance(envs, BatchedVectorEnv):
-            rolls = envs.map_groups(run_group, [(policy, noise[:, lo:hi], obs[lo:hi], autoreset[lo:hi])
-                                                for lo, hi in groups])
-            env_s = sum(roll.env_s for roll in rolls) / envs.num_workers
-        else:
+    if isinstance(envs, BatchedVectorEnv):  # the workers run one BLAS thread each
+        rolls = envs.map_groups(run_group, [(policy, noise[:, lo:hi], obs[lo:hi], autoreset[lo:hi])
+                                            for lo, hi in groups])
+        env_s = sum(roll.env_s for roll in rolls) / envs.num_workers
+    else:
+        with threadpool_limits(1, user_api="blas"):  # few-row GEMMs: as in a worker (a second thread only spins)
             rolls, env_s = lockstep_rollout(envs, groups, policy, noise, obs, autoreset, lambda: interrupts.requested)
     if interrupts.requested:
         raise Stop

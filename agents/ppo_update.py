@@ -22,7 +22,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.networks import Critic
 from agents.rollout import Batch
 
 if TYPE_CHECKING:
@@ -44,23 +43,8 @@ def resolve_precision(level: str) -> str:
     return level
 
 
-def forward(module: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
-    """`module(obs)` for an agents.networks Actor (mean) or Critic (value); with `bf16`, the hidden
-    layers under CPU autocast and the output layer in float32 (a value or mean offset keeps its
-    float32 resolution; only the features it reads are rounded)."""
-    if not bf16:
-        return module(obs)
-    x = module.norm(obs)
-    *hidden, head = module.net
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        for layer in hidden:
-            x = layer(x)
-    out = head(x.float())
-    return out.squeeze(-1) if isinstance(module, Critic) else out
-
-
 def _dist(agent: ActorCritic, obs: torch.Tensor, bf16: bool) -> torch.distributions.Normal:
-    mean = forward(agent.actor, obs, bf16)
+    mean = agent.actor(obs, bf16=bf16)
     return torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp())
 
 
@@ -96,7 +80,7 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
     pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
     entropy_loss = entropy.mean()
-    bc_loss = nn.functional.l1_loss(forward(agent.actor, demo[0], bf16), demo[1]) if demo is not None else None
+    bc_loss = nn.functional.l1_loss(agent.actor(demo[0], bf16=bf16), demo[1]) if demo is not None else None
     if backward:
         loss = pg_loss - p.ent_coef * entropy_loss
         (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
@@ -105,7 +89,7 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
 
 def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, bf16: bool = False) -> float:
     """Clipped value loss on one minibatch, backward (x vf_coef)."""
-    newvalue = forward(agent.critic, batch.obs[mb], bf16)
+    newvalue = agent.critic(batch.obs[mb], bf16=bf16)
     returns, old_values = batch.returns[mb], batch.values[mb]
     if p.clip_vloss:
         v_unclipped = (newvalue - returns) ** 2

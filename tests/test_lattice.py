@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -204,3 +205,72 @@ def test_dagger_labels_what_the_policy_visits_and_aggregates(tmp_path):
     rows, X, Y = dagger(actor, obs, labels, env, LatticeAgent(env.obs_spec, H), params, seed=1, eval_seed=2)
     assert [r["dataset"] for r in rows] == [130, 180] and X.shape[0] == Y.shape[0] == 180
     np.testing.assert_array_equal(X[:80], obs)
+
+
+def test_collect_and_dagger_streams_give_the_same_data_in_one_or_two_processes(tmp_path):
+    """`streams: 2`: the data are the two streams' serial rollouts (seeds drawn from the stage's seed)
+    concatenated in order, the same whether one or two worker processes ran them."""
+    import torch
+
+    from agents.bc import CollectParams, _collect, collect, split_steps
+    from agents.dagger import DaggerParams, round_rollout, rollout
+    from agents.networks import Actor
+    from agents.vector import BatchedVectorEnv
+    from envs.path_env import PathPlanningEnv
+    from functools import partial
+
+    assert split_steps(7, 3) == [3, 2, 2] and sum(split_steps(90_000, 7)) == 90_000
+    exp = _nudge_exp(tmp_path)
+    env = PathPlanningEnv(exp.env_config())
+    params = CollectParams(steps=61, max_episode_steps=20, expert="lattice", streams=2, progress_bar=False)
+    seeds = np.random.default_rng(5).integers(2**63 - 1, size=2)
+    parts = [_collect(exp, env, params.model_copy(update={"steps": n}), int(s)) for n, s in zip((31, 30), seeds)]
+    torch.manual_seed(0)
+    actor = Actor(env.observation_space.shape[0], H)
+    dparams = DaggerParams(steps=41, streams=2, progress_bar=False)
+    dseeds = np.random.default_rng(9).integers(2**63 - 1, size=2)
+    dparts = [rollout(env, actor, LatticeAgent(env.obs_spec, H), n, np.random.default_rng(int(s)), 0.0)
+              for n, s in zip((21, 20), dseeds)]
+    for workers in (1, 2):
+        envs = BatchedVectorEnv([partial(PathPlanningEnv, exp.env_config())] * 2, workers=workers, groups=2)
+        try:
+            data = collect(exp, env, params, seed=5, stream_envs=envs)
+            obs, labels, stats = round_rollout(env, actor, LatticeAgent(env.obs_spec, H), dparams,
+                                               np.random.default_rng(9), envs)
+        finally:
+            envs.close()
+        for key in ("obs", "expert", "expert_path", "expert_path_valid"):
+            np.testing.assert_array_equal(data[key], np.concatenate([p[key] for p in parts]))
+        assert int(data["episodes"]) == sum(int(p["episodes"]) for p in parts) >= 3
+        np.testing.assert_array_equal(obs, np.concatenate([p[0] for p in dparts]))
+        np.testing.assert_array_equal(labels, np.concatenate([p[1] for p in dparts]))
+        assert stats["episodes"] == sum(p[2]["episodes"] for p in dparts)
+    with pytest.raises(ValueError, match="streams 2"):
+        collect(exp, env, params, seed=5)
+
+
+def test_collect_bc_dagger_pipeline_with_streams_in_worker_processes(tmp_path):
+    """`train.collect.streams` / `train.dagger.streams` through `pwl.run`: the stages run their streams
+    in worker processes and write data sets of the asked sizes."""
+    from agents.bc import load_dataset
+    from pwl.app.run import main
+
+    skir = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir"
+    exp = tmp_path / "streams.yaml"
+    exp.write_text(f"""
+name: streams
+seed: 4
+stages: [collect, bc, dagger]
+track: {{map: {skir / 'skir_map.yaml'}, raceline: {skir / 'skir_raceline.csv'}}}
+obstacles: {{layout: random, count: 2}}
+env: {{predict_time: 2.0, observation: [lidar, horizon_path]}}
+train:
+  collect: {{steps: 90, expert: lattice, max_episode_steps: 30, streams: 2, progress_bar: false}}
+  bc: {{samples: 512, target: expert, eval_every: 512, eval_episodes: 0, progress_bar: false}}
+  dagger: {{rounds: 1, steps: 40, samples: 256, streams: 2, progress_bar: false}}
+output: {tmp_path / 'out'}
+""")
+    assert main([str(exp)]) == 0
+    demos, _ = load_dataset(tmp_path / "out" / "demos.npz")
+    aggregated, _ = load_dataset(tmp_path / "out" / "dagger_demos.npz")
+    assert len(demos["obs"]) == 90 and len(aggregated["obs"]) == 130

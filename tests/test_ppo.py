@@ -708,20 +708,20 @@ def test_update_precision_is_scoped_and_an_unchanged_policy_reads_as_unchanged(p
 
 
 def test_bfloat16_forward_rounds_only_the_hidden_features():
-    """`forward(.., bf16=True)`: the actor's mean and the critic's value within bfloat16's rounding of
+    """`module(obs, bf16=True)`: the actor's mean and the critic's value within bfloat16's rounding of
     the hidden features (~1e-2 relative) of the float32 pass, in float32 and the same shapes; `auto`
     is bfloat16 exactly where oneDNN has native bfloat16."""
-    from agents.ppo_update import bf16_supported, forward, resolve_precision
+    from agents.ppo_update import bf16_supported, resolve_precision
 
     torch.manual_seed(0)
     agent, _ = ppo.build_agent(12, 4, ppo.PPOParams(), None, TOY_SPEC)
     obs = torch.randn(64, 12)
     with torch.no_grad():
         for module in (agent.actor, agent.critic):
-            want, got = module(obs), forward(module, obs, bf16=True)
+            want, got = module(obs), module(obs, bf16=True)
             assert got.dtype == torch.float32 and got.shape == want.shape
             scale = float(want.abs().max())
             assert float((got - want).abs().max()) < 0.05 * scale and not torch.equal(got, want)
-            assert torch.equal(forward(module, obs, bf16=False), want)
+            assert torch.equal(module(obs, bf16=False), want)
     assert resolve_precision("auto") == ("bfloat16" if bf16_supported() else "highest")
     assert resolve_precision("medium") == "medium"

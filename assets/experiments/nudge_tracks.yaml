@@ -34,6 +34,7 @@ train:
     steer_noise: 0.05
     expert: lattice
     max_episode_steps: 300
+    streams: 2  # two independent streams on the two cores (docs/nudging.md, Streams)
   bc:
     samples: 2000000
     target: expert
@@ -44,6 +45,7 @@ train:
     rounds: 10
     steps: 30000
     samples: 2000000
+    streams: 2
   ppo:  # fine-tuning: small steps (nudge_random.yaml, docs/nudging.md)
     total_steps: 300000
     num_envs: 8

@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import platform
-import statistics
 import sys
 import time
 
@@ -27,19 +26,8 @@ from envs.world import World
 from pwl.app.bench_controllers import bench_controllers
 from pwl.app.bench_planners import bench_planners
 from pwl.raceline import bench_raceline
+from pwl.app.timing import time_us
 from pwl.app.video import bench_render
-
-
-def _time_us(fn, repeat: int) -> float:
-    """Median µs per call over 5 batches of `repeat` calls."""
-    fn()
-    batches = []
-    for _ in range(5):
-        t = time.perf_counter()
-        for _ in range(repeat):
-            fn()
-        batches.append((time.perf_counter() - t) / repeat * 1e6)
-    return statistics.median(batches)
 
 
 def bench_env(seconds: float = 3.0) -> dict:
@@ -58,11 +46,11 @@ def bench_env(seconds: float = 3.0) -> dict:
     split = {
         "lidar_us": _lidar_us(env.world, env),
         "substeps_us": env.substeps * (
-            _time_us(lambda: env.controller.control(m.state), 2000)
-            + _time_us(lambda: (m.step(0.0, m.v), env.world.set_car_pose(m.x, m.y, m.theta),
+            time_us(lambda: env.controller.control(m.state), 2000)
+            + time_us(lambda: (m.step(0.0, m.v), env.world.set_car_pose(m.x, m.y, m.theta),
                                 env.world.car_collides()), 2000)),
-        "set_path_us": _time_us(lambda: env.controller.set_path(env.horizon_path), 2000),
-        "planning_us": _time_us(lambda: (env.ref.project((m.x, m.y), hint=env._idx),
+        "set_path_us": time_us(lambda: env.controller.set_path(env.horizon_path), 2000),
+        "planning_us": time_us(lambda: (env.ref.project((m.x, m.y), hint=env._idx),
                                          env.ref.horizon(env._s, 2.0, env.horizon_points, 2.0)), 2000),
     }
     return {"env_steps_per_s": sps, "sim_seconds_per_wall_second": sps / env.cfg.env.planner_hz,
@@ -144,7 +132,7 @@ def _lidar_us(world: World, env: PathPlanningEnv, poses: int = 50) -> float:
     """µs per scan, averaged over poses spread along the raceline (ray lengths vary a lot)."""
     pts = env.ref.sample(np.linspace(0.0, env.ref.length, poses, endpoint=False))
     scan = world.lidar.scan
-    return _time_us(lambda: [scan(x, y, th) for x, y, _, th in pts], 3) / poses
+    return time_us(lambda: [scan(x, y, th) for x, y, _, th in pts], 3) / poses
 
 
 def bench_lidar() -> dict:

@@ -9,8 +9,6 @@ inputs as in nudge_random.yaml. Single-threaded (torch 1 thread), like an env wo
 """
 from __future__ import annotations
 
-import statistics
-import time
 
 import numpy as np
 import torch
@@ -18,22 +16,10 @@ import torch
 from agents.lattice import LatticeAgent
 from agents.networks import Actor, NumpyMLP
 from envs.path_env import PathPlanningEnv
+from pwl.app.timing import per_call_us
 
 NUDGE_ENV = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
              "obstacles": {"layout": "random", "count": 3}}
-
-
-def _per_call_us(fn, items, rounds: int) -> float:
-    """Median over `rounds` passes of the mean µs per call of fn(item)."""
-    for item in items[:5]:
-        fn(item)
-    out = []
-    for _ in range(rounds):
-        t = time.perf_counter()
-        for item in items:
-            fn(item)
-        out.append((time.perf_counter() - t) / len(items) * 1e6)
-    return statistics.median(out)
 
 
 def record_observations(steps: int = 150, seed: int = 3) -> tuple[list[np.ndarray], dict]:
@@ -54,7 +40,7 @@ def bench_planners(rounds: int = 5) -> dict:
     """`lattice_plan_us` and `policy_act_us` per planning step, and how many times cheaper the policy is."""
     observations, spec = record_observations()
     lattice = LatticeAgent(spec, spec["horizon"])
-    lattice_us = _per_call_us(lattice.act, observations, rounds)
+    lattice_us = per_call_us(lattice.act, observations, rounds)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -64,8 +50,8 @@ def bench_planners(rounds: int = 5) -> dict:
         def act(obs):
             return actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0].numpy()
 
-        torch_us = _per_call_us(act, observations, rounds)
-        policy_us = _per_call_us(NumpyMLP(actor), observations, rounds)
+        torch_us = per_call_us(act, observations, rounds)
+        policy_us = per_call_us(NumpyMLP(actor), observations, rounds)
     finally:
         torch.set_num_threads(threads)
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,

@@ -25,6 +25,8 @@ COLUMNS = ["round", "rollout_lap_rate", "rollout_collision_rate", "rollout_episo
 
 
 def dagger_stage(exp, ctx) -> None:
+    from pwl.app.stages import stream_envs  # (stages imports this module to register the stage)
+
     params = DaggerParams(**exp.stage_params("dagger"))
     if ctx.dataset is None or ctx.checkpoint is None:
         raise CheckpointError("stage dagger needs the demonstrations and the policy of `collect` and `bc` before it")
@@ -36,9 +38,10 @@ def dagger_stage(exp, ctx) -> None:
     actor.train()
     expert = registry.make("agent", params.expert, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0],
                            **params.expert_params)
-    with CsvLog(ctx.out_dir / DAGGER_CSV, COLUMNS) as train_log:
+    with CsvLog(ctx.out_dir / DAGGER_CSV, COLUMNS) as train_log, \
+            stream_envs(exp, ctx, params.streams, "dagger") as envs:
         rows, obs, labels = dagger(actor, data["obs"], data["expert"], env, expert, params, seed=exp.seed + 700_000,
-                      eval_seed=exp.seed + 500_000, log=train_log)
+                                   eval_seed=exp.seed + 500_000, log=train_log, stream_envs=envs)
     demos = ctx.out_dir / DAGGER_DEMOS
     save_dataset(demos, {"obs": obs, "expert": labels}, {**meta, "dagger_rounds": params.rounds})
     ctx.dataset = demos

@@ -14,6 +14,7 @@ policy and its training log: PPO's, or in a run whose last training stage is bc,
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -55,6 +56,26 @@ class RunContext:
         from envs.path_env import PathPlanningEnv
 
         return PathPlanningEnv(exp.env_config(self.raceline), **overrides)
+
+
+@contextlib.contextmanager
+def stream_envs(exp, ctx: RunContext, streams: int, stage: str):
+    """The envs of `streams` independent data-collection streams (collect, dagger), one per stream,
+    in worker processes (one per free core, at most one per stream); None for one stream (the
+    stage's own env, in this process)."""
+    if streams == 1:
+        yield None
+        return
+    from agents.vector import BatchedVectorEnv, free_cores
+
+    workers = max(1, min(streams, int(free_cores())))
+    envs = BatchedVectorEnv([partial(build_worker_env, exp.env_config(ctx.raceline))] * streams,
+                            workers=workers, groups=streams)
+    log.info(f"{stage}: {streams} streams in {workers} worker process{'es' * (workers > 1)}")
+    try:
+        yield envs
+    finally:
+        envs.close()
 
 
 def build_worker_env(env_config):
@@ -133,7 +154,8 @@ def collect_stage(exp, ctx) -> None:
     params = CollectParams(**exp.stage_params("collect"))
     env = ctx.make_env(exp)
     t0 = time.perf_counter()
-    data = collect(exp, env, params, seed=exp.seed)
+    with stream_envs(exp, ctx, params.streams, "collect") as envs:
+        data = collect(exp, env, params, seed=exp.seed, stream_envs=envs)
     path = ctx.out_dir / "demos.npz"
     save_dataset(path, data, {**dataset_meta(exp, env), "steer_noise": params.steer_noise,
                               "noise_fraction": params.noise_fraction, "expert": params.expert})
