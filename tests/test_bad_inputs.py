@@ -493,3 +493,13 @@ def test_a_damaged_ppo_checkpoint_is_refused_before_resuming(tmp_path, capsys):
 def test_bad_ppo_speed_settings_are_refused_before_training(tmp_path, capsys, ppo, expect):
     path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo"}, train={"ppo": ppo})
     assert_refused(capsys, path, expect=expect)
+
+
+@pytest.mark.parametrize("stages, train, expect", [
+    (["collect"], {"collect": {"streams": 0}}, "train.collect.streams"),
+    (["collect"], {"collect": {"streams": "two"}}, "train.collect.streams"),
+    (["collect", "bc", "dagger"], {"collect": {"expert": "lattice"}, "dagger": {"streams": 0}}, "train.dagger.streams"),
+])
+def test_bad_stream_counts_are_refused_before_anything_runs(tmp_path, capsys, stages, train, expect):
+    path = experiment(tmp_path, stages=stages, agent={"name": "ppo"}, train=train)
+    assert_refused(capsys, path, expect=expect)
