@@ -79,6 +79,12 @@ class CollectParams(StrictModel):
                                   "the free cores (the numbers depend on this, not on the cores)")
     progress_bar: bool = True
 
+    @pydantic.model_validator(mode="after")
+    def _streams_have_steps(self) -> "CollectParams":
+        if self.streams > self.steps:
+            raise ValueError(f"streams ({self.streams}) must not exceed steps ({self.steps})")
+        return self
+
 
 def dataset_meta(exp, env) -> dict[str, Any]:
     """What a dataset was collected with; `bc` refuses a dataset that does not fit its env."""
@@ -95,14 +101,19 @@ def collect(exp, env, params: CollectParams, seed: int, stream_envs=None) -> dic
     stream), concatenated in stream order: the numbers depend on S, not on the processes."""
     if params.streams == 1:
         return _collect(exp, env, params, seed)
-    if stream_envs is None or stream_envs.num_envs != params.streams:
-        raise ValueError(f"collect streams {params.streams}: needs a vector env of {params.streams} envs")
+    check_stream_envs(stream_envs, params.streams, "collect")
     seeds = np.random.default_rng(seed).integers(2**63 - 1, size=params.streams)
     parts = stream_envs.map_groups(_collect_stream, [
         (exp, params.model_copy(update={"steps": n, "streams": 1, "progress_bar": False}), int(s))
         for n, s in zip(split_steps(params.steps, params.streams), seeds)])
-    return {k: np.sum([p[k] for p in parts]) if k == "episodes" else np.concatenate([p[k] for p in parts])
+    return {k: np.array(sum(int(p[k]) for p in parts)) if k == "episodes" else np.concatenate([p[k] for p in parts])
             for k in parts[0]}
+
+
+def check_stream_envs(stream_envs, streams: int, stage: str) -> None:
+    """The vector env a stage's streams run in: one group of one env per stream."""
+    if stream_envs is None or len(stream_envs.groups) != streams or stream_envs.num_envs != streams:
+        raise ValueError(f"{stage} streams {streams}: needs a BatchedVectorEnv of {streams} groups of one env")
 
 
 def split_steps(steps: int, streams: int) -> list[int]:
@@ -112,10 +123,11 @@ def split_steps(steps: int, streams: int) -> list[int]:
 
 def _collect_stream(envs, stop, exp, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
     """One stream, in a worker (BatchedVectorEnv.map_groups: its group is one env)."""
-    return _collect(exp, envs.envs[0], params, seed)
+    return _collect(exp, envs.envs[0], params, seed, stop)
 
 
-def _collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray]:
+def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str, np.ndarray]:
+    """The serial collection (`stop()` True: no new episode)."""
     rng = np.random.default_rng(seed)
     expert = env.controller
     noisy = NoisyController(expert, rng, params.steer_noise)
@@ -131,7 +143,7 @@ def _collect(exp, env, params: CollectParams, seed: int) -> dict[str, np.ndarray
     bar = tqdm(total=params.steps, desc="collect", unit="step", disable=not params.progress_bar, dynamic_ncols=True)
     episode = 0
     try:
-        while sum(len(o) for o in obs_all) < params.steps:
+        while sum(len(o) for o in obs_all) < params.steps and not (stop is not None and stop()):
             env.controller = noisy if rng.random() < params.noise_fraction else expert
             obs, _ = env.reset(seed=int(rng.integers(2**31)))
             if planner is not None:

@@ -14,13 +14,14 @@ how many processes ran the streams. `streams: 1` is the one serial rollout.
 """
 from __future__ import annotations
 
+import pickle
 from typing import Any, Literal
 
 import numpy as np
 import pydantic
 import torch
 
-from agents.bc import BCParams, split_steps, train_bc
+from agents.bc import BCParams, check_stream_envs, split_steps, train_bc
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -42,16 +43,22 @@ class DaggerParams(StrictModel):
                                   "the free cores (the numbers depend on this, not on the cores)")
     progress_bar: bool = True
 
+    @pydantic.model_validator(mode="after")
+    def _streams_have_steps(self) -> "DaggerParams":
+        if self.streams > self.steps:
+            raise ValueError(f"streams ({self.streams}) must not exceed steps ({self.steps})")
+        return self
 
-def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generator, beta: float
-            ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+
+def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generator, beta: float,
+            stop=None) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """`steps` planning steps of the policy (expert with prob. beta); observations, expert labels,
-    and the counts of finished episodes, laps and collisions."""
+    and the counts of finished episodes, laps and collisions. `stop()` True: leave early (fewer steps)."""
     obs_l, lab_l = [], []
     laps = episodes = collisions = 0
     actor.eval()
     with torch.no_grad():
-        while len(obs_l) < steps:
+        while len(obs_l) < steps and not (stop is not None and stop()):
             obs, _ = env.reset(seed=int(rng.integers(2**31)))
             expert.reset()
             done = False
@@ -70,9 +77,10 @@ def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generat
     return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "laps": laps, "collisions": collisions}
 
 
-def _stream(envs, stop, actor: Actor, expert: Agent, steps: int, seed: int, beta: float):
-    """One stream of a round, in a worker (agents.vector.BatchedVectorEnv.map_groups: its group is one env)."""
-    return rollout(envs.envs[0], actor, expert, steps, np.random.default_rng(seed), beta)
+def _stream(envs, stop, actor: bytes, expert: Agent, steps: int, seed: int, beta: float):
+    """One stream of a round, in a worker (agents.vector.BatchedVectorEnv.map_groups: its group is one
+    env); the actor pickled to bytes (the pipe's pickler would move its weights to shared memory)."""
+    return rollout(envs.envs[0], pickle.loads(actor), expert, steps, np.random.default_rng(seed), beta, stop)
 
 
 def round_rollout(env, actor: Actor, expert: Agent, params: DaggerParams, rng: np.random.Generator,
@@ -82,10 +90,9 @@ def round_rollout(env, actor: Actor, expert: Agent, params: DaggerParams, rng: n
     if params.streams == 1:
         obs, labels, counts = rollout(env, actor, expert, params.steps, rng, params.beta)
     else:
-        if stream_envs is None or stream_envs.num_envs != params.streams:
-            raise ValueError(f"dagger streams {params.streams}: needs a vector env of {params.streams} envs")
-        seeds = rng.integers(2**63 - 1, size=params.streams)
-        parts = stream_envs.map_groups(_stream, [(actor, expert, n, int(seed), params.beta) for n, seed
+        check_stream_envs(stream_envs, params.streams, "dagger")
+        seeds, blob = rng.integers(2**63 - 1, size=params.streams), pickle.dumps(actor)
+        parts = stream_envs.map_groups(_stream, [(blob, expert, n, int(seed), params.beta) for n, seed
                                                  in zip(split_steps(params.steps, params.streams), seeds)])
         obs, labels = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         counts = {k: sum(p[2][k] for p in parts) for k in ("episodes", "laps", "collisions")}
@@ -106,7 +113,8 @@ class _RoundLog:
 
 
 def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent, params: DaggerParams,
-           seed: int, eval_seed: int, log=None, stream_envs=None) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+           seed: int, eval_seed: int, log=None, stream_envs=None
+           ) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
     """Run the rounds in place on `actor`; returns one summary row per round and the aggregated
     data set (observations, expert labels), which a later `ppo` stage can regularise towards.
     `stream_envs`: the vector env of `params.streams` envs the streams run in (streams > 1)."""

@@ -26,6 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
+from multiprocessing import connection as mp_connection
 from threadpoolctl import threadpool_limits
 
 try:  # gymnasium depends on cloudpickle: env factories may be closures or lambdas
@@ -64,7 +65,7 @@ def make_vector_env(env_fns: Sequence[Callable[[], gym.Env]], vector: str = "syn
 
     All in gymnasium's NEXT_STEP autoreset mode (handled by the trainer). `workers` (batched):
     processes, default the free cores (at least 2, at most one per env or per group); `groups`
-    (batched): env slices stepped on their own (default one per worker).
+    (batched): env slices, each a SyncVectorEnv in a worker (default one per worker).
     """
     cores = free_cores() if vector == "auto" or (vector == "batched" and workers is None) else None  # 0.2 s: once
     if vector == "auto":
@@ -174,9 +175,11 @@ def _view(buf, dtype, shape) -> np.ndarray:
 
 
 def _worker(payload: bytes, groups: list[tuple[int, int]], pipe, parent_pipe, bufs: dict) -> None:
-    """Step each of `groups` (env slices lo..hi-1) as its own SyncVectorEnv, on command; results
-    into shared memory, infos through the pipe. Broadcast commands (reset, attributes) concern all
-    the worker's groups, concatenated in env order."""
+    """Host each of `groups` (env slices lo..hi-1) as its own SyncVectorEnv and run the trainer's
+    commands: `step` (every group: results into shared memory, infos through the pipe), `map` (a
+    function of each named group's env, its results through the pipe; it may poll the shared abort
+    flag), reset and attributes (all the worker's groups, concatenated in env order), close. An
+    exception is sent to the trainer and ends the worker."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer checkpoints on Ctrl-C and closes us
     parent_pipe.close()
     threadpool_limits(1)  # one core per worker: a BLAS thread pool would only spin on the other workers' cores
@@ -274,6 +277,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             self._pipes.append(parent)
             self._procs.append(proc)
         self._closed = False
+        self._broken: str | None = None  # after a worker failed: the pipes may hold unread answers
 
     @property
     def num_workers(self) -> int:
@@ -281,29 +285,34 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     # ---- commands to every worker (each picks its groups' part of `data`)
     def _call(self, cmd: str, data: Any) -> list:
-        """Send every worker the same command; their answers (a failed worker's error raised after
-        every worker has answered, so that the pipes stay in step)."""
-        for pipe in self._pipes:
-            self._send(pipe, (cmd, data))
-        return self._answers()
+        """Send every worker the same command; their answers in worker order."""
+        return self._run([(cmd, data)] * len(self._pipes))
 
-    @staticmethod
-    def _send(pipe, message) -> None:
-        try:
-            pipe.send(message)
-        except ConnectionError:  # BrokenPipeError too
-            raise RuntimeError("a vector-env worker died") from None
-
-    def _answers(self) -> list:
-        answers, errors = [], []
-        for pipe in self._pipes:
+    def _run(self, messages: list) -> list:
+        """Send worker w messages[w]; their answers in worker order, read as they arrive. On a worker's
+        failure the others are asked to abort a running `map` and the error is raised once every
+        worker has answered; the env then refuses all but close (a dead worker's pipe is out of step)."""
+        if self._broken:
+            raise RuntimeError(f"this vector env is unusable after a worker failed ({self._broken})")
+        waiting, answers, errors = {}, {}, []
+        for w, (pipe, message) in enumerate(zip(self._pipes, messages)):
             try:
-                answers.append(self._recv(pipe))
-            except RuntimeError as e:
-                errors.append(e)
+                pipe.send(message)
+                waiting[pipe] = w
+            except ConnectionError:  # BrokenPipeError too: it died before
+                errors.append(RuntimeError("a vector-env worker died"))
+        while waiting:
+            for pipe in mp_connection.wait(list(waiting)):
+                w = waiting.pop(pipe)
+                try:
+                    answers[w] = self._recv(pipe)
+                except RuntimeError as e:
+                    errors.append(e)
+                    self.abort()
         if errors:
+            self._broken = str(errors[0]).splitlines()[0]
             raise errors[0]
-        return answers
+        return [answers[w] for w in range(len(self._pipes))]
 
     @staticmethod
     def _recv(pipe):
@@ -322,14 +331,15 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
     def map_groups(self, fn: Callable, args: Sequence[tuple]) -> list:
         """[fn(group g's SyncVectorEnv, stop, *args[g]) for every group g], each run in its worker
         (the workers in parallel, a worker's groups one after the other). `fn` must pickle (a module's
-        function); `stop()` turns True once `abort()` is called. A failed worker's error is raised
-        after every worker has answered."""
+        function; the arguments go through the pipe's pickler, which moves torch tensors to shared
+        memory: send a module's weights as numpy arrays or bytes); `stop()` turns True once `abort()`
+        is called (or a worker fails). The shared observation/reward buffers are not written."""
         if len(args) != len(self.groups):
             raise ValueError(f"map_groups: {len(args)} argument tuples for {len(self.groups)} groups")
         self._bufs["abort"].value = 0
-        for w, pipe in enumerate(self._pipes):
-            self._send(pipe, ("map", (fn, {g: tuple(args[g]) for g in range(len(self.groups)) if self._host[g] == w})))
-        results = {g: out for answer in self._answers() for g, out in answer.items()}
+        answers = self._run([("map", (fn, {g: tuple(args[g]) for g in range(len(self.groups)) if self._host[g] == w}))
+                             for w in range(len(self._pipes))])
+        results = {g: out for answer in answers for g, out in answer.items()}
         return [results[g] for g in range(len(self.groups))]
 
     def abort(self) -> None:
@@ -364,12 +374,13 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         if self._closed:
             return
         self._closed = True
+        self.abort()  # a `map` still running (the trainer left on an exception) stops within a step
         for pipe in self._pipes:
             try:
                 pipe.send(("close", None))
                 if pipe.poll(5.0):
                     pipe.recv()
-            except (OSError, EOFError, BrokenPipeError):
+            except Exception:  # noqa: BLE001  (a dead worker, or a half-read answer after a second Ctrl-C)
                 pass
         for proc in self._procs:
             proc.join(timeout=5.0)

@@ -498,6 +498,7 @@ def test_bad_ppo_speed_settings_are_refused_before_training(tmp_path, capsys, pp
 @pytest.mark.parametrize("stages, train, expect", [
     (["collect"], {"collect": {"streams": 0}}, "train.collect.streams"),
     (["collect"], {"collect": {"streams": "two"}}, "train.collect.streams"),
+    (["collect"], {"collect": {"steps": 10, "streams": 11}}, "must not exceed steps"),
     (["collect", "bc", "dagger"], {"collect": {"expert": "lattice"}, "dagger": {"streams": 0}}, "train.dagger.streams"),
 ])
 def test_bad_stream_counts_are_refused_before_anything_runs(tmp_path, capsys, stages, train, expect):

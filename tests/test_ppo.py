@@ -308,9 +308,9 @@ class JitterReachEnv(ReachEnv):
         return super().step(action)
 
 
-def test_groups_stepped_on_their_own_give_the_lockstep_run_exactly(tmp_path):
-    """4 groups of envs in 2 workers (2 groups each) or 1, each group stepped as soon as its own actions
-    are ready, finishing in a random order: train.csv is that of the sync (lockstep) run."""
+def test_groups_rolled_out_in_their_workers_give_the_lockstep_run_exactly(tmp_path):
+    """4 groups of envs in 2 workers (2 groups each) or 1, each group's rollout run in its worker,
+    with random per-step delays: train.csv is that of the sync (lockstep, in-process) run."""
     logs = {}
     for name, vector, workers in (("sync", "sync", None), ("w2", "batched", 2), ("w1", "batched", 1)):
         exp = toy_exp(tmp_path / name, total_steps=512, num_steps=64, vector=vector, workers=workers, groups=4)
@@ -368,7 +368,7 @@ def test_map_groups_runs_each_groups_function_in_its_worker():
         assert batched.get_attr("time_limit") == (20,) * 5
         with pytest.raises(RuntimeError, match="ZeroDivisionError: group 0"):
             batched.map_groups(_fail_in_group, [(g,) for g in range(3)])
-        with pytest.raises(RuntimeError, match="worker died"):  # a failed worker has exited
+        with pytest.raises(RuntimeError, match="unusable after a worker failed"):  # it has exited
             batched.get_attr("time_limit")
     finally:
         batched.close()
@@ -494,8 +494,8 @@ class CtrlCParentEnv(CtrlCEnv):
 
 @pytest.mark.parametrize("vector", ["sync", "batched"])
 def test_ctrl_c_mid_rollout_checkpoints_the_last_update(tmp_path, vector):
-    """Also with the other group's step still pending in its worker (batched): it is collected before
-    the checkpoint asks the workers for their RNG states."""
+    """Batched: the Ctrl-C stops both workers' rollouts (the other worker's too, mid-rollout), and the
+    checkpoint then asks the workers for their RNG states."""
     exp = toy_exp(tmp_path, total_steps=10_000, vector=vector, workers=2)
     env = CtrlCEnv if vector == "sync" else CtrlCParentEnv  # sync: the env signals its own process, the trainer's
     with pytest.raises(KeyboardInterrupt):

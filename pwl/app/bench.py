@@ -25,9 +25,9 @@ from envs.path_env import PathPlanningEnv
 from envs.world import World
 from pwl.app.bench_controllers import bench_controllers
 from pwl.app.bench_planners import bench_planners
-from pwl.raceline import bench_raceline
 from pwl.app.timing import time_us
 from pwl.app.video import bench_render
+from pwl.raceline import bench_raceline
 
 
 def bench_env(seconds: float = 3.0) -> dict:
@@ -88,7 +88,8 @@ def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
 
     from agents.ppo import train
     from pwl.app.config import load_experiment
-    from pwl.app.stages import RunContext, build_worker_env
+    from pwl.app.stages import RunContext
+    from pwl.app.workers import build_worker_env
 
     yaml_file = Path(__file__).resolve().parents[2] / "assets" / "experiments" / "nudge_4obs.yaml"
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,7 +9,6 @@ inputs as in nudge_random.yaml. Single-threaded (torch 1 thread), like an env wo
 """
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 

@@ -14,6 +14,7 @@ import logging
 from agents.bc import dataset_meta, load_dataset, save_dataset
 from agents.dagger import DaggerParams, dagger  # noqa: F401  (DaggerParams: the stage registry)
 from agents.policy import CheckpointError, load_policy, save_policy
+from pwl.app.workers import stream_envs
 from pwl.core import registry
 from pwl.core.results import CsvLog
 
@@ -25,8 +26,6 @@ COLUMNS = ["round", "rollout_lap_rate", "rollout_collision_rate", "rollout_episo
 
 
 def dagger_stage(exp, ctx) -> None:
-    from pwl.app.stages import stream_envs  # (stages imports this module to register the stage)
-
     params = DaggerParams(**exp.stage_params("dagger"))
     if ctx.dataset is None or ctx.checkpoint is None:
         raise CheckpointError("stage dagger needs the demonstrations and the policy of `collect` and `bc` before it")

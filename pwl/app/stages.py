@@ -14,11 +14,8 @@ policy and its training log: PPO's, or in a run whose last training stage is bc,
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import multiprocessing
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,8 +33,8 @@ from agents.policy import CheckpointError, save_policy
 from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
+from pwl.app.workers import build_worker_env, stream_envs
 from pwl.core.results import CsvLog, atomic_write_bytes
-from pwl.core.threads import limit_threads
 
 log = logging.getLogger("pwl")
 
@@ -56,37 +53,6 @@ class RunContext:
         from envs.path_env import PathPlanningEnv
 
         return PathPlanningEnv(exp.env_config(self.raceline), **overrides)
-
-
-@contextlib.contextmanager
-def stream_envs(exp, ctx: RunContext, streams: int, stage: str):
-    """The envs of `streams` independent data-collection streams (collect, dagger), one per stream,
-    in worker processes (one per free core, at most one per stream); None for one stream (the
-    stage's own env, in this process)."""
-    if streams == 1:
-        yield None
-        return
-    from agents.vector import BatchedVectorEnv, free_cores
-
-    workers = max(1, min(streams, int(free_cores())))
-    envs = BatchedVectorEnv([partial(build_worker_env, exp.env_config(ctx.raceline))] * streams,
-                            workers=workers, groups=streams)
-    log.info(f"{stage}: {streams} streams in {workers} worker process{'es' * (workers > 1)}")
-    try:
-        yield envs
-    finally:
-        envs.close()
-
-
-def build_worker_env(env_config):
-    """One env (runs inside the worker for AsyncVectorEnv): 1 torch/BLAS thread, Ctrl-C left to the parent."""
-    limit_threads()
-    torch.set_num_threads(1)
-    if multiprocessing.parent_process() is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer checkpoints and closes us
-    from envs.path_env import PathPlanningEnv
-
-    return PathPlanningEnv(env_config)
 
 
 @dataclass(frozen=True)

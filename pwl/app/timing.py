@@ -1,4 +1,4 @@
-"""The benchmarks' one timer: the median over passes of the mean µs per call."""
+"""The benchmarks' timers: the median over passes of the mean µs per call."""
 from __future__ import annotations
 
 import statistics
@@ -19,6 +19,13 @@ def per_call_us(fn: Callable, items: Sequence, rounds: int = 5) -> float:
     return statistics.median(passes)
 
 
-def time_us(fn: Callable[[], object], repeat: int) -> float:
-    """Median µs per call of fn() over 5 passes of `repeat` calls."""
-    return per_call_us(lambda _: fn(), range(repeat))
+def time_us(fn: Callable[[], object], repeat: int, rounds: int = 5) -> float:
+    """Median µs per call of fn() over `rounds` passes of `repeat` calls (one warm-up call first)."""
+    fn()
+    passes = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        passes.append((time.perf_counter() - t) / repeat * 1e6)
+    return statistics.median(passes)
