@@ -415,6 +415,8 @@ def collect_rollout(envs, groups: list[tuple[int, int]], run: Run, buffer: Rollo
     its own observations, and the buffer and the episode log are indexed by (step, env). A Ctrl-C
     stops the rollout within a step (`Stop`); its steps are discarded.
     """
+    if interrupts.requested:  # a Ctrl-C during the last update: not a whole rollout more
+        raise Stop
     policy = RolloutPolicy(run.agent)
     T, N, A = buffer.num_steps, buffer.num_envs, buffer.actions.shape[-1]
     noise = torch.randn((T, N, A), generator=run.sampler).numpy()
@@ -428,6 +430,8 @@ def collect_rollout(envs, groups: list[tuple[int, int]], run: Run, buffer: Rollo
             rolls, env_s = lockstep_rollout(envs, groups, policy, noise, obs, autoreset, lambda: interrupts.requested)
     if interrupts.requested:
         raise Stop
+    if any(roll.steps < T for roll in rolls):
+        raise RuntimeError("a rollout stopped early without a Ctrl-C")
     for (lo, _), roll in zip(groups, rolls):
         buffer.add_group(lo, roll)
         tracker.add_group(lo, roll)
