@@ -106,8 +106,8 @@ def collect(exp, env, params: CollectParams, seed: int, stream_envs=None) -> dic
     parts = stream_envs.map_groups(_collect_stream, [
         (exp, params.model_copy(update={"steps": n, "streams": 1, "progress_bar": False}), int(s))
         for n, s in zip(split_steps(params.steps, params.streams), seeds)])
-    return {k: np.array(sum(int(p[k]) for p in parts)) if k == "episodes" else np.concatenate([p[k] for p in parts])
-            for k in parts[0]}
+    return {k: np.array(sum(int(p[k]) for p in parts)) if k == "episodes"
+            else np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def check_stream_envs(stream_envs, streams: int, stage: str) -> None:

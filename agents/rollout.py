@@ -251,7 +251,8 @@ class EpisodeTracker:
     def add_group(self, lo: int, roll: GroupRollout) -> None:
         """The steps of a group's rollout (envs lo..)."""
         for t in range(roll.steps):
-            self.step(roll.rewards[t], roll.valid[t], roll.terminated[t] | roll.truncated[t], roll.ends.get(t, {}), lo, t)
+            done = roll.terminated[t] | roll.truncated[t]
+            self.step(roll.rewards[t], roll.valid[t], done, roll.ends.get(t, {}), lo, t)
 
     def pop(self) -> list[dict[str, Any]]:
         out, self.finished = sorted(self.finished, key=lambda item: item[0]), []
