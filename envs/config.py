@@ -99,6 +99,10 @@ class ObstaclesConfig(StrictModel):
             raise ValueError(f"obstacles.count: every count must be in 0..1000, got {self.count!r}")
         if self.layout == "random" and min(choices) < 1:
             raise ValueError("layout 'random' needs obstacles.count >= 1")
+        if self.layout != "random" and "count" in self.model_fields_set and choices != [0]:
+            # eval.obstacles replaces obstacles whole: `eval.obstacles.count=3` alone would evaluate without boxes
+            raise ValueError(f"count {self.count!r} is only read by layout 'random' (layout is {self.layout!r}): "
+                             "set layout: random too")
         return self
 
     @property

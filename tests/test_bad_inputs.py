@@ -504,3 +504,12 @@ def test_bad_ppo_speed_settings_are_refused_before_training(tmp_path, capsys, pp
 def test_bad_stream_counts_are_refused_before_anything_runs(tmp_path, capsys, stages, train, expect):
     path = experiment(tmp_path, stages=stages, agent={"name": "ppo"}, train=train)
     assert_refused(capsys, path, expect=expect)
+
+
+@pytest.mark.parametrize("section, value", [
+    ("eval", {"obstacles": {"count": 3}}),  # eval.obstacles replaces obstacles: no layout = none, no boxes
+    ("obstacles", {"layout": "4obs", "count": 2}),
+])
+def test_an_obstacle_count_without_the_random_layout_is_refused(tmp_path, capsys, section, value):
+    path = experiment(tmp_path, **{section: value})
+    assert_refused(capsys, path, expect="set layout: random too")
