@@ -79,23 +79,17 @@ class GroupRollout:
 def run_group(envs, stop: Callable[[], bool], policy: Policy, noise: np.ndarray, obs: np.ndarray,
               autoreset: np.ndarray) -> GroupRollout:
     """A group's rollout of len(noise) steps on its own vector env (agents/vector.py SyncVectorEnv),
-    where the envs live; `stop()` ends it early (Ctrl-C in the trainer)."""
-    roll = GroupRollout.start(obs, autoreset, len(noise), noise.shape[-1])
-    for t in range(len(noise)):
-        if stop():
-            break
-        action = roll.act(policy, noise[t])
-        t0 = time.perf_counter()
-        result = envs.step(action, infos="ends")
-        roll.env_s += time.perf_counter() - t0
-        roll.record(*result)
+    where the envs live: `lockstep_rollout` of that one group; `stop()` ends it early (Ctrl-C in the trainer)."""
+    (roll,), roll_env_s = lockstep_rollout(envs, [(0, len(obs))], policy, noise, obs, autoreset, stop)
+    roll.env_s = roll_env_s
     return roll
 
 
 def lockstep_rollout(envs, groups: Sequence[tuple[int, int]], policy: Policy, noise: np.ndarray, obs: np.ndarray,
                      autoreset: np.ndarray, stop: Callable[[], bool]) -> tuple[list[GroupRollout], float]:
-    """`run_group` for every group of a vector env that steps all its envs at once (sync, async):
-    each step, every group's actions, then one step of all envs. (rollouts, seconds in the envs)."""
+    """The rollouts of the `groups` of a vector env that steps all its envs at once (sync, async, or
+    one group's SyncVectorEnv in a worker): each step, every group's actions, then one step of all
+    envs. (rollouts, seconds in the envs' step)."""
     rolls = [GroupRollout.start(obs[lo:hi], autoreset[lo:hi], len(noise), noise.shape[-1]) for lo, hi in groups]
     env_s = 0.0
     for t in range(len(noise)):

@@ -21,12 +21,12 @@ import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from multiprocessing import connection as mp_connection
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from multiprocessing import connection as mp_connection
 from threadpoolctl import threadpool_limits
 
 try:  # gymnasium depends on cloudpickle: env factories may be closures or lambdas
