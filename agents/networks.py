@@ -18,12 +18,45 @@ def layer_init(layer: nn.Linear, std: float = math.sqrt(2.0), bias: float = 0.0)
     return layer
 
 
+class _TanhFunction(torch.autograd.Function):
+    """tanh as 2 sigmoid(2x) - 1 (within 2e-7 of torch.tanh), optionally in place; its backward is
+    tanh's own (1 - y^2) g."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, inplace: bool) -> torch.Tensor:
+        if inplace:
+            ctx.mark_dirty(x)
+        y = (x.mul_(2.0) if inplace else x * 2.0).sigmoid_().mul_(2.0).sub_(1.0)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y), None
+
+
+class Tanh(nn.Tanh):
+    """The MLPs' activation: nn.Tanh (no state, as in older checkpoints' module lists) computed
+    through torch's sigmoid, ~2x cheaper than torch's tanh on CPUs without AVX-512 (512 x 256 floats:
+    ~250 vs 480-610 us on an EPYC Zen 3); `inplace` overwrites its input (after a Linear, whose
+    backward does not read its output), as nn.ReLU(inplace=True) does: one activation tensor less
+    per layer. The hidden activations are about a quarter of a PPO update's time (docs/ppo.md)."""
+
+    def __init__(self, inplace: bool = False):
+        super().__init__()
+        self.inplace = inplace
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _TanhFunction.apply(x, self.inplace)
+
+
 def mlp(inp: int, out: int, hidden: int = 256, layers: int = 4, out_std: float = 1.0) -> nn.Sequential:
     """`layers` hidden tanh layers of `hidden` units, then a linear output."""
     mods: list[nn.Module] = []
     size = inp
     for _ in range(layers):
-        mods += [layer_init(nn.Linear(size, hidden)), nn.Tanh()]
+        mods += [layer_init(nn.Linear(size, hidden)), Tanh(inplace=True)]
         size = hidden
     mods.append(layer_init(nn.Linear(size, out), std=out_std))
     return nn.Sequential(*mods)

@@ -42,9 +42,9 @@ from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm import tqdm
 
-from agents.networks import Actor, Critic, NumpyMLP, adam
+from agents.networks import Actor, Critic, NumpyMLP
 from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
-from agents.ppo_update import mean_of_numbers, ppo_update, resolve_precision
+from agents.ppo_update import ActorCriticAdam, mean_of_numbers, ppo_update, resolve_precision
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer, lockstep_rollout, run_group
 from agents.train_log import TrainLog, check_backends
 from agents.vector import BatchedVectorEnv, env_groups, make_vector_env
@@ -248,7 +248,7 @@ def fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sa
 # ---------------------------------------------------------------------------------------------------- checkpoints
 
 
-def save_checkpoint(path: Path, agent: ActorCritic, optimizer: torch.optim.Optimizer, state: dict) -> None:
+def save_checkpoint(path: Path, agent: ActorCritic, optimizer: ActorCriticAdam, state: dict) -> None:
     """Everything needed to continue: weights, Adam moments, RNG states, counters (atomic)."""
     blob = {"format": CHECKPOINT_FORMAT, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict(),
             "arch": agent.actor.arch(), "optimizer": optimizer.state_dict(), **state}
@@ -331,7 +331,7 @@ class Run:
     """A training run's state: what a checkpoint saves, plus the envs' current observations."""
 
     agent: ActorCritic
-    optimizer: torch.optim.Optimizer
+    optimizer: ActorCriticAdam
     sampler: torch.Generator  # the actions
     shuffler: np.random.Generator  # the minibatches
     obs_spec: dict
@@ -363,7 +363,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
     if p.resume and ckpt.is_file():
         blob = load_checkpoint(ckpt)
         agent = agent_from_checkpoint(blob, obs_spec)
-        run = Run(agent, adam(agent.parameters(), p.learning_rate, eps=1e-5), sampler, shuffler,
+        run = Run(agent, ActorCriticAdam(agent, p.learning_rate), sampler, shuffler,
                   obs_spec, blob["init"], update=blob["update"], global_step=blob["global_step"],
                   wall_offset=blob["wall_time_s"], rows=list(blob["rows"]))
         run.optimizer.load_state_dict(blob["optimizer"])
@@ -382,7 +382,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
             log.info(f"ppo: actor initialised from {init}")
         torch.manual_seed(exp.seed)  # fresh weights: the same for a seed whatever ran before in the process
         agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if init else None, obs_spec)
-        run = Run(agent, adam(agent.parameters(), p.learning_rate, eps=1e-5), sampler, shuffler,
+        run = Run(agent, ActorCriticAdam(agent, p.learning_rate), sampler, shuffler,
                   obs_spec, str(init) if init else None)
         run.next_obs, _ = envs.reset(seed=exp.seed)
         if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.networks import adam
 from agents.rollout import Batch
 
 if TYPE_CHECKING:
@@ -44,8 +45,8 @@ def resolve_precision(level: str) -> str:
 
 
 def _dist(agent: ActorCritic, obs: torch.Tensor, bf16: bool) -> torch.distributions.Normal:
-    mean = agent.actor(obs, bf16=bf16)
-    return torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp())
+    mean = agent.actor(obs, bf16=bf16)  # (no argument checks: they cost more than the distribution's arithmetic)
+    return torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp(), validate_args=False)
 
 
 @contextlib.contextmanager
@@ -65,10 +66,11 @@ def mean_of_numbers(xs) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, backward: bool,
+def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, obs: torch.Tensor, backward: bool,
                 demo: tuple[torch.Tensor, torch.Tensor] | None = None, bf16: bool = False) -> tuple:
-    """Clipped surrogate (paper eq. 6) - entropy bonus (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
-    dist = _dist(agent, batch.obs[mb], bf16)
+    """Clipped surrogate (paper eq. 6) on minibatch `mb` (`obs` = batch.obs[mb]) - entropy bonus
+    (+ bc_coef x L1 to the expert on `demo`); backward if asked."""
+    dist = _dist(agent, obs, bf16)
     newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
     logratio = newlogprob - batch.logprobs[mb]
     ratio = logratio.exp()
@@ -87,9 +89,10 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
     return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
 
 
-def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, bf16: bool = False) -> float:
-    """Clipped value loss on one minibatch, backward (x vf_coef)."""
-    newvalue = agent.critic(batch.obs[mb], bf16=bf16)
+def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, obs: torch.Tensor,
+                 bf16: bool = False) -> float:
+    """Clipped value loss on minibatch `mb` (`obs` = batch.obs[mb]), backward (x vf_coef)."""
+    newvalue = agent.critic(obs, bf16=bf16)
     returns, old_values = batch.returns[mb], batch.values[mb]
     if p.clip_vloss:
         v_unclipped = (newvalue - returns) ** 2
@@ -101,16 +104,17 @@ def _critic_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tenso
     return v_loss.item()
 
 
-def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
+def ppo_update(agent: ActorCritic, optimizer: ActorCriticAdam, p: PPOParams, batch: Batch,
                shuffler: np.random.Generator, critic_only: bool = False,
                pool: ThreadPoolExecutor | None = None,
                demos: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
     """`update_epochs` passes of minibatch SGD on the clipped PPO objective (value loss only in warm-up).
 
     Actor and critic share no weights, so the gradient of pg - ent_coef H + vf_coef V is that of the
-    actor's terms in the actor and of the value term in the critic: the two backward passes are done
-    apart, the critic's in `pool`'s thread if given (torch releases the GIL: two cores), then one
-    clipped step over all gradients, as CleanRL's joint loss; + the BC term on `demos` if p.bc_coef > 0.
+    actor's terms in the actor and of the value term in the critic: the two backward passes and Adam
+    steps are done apart, the critic's in `pool`'s thread if given (torch releases the GIL: two
+    cores), with the clip to one global norm as CleanRL's joint loss; + the BC term on `demos` if
+    p.bc_coef > 0.
     """
     level = resolve_precision(p.matmul_precision)
     bf16 = level == "bfloat16"
@@ -129,27 +133,41 @@ def _relabel(agent: ActorCritic, batch: Batch, bf16: bool) -> Batch:
     return dataclasses.replace(batch, logprobs=logprobs)
 
 
-def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, batch: Batch,
+def _epochs(agent: ActorCritic, optimizer: ActorCriticAdam, p: PPOParams, batch: Batch,
             shuffler: np.random.Generator, critic_only: bool, pool: ThreadPoolExecutor | None,
             demos: tuple[torch.Tensor, torch.Tensor] | None, bf16: bool = False) -> dict:
-    """The minibatch epochs of `ppo_update` (early stop above target_kl); the mean losses."""
+    """The minibatch epochs of `ppo_update` (early stop above target_kl); the mean losses.
+
+    A minibatch step is CleanRL's: the gradients of both networks clipped to one global norm, one
+    Adam step. Each network's half (its gradients and their norm, then its share of the clip and its
+    Adam step) runs in its own thread when `pool` is given, the critic's in the pool; the two meet
+    once, for the global norm. Serial (no pool) does the same operations in the main thread."""
     n = len(batch)
     mb_size = max(1, n // p.num_minibatches)
     pg_losses, v_losses, entropies, kls, clipfracs, bc_losses = [], [], [], [], [], []
     use_demos = demos is not None and p.bc_coef > 0 and not critic_only
-    params = list(agent.critic.parameters()) if critic_only else list(agent.parameters())
+
+    def run(fn, *args):  # fn(*args) in the critic's thread if there is one; .result() gives its value
+        return pool.submit(fn, *args) if pool is not None else _Done(fn(*args))
+
     for _epoch in range(p.update_epochs):
         order = shuffler.permutation(n)
         for start in range(0, n - mb_size + 1, mb_size):
             mb = torch.as_tensor(order[start:start + mb_size])
-            optimizer.zero_grad(set_to_none=True)
-            critic = pool.submit(_critic_loss, agent, p, batch, mb, bf16) if pool is not None else None
+            obs = batch.obs[mb]
+            critic = run(_critic_gradients, agent, p, batch, mb, obs, bf16)
             pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
             demo = (demos[0][pick], demos[1][pick]) if use_demos else None
-            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, not critic_only, demo, bf16)
-            v_loss = critic.result() if critic is not None else _critic_loss(agent, p, batch, mb, bf16)
-            nn.utils.clip_grad_norm_(params, p.max_grad_norm)
-            optimizer.step()  # in warm-up the actor has no gradients: Adam leaves it and its moments untouched
+            agent.actor.zero_grad(set_to_none=True)
+            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, obs, not critic_only, demo,
+                                                                     bf16)
+            actor_norm = nn.utils.get_total_norm([q.grad for q in agent.actor.parameters() if q.grad is not None])
+            v_loss, critic_norm = critic.result()
+            total_norm = torch.linalg.vector_norm(torch.stack([actor_norm, critic_norm]))
+            critic = run(_clip_and_step, agent.critic, optimizer.critic, p.max_grad_norm, total_norm)
+            if not critic_only:  # in warm-up the actor has no gradients: its weights and moments stay
+                _clip_and_step(agent.actor, optimizer.actor, p.max_grad_norm, total_norm)
+            critic.result()
             pg_losses.append(pg_loss)
             v_losses.append(v_loss)
             entropies.append(entropy)
@@ -161,3 +179,57 @@ def _epochs(agent: ActorCritic, optimizer: torch.optim.Optimizer, p: PPOParams, 
     columns = {"policy_loss": pg_losses, "value_loss": v_losses, "entropy": entropies, "approx_kl": kls,
                "clipfrac": clipfracs, "bc_loss": bc_losses}
     return {name: mean_of_numbers(values) for name, values in columns.items()}
+
+
+def _critic_gradients(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, obs: torch.Tensor,
+                      bf16: bool) -> tuple[float, torch.Tensor]:
+    """The critic's half of a minibatch step, before the clip: (value loss, its gradients' norm)."""
+    agent.critic.zero_grad(set_to_none=True)
+    v_loss = _critic_loss(agent, p, batch, mb, obs, bf16)
+    return v_loss, nn.utils.get_total_norm([q.grad for q in agent.critic.parameters()])
+
+
+def _clip_and_step(net: nn.Module, optimizer: torch.optim.Optimizer, max_norm: float, total_norm: torch.Tensor,
+                   ) -> None:
+    """A network's gradients scaled by min(1, max_norm / total_norm) (torch's clip_grad_norm_ with the
+    global norm), then its Adam step."""
+    nn.utils.clip_grads_with_norm_(net.parameters(), max_norm, total_norm)
+    optimizer.step()
+
+
+class _Done:
+    """A computed value with a Future's `result()` (the serial update)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+class ActorCriticAdam:
+    """Adam on an ActorCritic as two fused torch Adams, the actor's and the critic's, so that each
+    network's step runs in the thread that computed its gradients (`_epochs`): the same arithmetic as
+    one Adam over all parameters (Adam is elementwise, the clip uses the global norm). Its state dict
+    is that one Adam's (actor then critic parameters, one group): checkpoints of either kind load."""
+
+    def __init__(self, agent: ActorCritic, lr: float, eps: float = 1e-5):
+        self.actor = adam(agent.actor.parameters(), lr, eps=eps)
+        self.critic = adam(agent.critic.parameters(), lr, eps=eps)
+
+    @property
+    def param_groups(self) -> list[dict]:
+        return self.actor.param_groups + self.critic.param_groups
+
+    def state_dict(self) -> dict:
+        a, c = self.actor.state_dict(), self.critic.state_dict()
+        k = len(a["param_groups"][0]["params"])
+        group = {**a["param_groups"][0], "params": list(range(k + len(c["param_groups"][0]["params"])))}
+        return {"state": {**a["state"], **{k + i: v for i, v in c["state"].items()}}, "param_groups": [group]}
+
+    def load_state_dict(self, state: dict) -> None:
+        (group,) = state["param_groups"]
+        k, ids = len(self.actor.param_groups[0]["params"]), group["params"]
+        for opt, part in ((self.actor, ids[:k]), (self.critic, ids[k:])):
+            opt.load_state_dict({"state": {i: state["state"][i] for i in part if i in state["state"]},
+                                 "param_groups": [{**group, "params": part}]})

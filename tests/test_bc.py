@@ -98,3 +98,25 @@ def test_small_bc_run_beats_untrained_policy():
     assert rows[-1]["val_loss"] < 0.05
     assert before["eval_lap_rate"] <= 0.2
     assert after["eval_lap_rate"] >= before["eval_lap_rate"] + 0.6
+
+
+def test_mlp_tanh_is_torchs_tanh_with_its_gradient():
+    """The networks' Tanh (2 sigmoid(2x) - 1) is within 3e-7 of torch.tanh from -30 to 30, saturates
+    at exactly +-1, and its gradient is 1 - tanh^2."""
+    from agents.networks import Tanh
+
+    x = torch.linspace(-30.0, 30.0, 200_001, requires_grad=True)
+    y = Tanh()(x)
+    assert float((y - torch.tanh(x)).detach().abs().max()) < 3e-7
+    assert y[0].item() == -1.0 and y[-1].item() == 1.0
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, 1 - torch.tanh(x.detach()) ** 2, rtol=0, atol=1e-6)
+    w = torch.randn(7, 5, requires_grad=True)  # in place after a Linear: the same values and gradients
+    z = torch.randn(9, 7)
+    grads = []
+    for inplace in (False, True):
+        w.grad = None
+        out = Tanh(inplace=inplace)(z @ w)
+        (out * torch.arange(5.0)).sum().backward()
+        grads.append((out.detach(), w.grad.clone()))
+    assert all(torch.equal(a, b) for a, b in zip(*grads))

@@ -16,6 +16,7 @@ import torch
 import agents.ppo as ppo
 import agents.rollout as rollout
 from agents.networks import Actor
+from agents.ppo_update import ActorCriticAdam
 from agents.policy import CheckpointError, load_policy, save_policy
 from pwl.app.config import validate
 from pwl.app.stages import RunContext
@@ -651,7 +652,7 @@ def test_bc_term_pulls_the_actor_to_the_expert_and_only_when_asked(bc_coef):
     before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
     with torch.no_grad():
         l1_before = float((agent.actor(demo_obs) - 0.3).abs().mean())
-    opt = torch.optim.Adam(agent.parameters(), lr=p.learning_rate)
+    opt = ActorCriticAdam(agent, p.learning_rate)
     stats = ppo.ppo_update(agent, opt, p, _zero_advantage_batch(64, 3, 2), np.random.default_rng(0), demos=demos)
     with torch.no_grad():
         l1_after = float((agent.actor(demo_obs) - 0.3).abs().mean())
@@ -702,7 +703,7 @@ def test_update_precision_is_scoped_and_an_unchanged_policy_reads_as_unchanged(p
     zeros = torch.zeros(256)
     batch = rollout.Batch(obs, actions, logprobs, torch.randn(256), zeros, zeros)
     before = torch.get_float32_matmul_precision()
-    stats = ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-12), p, batch, np.random.default_rng(0))
+    stats = ppo.ppo_update(agent, ActorCriticAdam(agent, 1e-12), p, batch, np.random.default_rng(0))
     assert torch.get_float32_matmul_precision() == before
     assert abs(stats["approx_kl"]) < 1e-6 and stats["clipfrac"] == 0.0
 
@@ -725,3 +726,88 @@ def test_bfloat16_forward_rounds_only_the_hidden_features():
             assert torch.equal(module(obs, bf16=False), want)
     assert resolve_precision("auto") == ("bfloat16" if bf16_supported() else "highest")
     assert resolve_precision("medium") == "medium"
+
+
+def _cleanrl_step(agent, opt, p: ppo.PPOParams, batch: rollout.Batch) -> None:
+    """One minibatch step as CleanRL writes it: the joint loss, clip_grad_norm_ over all parameters,
+    one Adam over all parameters (the reference for the update's split halves)."""
+    mean = agent.actor(batch.obs)
+    dist = torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp())
+    ratio = (dist.log_prob(batch.actions).sum(-1) - batch.logprobs).exp()
+    adv = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+    pg = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
+    value = agent.critic(batch.obs)
+    v_clipped = batch.values + torch.clamp(value - batch.values, -p.clip_coef, p.clip_coef)
+    v_loss = 0.5 * torch.max((value - batch.returns) ** 2, (v_clipped - batch.returns) ** 2).mean()
+    opt.zero_grad()
+    (pg - p.ent_coef * dist.entropy().sum(-1).mean() + p.vf_coef * v_loss).backward()
+    torch.nn.utils.clip_grad_norm_(agent.parameters(), p.max_grad_norm)
+    opt.step()
+
+
+def _random_batch(n: int, obs_dim: int, act_dim: int, agent) -> rollout.Batch:
+    g = torch.Generator().manual_seed(5)
+    obs, actions = torch.randn(n, obs_dim, generator=g), 0.3 * torch.randn(n, act_dim, generator=g)
+    with torch.no_grad():
+        logprobs = agent.dist(obs).log_prob(actions).sum(-1) + 0.1 * torch.randn(n, generator=g)
+    return rollout.Batch(obs, actions, logprobs, torch.randn(n, generator=g), torch.randn(n, generator=g),
+                         torch.randn(n, generator=g))
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.05, 100.0])  # the clip active / inactive
+def test_update_in_two_threads_is_cleanrls_joint_step(max_grad_norm):
+    """A minibatch step with each network's gradients, clip share and Adam step in its own thread
+    (ActorCriticAdam) moves every weight as CleanRL's joint loss + global clip + one Adam does (to
+    float32 rounding); serial and two-thread updates agree bit for bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = ppo.PPOParams(update_epochs=1, num_minibatches=1, max_grad_norm=max_grad_norm, ent_coef=0.01,
+                      learning_rate=1e-3)
+    torch.manual_seed(0)
+    agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
+    batch = _random_batch(256, 12, 4, agent)
+    reference = {k: v.clone() for k, v in agent.state_dict().items()}
+    runs = []
+    for pool in (None, ThreadPoolExecutor(1)):
+        agent.load_state_dict(reference)
+        opt = ActorCriticAdam(agent, p.learning_rate)
+        for _ in range(3):
+            ppo.ppo_update(agent, opt, p, batch, np.random.default_rng(0), pool=pool)
+        runs.append({k: v.clone() for k, v in agent.state_dict().items()})
+    agent.load_state_dict(reference)
+    opt = torch.optim.Adam(agent.parameters(), lr=p.learning_rate, eps=1e-5)
+    for _ in range(3):
+        _cleanrl_step(agent, opt, p, batch)
+    moved = max(float((agent.state_dict()[k] - reference[k]).abs().max()) for k in reference)
+    assert moved > 1e-4  # the steps did move the weights
+    for k, v in agent.state_dict().items():
+        assert torch.equal(runs[0][k], runs[1][k]), k
+        torch.testing.assert_close(runs[0][k], v, rtol=1e-5, atol=1e-3 * moved)  # Adam: |step| <= lr
+
+
+def test_actor_critic_adam_saves_and_loads_one_adams_state():
+    """ActorCriticAdam's state dict is a single torch Adam's over actor then critic parameters: after
+    the same steps the two hold the same moments, and either one's state continues in the other."""
+    p = ppo.PPOParams()
+    torch.manual_seed(0)
+    agent, _ = ppo.build_agent(6, 2, p, None, TOY_SPEC)
+    pair = ActorCriticAdam(agent, 1e-3)
+    single = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5, fused=True)
+    start = {k: v.clone() for k, v in agent.state_dict().items()}
+    for opt in (pair, single):  # the same step from the same weights
+        agent.load_state_dict(start)
+        agent.zero_grad()
+        (agent.actor(torch.ones(3, 6)).sum() + agent.critic(torch.ones(3, 6)).sum()).backward()
+        opt.step() if opt is single else (pair.actor.step(), pair.critic.step())
+    a, b = pair.state_dict(), single.state_dict()
+    assert a["param_groups"][0]["params"] == b["param_groups"][0]["params"] == list(range(len(list(agent.parameters()))))
+    assert a["state"].keys() == b["state"].keys()
+    for i, st in b["state"].items():
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(a["state"][i][key], st[key], rtol=0, atol=0)
+    fresh = ActorCriticAdam(agent, 1e-3)
+    fresh.load_state_dict(b)  # an older checkpoint's single Adam
+    for i, st in fresh.state_dict()["state"].items():
+        assert torch.equal(st["exp_avg_sq"], b["state"][i]["exp_avg_sq"])
+    single.load_state_dict(pair.state_dict())
+    assert all(torch.equal(single.state_dict()["state"][i]["exp_avg"], a["state"][i]["exp_avg"]) for i in a["state"])

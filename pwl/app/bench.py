@@ -4,7 +4,8 @@ Prints env planning steps/s (default config, one process), lidar µs per scan at
 beams, the cost split of one planning step, MPC solve and controller step times, and the
 raceline optimiser's runtime, and video frames/s (drawing + H.264 encoding, follow view, 1280x720,
 `render_fps_1280x720`), and PPO training planning steps/s on the nudging workload with every free
-core (`ppo_sps`, its split `ppo_update_split_s`, and `ppo_sps_ratio` = ppo_sps / env_steps_per_s_nudging;
+core (`ppo_sps`, its split `ppo_update_split_s`, and `ppo_sps_ratio` = ppo_sps / env_steps_per_s_nudging,
+the env measured just before and just after the PPO run and averaged, `env_steps_per_s_nudging_before_after`;
 `ppo_vector_env`: the vector env `auto` picked, `ppo_load_avg_1m`: the machine's load after it).
 Single-threaded, like an env worker, except `ppo_sps`.
 """
@@ -116,6 +117,18 @@ def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
             "ppo_load_avg_1m": os.getloadavg()[0]}
 
 
+def bench_ppo_vs_env(seconds: float = 3.0, updates: int = 5) -> dict:
+    """`bench_ppo` and the one-core nudging env it is compared with, measured in the same minute: the
+    env's steps/s is the mean of two windows of `seconds`, just before and just after the PPO run
+    (on a shared VM the machine's speed drifts by tens of percent from one minute to the next)."""
+    before = bench_env_nudging(seconds)["env_steps_per_s_nudging"]
+    results = bench_ppo(updates)  # the same workload through PPO, every free core
+    after = bench_env_nudging(seconds)["env_steps_per_s_nudging"]
+    env = 0.5 * (before + after)
+    return {"env_steps_per_s_nudging": env, **results, "ppo_sps_ratio": results["ppo_sps"] / env,
+            "env_steps_per_s_nudging_before_after": [before, after]}
+
+
 class _Messages(logging.Handler):
     """Collects the messages of the records that start with `prefix`."""
 
@@ -145,9 +158,7 @@ def run(quick: bool = False) -> dict:
     results = {"machine": f"{platform.processor() or platform.machine()}, {platform.system()}, "
                           f"Python {platform.python_version()}"}
     results.update(bench_env(1.0 if quick else 3.0))
-    results.update(bench_env_nudging(1.0 if quick else 3.0))
-    results.update(bench_ppo(3 if quick else 5))  # the same workload through PPO, every free core
-    results["ppo_sps_ratio"] = results["ppo_sps"] / results["env_steps_per_s_nudging"]
+    results.update(bench_ppo_vs_env(1.0 if quick else 3.0, 3 if quick else 5))
     results.update(bench_lidar())
     results.update(bench_controllers())
     results.update(bench_planners(3 if quick else 5))  # lattice planner vs the learned policy, per planning step
