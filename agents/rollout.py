@@ -31,6 +31,12 @@ class Policy(Protocol):
         """(actions, log-probs) of (n, obs_dim) float32 observations with standard normal noise (n, act_dim)."""
 
 
+# what the trainer reads of the infos of a step that ended an episode (RolloutBuffer: laps are
+# bootstrapped; EpisodeTracker: the episode's stats); the rest (final observations, reward terms...)
+# is not kept: pickling it back from a worker cost ~15 ms per rollout
+ENDED_INFO_KEYS = ("lap_completed", "_lap_completed", "episode_stats", "_episode_stats")
+
+
 @dataclass
 class GroupRollout:
     """What one group of n envs did over a rollout of T steps: (T, n) arrays filled step by step
@@ -45,7 +51,7 @@ class GroupRollout:
     truncated: np.ndarray
     next_obs: np.ndarray  # (n, obs_dim) float32: the observations after the last step
     autoreset: np.ndarray  # (n,): the next step of that env is a reset step
-    ends: dict[int, dict] = field(default_factory=dict)  # step -> infos of the envs whose step ended
+    ends: dict[int, dict] = field(default_factory=dict)  # step -> the ENDED_INFO_KEYS of that step's infos
     steps: int = 0  # steps done (fewer than T if stopped)
     env_s: float = 0.0  # seconds in the envs' step
 
@@ -71,7 +77,7 @@ class GroupRollout:
         self.rewards[t], self.terminated[t], self.truncated[t] = reward, term, trunc
         self.autoreset = np.array(term, dtype=bool) | trunc
         if self.autoreset.any():
-            self.ends[t] = infos
+            self.ends[t] = {k: infos[k] for k in ENDED_INFO_KEYS if k in infos}
         self.next_obs = np.array(obs, dtype=np.float32)
         self.steps += 1
 

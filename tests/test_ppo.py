@@ -811,3 +811,18 @@ def test_actor_critic_adam_saves_and_loads_one_adams_state():
         assert torch.equal(st["exp_avg_sq"], b["state"][i]["exp_avg_sq"])
     single.load_state_dict(pair.state_dict())
     assert all(torch.equal(single.state_dict()["state"][i]["exp_avg"], a["state"][i]["exp_avg"]) for i in a["state"])
+
+
+def test_bench_reports_ppo_against_the_env_of_the_same_minute():
+    """`pwl.bench`'s PPO keys (a public contract): the ratio is ppo_sps over the mean of the env
+    windows measured just before and just after the PPO run, and the split adds up to the rollout."""
+    from pwl.app.bench import bench_ppo_vs_env
+
+    res = bench_ppo_vs_env(seconds=0.3, updates=1)
+    before, after = res["env_steps_per_s_nudging_before_after"]
+    assert before > 0 and after > 0
+    assert res["env_steps_per_s_nudging"] == pytest.approx(0.5 * (before + after))
+    assert res["ppo_sps_ratio"] == pytest.approx(res["ppo_sps"] / res["env_steps_per_s_nudging"])
+    assert set(res["ppo_update_split_s"]) == {"env_step", "inference_and_storage", "gae_and_update"}
+    assert all(v >= 0 for v in res["ppo_update_split_s"].values())
+    assert "BatchedVectorEnv" in res["ppo_vector_env"] or "SyncVectorEnv" in res["ppo_vector_env"]

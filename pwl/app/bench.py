@@ -80,7 +80,8 @@ def bench_env_nudging(seconds: float = 3.0) -> dict:
 
 def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
     """PPO training planning steps/s on the nudging workload (`nudge_4obs.yaml`'s PPO settings, fresh
-    actor): the median over `updates` updates of train.csv's `sps`, and where an update's time goes."""
+    actor, every update a full one: no critic warm-up, whose value-only updates are cheaper): the
+    median over `updates` updates of train.csv's `sps`, and where an update's time goes."""
     import tempfile
     from functools import partial
     from pathlib import Path
@@ -96,7 +97,7 @@ def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         exp = load_experiment(yaml_file, ["stages=[ppo]", f"output={tmp}", "train.ppo.progress_bar=false",
                                           "train.ppo.obs_norm_steps=0", f"train.ppo.vector={vector}",
-                                          "train.ppo.checkpoint_every=1000",
+                                          "train.ppo.checkpoint_every=1000", "train.ppo.critic_warmup=0",
                                           f"train.ppo.total_steps={updates * 2048 - 100}"])
         fns = [partial(build_worker_env, exp.env_config()) for _ in range(exp.stage_params("ppo")["num_envs"])]
         seen, logger = _Messages("ppo: "), logging.getLogger("pwl")  # the vector env `auto` picked
@@ -117,7 +118,7 @@ def bench_ppo(updates: int = 4, vector: str = "auto") -> dict:
             "ppo_load_avg_1m": os.getloadavg()[0]}
 
 
-def bench_ppo_vs_env(seconds: float = 3.0, updates: int = 5) -> dict:
+def bench_ppo_vs_env(seconds: float = 3.0, updates: int = 8) -> dict:
     """`bench_ppo` and the one-core nudging env it is compared with, measured in the same minute: the
     env's steps/s is the mean of two windows of `seconds`, just before and just after the PPO run
     (on a shared VM the machine's speed drifts by tens of percent from one minute to the next)."""
@@ -158,7 +159,7 @@ def run(quick: bool = False) -> dict:
     results = {"machine": f"{platform.processor() or platform.machine()}, {platform.system()}, "
                           f"Python {platform.python_version()}"}
     results.update(bench_env(1.0 if quick else 3.0))
-    results.update(bench_ppo_vs_env(1.0 if quick else 3.0, 3 if quick else 5))
+    results.update(bench_ppo_vs_env(1.0 if quick else 3.0, 3 if quick else 8))
     results.update(bench_lidar())
     results.update(bench_controllers())
     results.update(bench_planners(3 if quick else 5))  # lattice planner vs the learned policy, per planning step
