@@ -49,6 +49,7 @@ from agents.rollout import Batch, EpisodeTracker, RolloutBuffer, lockstep_rollou
 from agents.train_log import TrainLog, check_backends
 from agents.vector import BatchedVectorEnv, env_groups, make_vector_env
 from pwl.core.interfaces import StrictModel
+from pwl.core.memory import keep_freed_memory
 from pwl.core.results import atomic_write_bytes
 
 log = logging.getLogger("pwl")
@@ -486,6 +487,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
     out = Path(ctx.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(p.torch_threads)
+    keep_freed_memory()  # the update's tensors are reused from the heap, not faulted in afresh every step
     envs = make_vector_env(env_fns, p.vector, p.workers, p.groups)
     groups = envs.groups if isinstance(envs, BatchedVectorEnv) else env_groups(p.num_envs, p.groups)
     parallel = p.parallel_update if p.parallel_update is not None else isinstance(envs, BatchedVectorEnv)
