@@ -19,14 +19,17 @@ def layer_init(layer: nn.Linear, std: float = math.sqrt(2.0), bias: float = 0.0)
 
 
 class _TanhFunction(torch.autograd.Function):
-    """tanh as 2 sigmoid(2x) - 1 (within 2e-7 of torch.tanh), optionally in place; its backward is
-    tanh's own (1 - y^2) g."""
+    """tanh as 2 sigmoid(2x) - 1 in float32 (within 2e-7 of torch.tanh; torch's tanh in other
+    dtypes), optionally in place; its backward is tanh's own (1 - y^2) g."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, inplace: bool) -> torch.Tensor:
         if inplace:
             ctx.mark_dirty(x)
-        y = (x.mul_(2.0) if inplace else x * 2.0).sigmoid_().mul_(2.0).sub_(1.0)
+        if x.dtype == torch.float32:
+            y = (x.mul_(2.0) if inplace else x * 2.0).sigmoid_().mul_(2.0).sub_(1.0)
+        else:  # bfloat16 (the autocast update): 2 s - 1 would cancel to bfloat16's absolute grid near 0
+            y = x.tanh_() if inplace else torch.tanh(x)
         ctx.save_for_backward(y)
         return y
 

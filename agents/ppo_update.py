@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from concurrent import futures
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
@@ -150,23 +151,30 @@ def _epochs(agent: ActorCritic, optimizer: ActorCriticAdam, p: PPOParams, batch:
     def run(fn, *args):  # fn(*args) in the critic's thread if there is one; .result() gives its value
         return pool.submit(fn, *args) if pool is not None else _Done(fn(*args))
 
-    for _epoch in range(p.update_epochs):
+    for epoch in range(p.update_epochs):
         order = shuffler.permutation(n)
         for start in range(0, n - mb_size + 1, mb_size):
             mb = torch.as_tensor(order[start:start + mb_size])
             obs = batch.obs[mb]
             critic = run(_critic_gradients, agent, p, batch, mb, obs, bf16)
-            pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
-            demo = (demos[0][pick], demos[1][pick]) if use_demos else None
-            agent.actor.zero_grad(set_to_none=True)
-            pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, obs, not critic_only, demo,
-                                                                     bf16)
-            actor_norm = nn.utils.get_total_norm([q.grad for q in agent.actor.parameters() if q.grad is not None])
-            v_loss, critic_norm = critic.result()
-            total_norm = torch.linalg.vector_norm(torch.stack([actor_norm, critic_norm]))
-            critic = run(_clip_and_step, agent.critic, optimizer.critic, p.max_grad_norm, total_norm)
-            if not critic_only:  # in warm-up the actor has no gradients: its weights and moments stay
-                _clip_and_step(agent.actor, optimizer.actor, p.max_grad_norm, total_norm)
+            try:
+                pick = torch.as_tensor(shuffler.integers(len(demos[0]), size=p.bc_batch)) if use_demos else None
+                demo = (demos[0][pick], demos[1][pick]) if use_demos else None
+                agent.actor.zero_grad(set_to_none=True)
+                pg_loss, entropy, kl, clipfrac, bc_loss = _actor_loss(agent, p, batch, mb, obs, not critic_only,
+                                                                         demo, bf16)
+                actor_norm = nn.utils.get_total_norm([q.grad for q in agent.actor.parameters() if q.grad is not None])
+                v_loss, critic_norm = critic.result()
+                total_norm = torch.linalg.vector_norm(torch.stack([actor_norm, critic_norm]))
+                if not torch.isfinite(total_norm):  # a step would turn every weight and Adam moment into NaN
+                    raise FloatingPointError(f"ppo: the gradients are not finite (epoch {epoch}, minibatch at "
+                                             f"{start}): the losses diverged; try a lower train.ppo.learning_rate")
+                critic = run(_clip_and_step, agent.critic, optimizer.critic, p.max_grad_norm, total_norm)
+                if not critic_only:  # in warm-up the actor has no gradients: its weights and moments stay
+                    _clip_and_step(agent.actor, optimizer.actor, p.max_grad_norm, total_norm)
+            finally:  # the critic's thread is done with the networks before anything else touches them
+                if pool is not None:
+                    futures.wait([critic])
             critic.result()
             pg_losses.append(pg_loss)
             v_losses.append(v_loss)
@@ -186,7 +194,7 @@ def _critic_gradients(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.
     """The critic's half of a minibatch step, before the clip: (value loss, its gradients' norm)."""
     agent.critic.zero_grad(set_to_none=True)
     v_loss = _critic_loss(agent, p, batch, mb, obs, bf16)
-    return v_loss, nn.utils.get_total_norm([q.grad for q in agent.critic.parameters()])
+    return v_loss, nn.utils.get_total_norm([q.grad for q in agent.critic.parameters() if q.grad is not None])
 
 
 def _clip_and_step(net: nn.Module, optimizer: torch.optim.Optimizer, max_norm: float, total_norm: torch.Tensor,
@@ -233,3 +241,5 @@ class ActorCriticAdam:
         for opt, part in ((self.actor, ids[:k]), (self.critic, ids[k:])):
             opt.load_state_dict({"state": {i: state["state"][i] for i in part if i in state["state"]},
                                  "param_groups": [{**group, "params": part}]})
+            for g in opt.param_groups:  # an older checkpoint's unfused Adam continues fused (the same update)
+                g["fused"], g["foreach"] = True, None

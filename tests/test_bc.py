@@ -120,3 +120,5 @@ def test_mlp_tanh_is_torchs_tanh_with_its_gradient():
         (out * torch.arange(5.0)).sum().backward()
         grads.append((out.detach(), w.grad.clone()))
     assert all(torch.equal(a, b) for a, b in zip(*grads))
+    xb = torch.randn(512, 256, dtype=torch.bfloat16)  # bfloat16 (the autocast update): torch's own tanh
+    assert torch.equal(Tanh(inplace=True)(xb.clone()), torch.tanh(xb))

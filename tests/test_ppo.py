@@ -806,7 +806,9 @@ def test_actor_critic_adam_saves_and_loads_one_adams_state():
         for key in ("step", "exp_avg", "exp_avg_sq"):
             torch.testing.assert_close(a["state"][i][key], st[key], rtol=0, atol=0)
     fresh = ActorCriticAdam(agent, 1e-3)
-    fresh.load_state_dict(b)  # an older checkpoint's single Adam
+    unfused = {**b, "param_groups": [{**b["param_groups"][0], "fused": None}]}  # before session 6's fused Adam
+    fresh.load_state_dict(unfused)  # an older checkpoint's single Adam
+    assert all(g["fused"] for g in fresh.param_groups)  # continues with the fused kernel
     for i, st in fresh.state_dict()["state"].items():
         assert torch.equal(st["exp_avg_sq"], b["state"][i]["exp_avg_sq"])
     single.load_state_dict(pair.state_dict())
@@ -826,3 +828,22 @@ def test_bench_reports_ppo_against_the_env_of_the_same_minute():
     assert set(res["ppo_update_split_s"]) == {"env_step", "inference_and_storage", "gae_and_update"}
     assert all(v >= 0 for v in res["ppo_update_split_s"].values())
     assert "BatchedVectorEnv" in res["ppo_vector_env"] or "SyncVectorEnv" in res["ppo_vector_env"]
+
+
+@pytest.mark.parametrize("threads", [False, True])
+def test_non_finite_gradients_stop_the_update_before_any_step(threads):
+    """A diverged loss (here NaN advantages) raises FloatingPointError before the step: no weight and
+    no Adam moment becomes NaN (the critic's thread is waited for)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = ppo.PPOParams(update_epochs=1, num_minibatches=1)
+    torch.manual_seed(0)
+    agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
+    batch = _random_batch(64, 12, 4, agent)
+    batch.advantages[3] = float("nan")
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    opt = ActorCriticAdam(agent, 1e-3)
+    with pytest.raises(FloatingPointError, match="not finite"):
+        ppo.ppo_update(agent, opt, p, batch, np.random.default_rng(0), pool=ThreadPoolExecutor(1) if threads else None)
+    assert all(torch.equal(before[k], v) for k, v in agent.state_dict().items())
+    assert not opt.state_dict()["state"]

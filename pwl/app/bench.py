@@ -122,6 +122,9 @@ def bench_ppo_vs_env(seconds: float = 3.0, updates: int = 8) -> dict:
     """`bench_ppo` and the one-core nudging env it is compared with, measured in the same minute: the
     env's steps/s is the mean of two windows of `seconds`, just before and just after the PPO run
     (on a shared VM the machine's speed drifts by tens of percent from one minute to the next)."""
+    from pwl.core.memory import keep_freed_memory
+
+    keep_freed_memory()  # as PPO's trainer does: both env windows under the same malloc settings
     before = bench_env_nudging(seconds)["env_steps_per_s_nudging"]
     results = bench_ppo(updates)  # the same workload through PPO, every free core
     after = bench_env_nudging(seconds)["env_steps_per_s_nudging"]
