@@ -81,9 +81,7 @@ class CollectParams(StrictModel):
 
     @pydantic.model_validator(mode="after")
     def _streams_have_steps(self) -> "CollectParams":
-        if self.streams > self.steps:
-            raise ValueError(f"streams ({self.streams}) must not exceed steps ({self.steps})")
-        return self
+        return check_streams(self)
 
 
 def dataset_meta(exp, env) -> dict[str, Any]:
@@ -108,6 +106,13 @@ def collect(exp, env, params: CollectParams, seed: int, stream_envs=None) -> dic
         for n, s in zip(split_steps(params.steps, params.streams), seeds)])
     return {k: np.array(sum(int(p[k]) for p in parts)) if k == "episodes"
             else np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def check_streams(params):
+    """A stage's `streams` (collect, dagger) each get at least one of its `steps`; `params` back."""
+    if params.streams > params.steps:
+        raise ValueError(f"streams ({params.streams}) must not exceed steps ({params.steps})")
+    return params
 
 
 def check_stream_envs(stream_envs, streams: int, stage: str) -> None:

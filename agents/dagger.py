@@ -21,7 +21,7 @@ import numpy as np
 import pydantic
 import torch
 
-from agents.bc import BCParams, check_stream_envs, split_steps, train_bc
+from agents.bc import BCParams, check_stream_envs, check_streams, split_steps, train_bc
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -45,9 +45,7 @@ class DaggerParams(StrictModel):
 
     @pydantic.model_validator(mode="after")
     def _streams_have_steps(self) -> "DaggerParams":
-        if self.streams > self.steps:
-            raise ValueError(f"streams ({self.streams}) must not exceed steps ({self.steps})")
-        return self
+        return check_streams(self)
 
 
 def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generator, beta: float,

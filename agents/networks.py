@@ -40,8 +40,8 @@ class _TanhFunction(torch.autograd.Function):
 
 
 class Tanh(nn.Tanh):
-    """The MLPs' activation: nn.Tanh (no state, as in older checkpoints' module lists) computed
-    through torch's sigmoid, ~2x cheaper than torch's tanh on CPUs without AVX-512 (512 x 256 floats:
+    """The MLPs' activation: nn.Tanh (no state, as in older checkpoints' module lists) computed in
+    float32 through torch's sigmoid, ~2x cheaper than torch's tanh on CPUs without AVX-512 (512 x 256 floats:
     ~250 vs 480-610 us on an EPYC Zen 3); `inplace` overwrites its input (after a Linear, whose
     backward does not read its output), as nn.ReLU(inplace=True) does: one activation tensor less
     per layer. The hidden activations are about a quarter of a PPO update's time (docs/ppo.md)."""

@@ -6,9 +6,9 @@ import time
 from collections.abc import Callable, Sequence
 
 
-def per_call_us(fn: Callable, items: Sequence, rounds: int = 5) -> float:
-    """Median over `rounds` passes of the mean µs per call of fn(item) over `items` (5 warm-up calls first)."""
-    for item in items[:5]:
+def per_call_us(fn: Callable, items: Sequence, rounds: int = 5, warmup: int = 5) -> float:
+    """Median over `rounds` passes of the mean µs per call of fn(item) over `items` (`warmup` calls first)."""
+    for item in items[:warmup]:
         fn(item)
     passes = []
     for _ in range(rounds):
@@ -21,11 +21,4 @@ def per_call_us(fn: Callable, items: Sequence, rounds: int = 5) -> float:
 
 def time_us(fn: Callable[[], object], repeat: int, rounds: int = 5) -> float:
     """Median µs per call of fn() over `rounds` passes of `repeat` calls (one warm-up call first)."""
-    fn()
-    passes = []
-    for _ in range(rounds):
-        t = time.perf_counter()
-        for _ in range(repeat):
-            fn()
-        passes.append((time.perf_counter() - t) / repeat * 1e6)
-    return statistics.median(passes)
+    return per_call_us(lambda _: fn(), range(repeat), rounds, warmup=1)
