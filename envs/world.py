@@ -141,6 +141,7 @@ class World:
                 seg.filter = WORLD_FILTER
                 wall_shapes.append(seg)
         self.space.add(*wall_shapes)
+        self._use_spatial_hash()
         self.obstacle_shapes: list[pymunk.Poly] = []
         self.obstacles = np.zeros((0, 2))
         self._obstacle_xy: list[tuple[float, float]] = []
@@ -163,6 +164,15 @@ class World:
             self._cspace, self._ccar, self._touching = self.space._space, self.car_shape._shape, []
             self._touch_handle = _ffi.new_handle((self.space, self._touching))
         self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
+
+    def _use_spatial_hash(self, cell: float = 1.0) -> None:
+        """Chipmunk's spatial hash (1 m cells) for the queries instead of its default bounding-box tree:
+        the same hits, and a 108-beam scan 1.3-1.9x faster (the more wall segments, the more;
+        docs/design.md §7). The table has a bucket per cell of the walls' bounding box (1,000 to 200,000)."""
+        pts = [w for w in self.walls if len(w)]
+        span = np.ptp(np.concatenate(pts), axis=0) if pts else np.zeros(2)
+        cells = int((span[0] / cell + 1) * (span[1] / cell + 1))
+        self.space.use_spatial_hash(cell, min(max(cells, 1000), 200_000))
 
     # ---------------------------------------------------------------- obstacles
 

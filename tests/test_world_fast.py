@@ -158,3 +158,23 @@ def test_move_car_is_set_car_pose_then_car_touches():
         assert a._pose == b._pose and a.car_body.position == b.car_body.position
         touches += expected
     assert 50 < touches < 450
+
+
+def test_spatial_hash_gives_the_bounding_box_trees_hits():
+    w = World(_room_with_pillars(), lidar_beams=108)
+    w.set_obstacles(np.array([[1.0, -1.0], [-3.0, 2.0]]))
+    tree = pymunk.Space()  # chipmunk's default index, the same shapes
+    for shape in w.space.shapes:
+        if shape.body is w.space.static_body:
+            tree.add(pymunk.Segment(tree.static_body, shape.a, shape.b, 0.0) if isinstance(shape, pymunk.Segment)
+                     else pymunk.Poly(tree.static_body, shape.get_vertices()))
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        x, y, th = *rng.uniform(-4.5, 4.5, size=2), rng.uniform(-math.pi, math.pi)
+        r = w.lidar.max_range
+        ref = []
+        for a in w.lidar.angles:
+            hit = tree.segment_query_first((x, y), (x + r * math.cos(th + a), y + r * math.sin(th + a)), 0.0,
+                                           pymunk.ShapeFilter())
+            ref.append(r if hit is None else hit.alpha * r)
+        np.testing.assert_array_equal(w.lidar.scan(x, y, th), np.array(ref))
