@@ -7,7 +7,7 @@ import pymunk
 import pytest
 
 from envs.path_env import PathPlanningEnv
-from envs.world import LIDAR_FILTER, World
+from envs.world import CAR_FILTER, LIDAR_FILTER, World
 
 
 def _room_with_pillars():
@@ -168,13 +168,25 @@ def test_spatial_hash_gives_the_bounding_box_trees_hits():
         if shape.body is w.space.static_body:
             tree.add(pymunk.Segment(tree.static_body, shape.a, shape.b, 0.0) if isinstance(shape, pymunk.Segment)
                      else pymunk.Poly(tree.static_body, shape.get_vertices()))
+    car = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    car_shape = pymunk.Poly(car, w.car_shape.get_vertices())
+    car_shape.filter = CAR_FILTER  # the beams do not see it (LIDAR_FILTER)
+    tree.add(car, car_shape)
     rng = np.random.default_rng(5)
-    for _ in range(100):
-        x, y, th = *rng.uniform(-4.5, 4.5, size=2), rng.uniform(-math.pi, math.pi)
+    touches = 0
+    for k in range(100):  # every other pose near a box or a room corner (the car touches something)
+        centre = np.array([[1.0, -1.0], [-3.0, 2.0], [4.8, 4.8], [0.0, 2.5]])[k % 4] if k % 2 else np.zeros(2)
+        spread = 0.5 if k % 2 else 4.5
+        x, y, th = *(centre + rng.uniform(-spread, spread, size=2)), rng.uniform(-math.pi, math.pi)
+        car.position, car.angle = (x, y), th
+        expected = bool(tree.shape_query(car_shape))  # the car's outline against the same walls and boxes
+        assert w.move_car(x, y, th) == expected
+        touches += expected
         r = w.lidar.max_range
         ref = []
         for a in w.lidar.angles:
             hit = tree.segment_query_first((x, y), (x + r * math.cos(th + a), y + r * math.sin(th + a)), 0.0,
-                                           pymunk.ShapeFilter())
+                                           LIDAR_FILTER)
             ref.append(r if hit is None else hit.alpha * r)
         np.testing.assert_array_equal(w.lidar.scan(x, y, th), np.array(ref))
+    assert 20 < touches < 80
