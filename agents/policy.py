@@ -13,7 +13,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from agents.networks import Actor, NumpyMLP
+from agents.networks import Actor, Critic, NumpyMLP
 from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
 from pwl.core.results import atomic_write_bytes
@@ -81,20 +81,31 @@ def load_policy(path: str | Path, obs_spec: dict | None = None) -> tuple[Actor, 
         raise CheckpointError(f"{path}: not a pwl policy checkpoint (format {FORMAT})")
     if obs_spec is not None:
         check_obs_spec(blob.get("obs_spec"), obs_spec, str(path))
-    try:
-        arch = blob["arch"]
-        actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
-        actor.load_state_dict(blob["actor"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: damaged policy checkpoint ({e.__class__.__name__}: "
-                              f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
-    if obs_spec is not None and arch["obs_dim"] != obs_spec.get("obs_dim"):
-        raise CheckpointError(f"{path}: the actor takes {arch['obs_dim']} inputs, the env gives "
-                              f"{obs_spec.get('obs_dim')}")
-    if not all(torch.isfinite(v).all() for v in actor.state_dict().values()):
-        raise CheckpointError(f"{path}: the policy's weights contain NaN or inf")
+    actor = network_from_blob(blob, "actor", str(path), obs_spec=obs_spec)
     actor.eval()
     return actor, blob
+
+
+def network_from_blob(blob: dict, key: str, source: str, kind: str = "policy checkpoint",
+                      obs_spec: dict | None = None) -> Actor | Critic:
+    """The `Actor` (`key` "actor") or `Critic` ("critic") of a checkpoint dict with `blob["arch"]`;
+    a CheckpointError naming `source` if an entry is missing or does not fit ("damaged `kind`"), if
+    it takes another input size than `obs_spec`'s, or if a weight is NaN or inf (a network that would
+    act or train on NaN without a word)."""
+    try:
+        arch = blob["arch"]
+        net = (Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"]) if key == "actor"
+               else Critic(arch["obs_dim"], arch["hidden"], arch["layers"]))
+        net.load_state_dict(blob[key])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{source}: damaged {kind} ({e.__class__.__name__}: "
+                              f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    if obs_spec is not None and arch["obs_dim"] != obs_spec.get("obs_dim"):
+        raise CheckpointError(f"{source}: the {key} takes {arch['obs_dim']} inputs, the env gives "
+                              f"{obs_spec.get('obs_dim')}")
+    if not all(torch.isfinite(v).all() for v in net.state_dict().values()):
+        raise CheckpointError(f"{source}: the {key}'s weights contain NaN or inf")
+    return net
 
 
 class PolicyParams(StrictModel):

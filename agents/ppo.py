@@ -43,7 +43,7 @@ from torch import nn
 from tqdm import tqdm
 
 from agents.networks import Actor, Critic, NumpyMLP
-from agents.policy import CheckpointError, check_obs_spec, load_policy, save_policy
+from agents.policy import CheckpointError, check_obs_spec, load_policy, network_from_blob, save_policy
 from agents.ppo_update import ActorCriticAdam, mean_of_numbers, ppo_update, resolve_precision
 from agents.rollout import Batch, EpisodeTracker, RolloutBuffer, lockstep_rollout, run_group
 from agents.train_log import TrainLog, check_backends
@@ -187,13 +187,11 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
     return ActorCritic(actor, critic), blob
 
 
-def agent_from_checkpoint(blob: dict, obs_spec: dict) -> ActorCritic:
-    check_obs_spec(blob["obs_spec"], obs_spec, "PPO checkpoint")
-    arch = blob["arch"]
-    actor = Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
-    actor.load_state_dict(blob["actor"])
-    critic = Critic(arch["obs_dim"], arch["hidden"], arch["layers"])
-    critic.load_state_dict(blob["critic"])
+def agent_from_checkpoint(blob: dict, obs_spec: dict, source: str = "PPO checkpoint") -> ActorCritic:
+    """The actor and critic of a training checkpoint (`load_checkpoint`), checked against this env's
+    obs spec; CheckpointError if an entry is missing or damaged or a weight is not finite."""
+    check_obs_spec(blob.get("obs_spec"), obs_spec, source)
+    actor, critic = (network_from_blob(blob, key, source, "PPO checkpoint", obs_spec) for key in ("actor", "critic"))
     return ActorCritic(actor, critic)
 
 
@@ -363,7 +361,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
     ckpt = out / CHECKPOINT_NAME
     if p.resume and ckpt.is_file():
         blob = load_checkpoint(ckpt)
-        agent = agent_from_checkpoint(blob, obs_spec)
+        agent = agent_from_checkpoint(blob, obs_spec, str(ckpt))
         run = Run(agent, ActorCriticAdam(agent, p.learning_rate), sampler, shuffler,
                   obs_spec, blob["init"], update=blob["update"], global_step=blob["global_step"],
                   wall_offset=blob["wall_time_s"], rows=list(blob["rows"]))

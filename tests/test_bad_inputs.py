@@ -6,6 +6,7 @@ unusable output folder. Plus what a run leaves behind: lock, temp files, file mo
 """
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -444,7 +445,6 @@ def nested(flat: dict) -> dict:
 def test_any_config_is_refused_in_one_line_or_runs_finite(flat):
     import contextlib
     import io
-    import math
     import tempfile
 
     import pandas as pd
@@ -484,6 +484,36 @@ def test_a_damaged_ppo_checkpoint_is_refused_before_resuming(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "train.ppo.resume" in err and "Traceback" not in err
     assert sorted(p.name for p in out.iterdir()) == ["ppo_checkpoint.pt"]
+
+
+@pytest.mark.parametrize("damage, expect", [
+    ("nan critic", "the critic's weights contain NaN or inf"),
+    ("no critic", "damaged PPO checkpoint (KeyError"),
+    ("other spec", "lidar_range: trained 10.0, env 30.0"),
+])
+def test_a_ppo_checkpoint_that_would_train_wrong_is_refused_before_resuming(tmp_path, capsys, env_spec, damage,
+                                                                             expect):
+    from agents import ppo
+    from agents.networks import Critic
+    from agents.ppo_update import ActorCriticAdam
+
+    agent = ppo.ActorCritic(Actor(env_spec["obs_dim"], 10, hidden=8, layers=1), Critic(env_spec["obs_dim"], 8, 1))
+    spec = {**env_spec, "lidar_range": 10.0} if damage == "other spec" else env_spec
+    out = tmp_path / "out"
+    out.mkdir()
+    ppo.save_checkpoint(out / ppo.CHECKPOINT_NAME, agent, ActorCriticAdam(agent, 1e-3), {"obs_spec": spec})
+    blob = ppo.load_checkpoint(out / ppo.CHECKPOINT_NAME)
+    if damage == "nan critic":
+        blob["critic"]["net.0.weight"][0, 0] = math.nan
+    elif damage == "no critic":
+        del blob["critic"]
+    torch.save(blob, out / ppo.CHECKPOINT_NAME)
+    path = experiment(tmp_path, stages=["ppo"], agent={"name": "ppo"}, train={"ppo": {"resume": True}})
+    code = main([str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "train.ppo.resume" in err and expect in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in out.iterdir()) == [ppo.CHECKPOINT_NAME]
 
 
 @pytest.mark.parametrize("ppo, expect", [

@@ -135,11 +135,9 @@ def _check_ppo_resume(out_dir: Path, spec: dict) -> None:
     if not path.is_file():
         return
     try:
-        ppo.agent_from_checkpoint(ppo.load_checkpoint(path), spec)
+        ppo.agent_from_checkpoint(ppo.load_checkpoint(path), spec, str(path))
     except CheckpointError as e:
         raise CheckpointError(f"train.ppo.resume: {e}") from None
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"train.ppo.resume: {path}: damaged PPO checkpoint ({e.__class__.__name__})") from None
 
 
 def _load_policy(path: Path, spec: dict, key: str) -> None:
