@@ -387,6 +387,23 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("module, args", [
+    ("pwl.app.run", ["exp.yaml", "--bogus"]),
+    ("pwl.app.run", ["exp.yaml", "--workers", "0"]),
+    ("pwl.app.tracks", ["generate", "out", "--count", "abc"]),
+    ("pwl.app.report", ["folder", "--resamples", "x"]),
+    ("pwl.raceline.cli", []),
+    ("pwl.app.analysis", ["--no-such-flag"]),
+])
+def test_usage_errors_are_one_line(capsys, module, args):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(module).main(args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "--help" in err, err
+
+
 # ----------------------------------------------------------------------------- property-based test
 
 BAD = st.sampled_from([float("nan"), float("inf"), -float("inf"), True, False, "x", -1, 0, 1e12, None, [1]])

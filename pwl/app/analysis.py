@@ -12,7 +12,6 @@ runs within each group (rliable's stratified bootstrap, Agarwal et al. 2021; `sc
 """
 from __future__ import annotations
 
-import argparse
 import inspect
 import json
 import sys
@@ -24,6 +23,7 @@ import yaml
 from scipy import stats
 
 from pwl.app.errors import error_types, report
+from pwl.core.cli import Parser
 
 # Config values that tell runs apart, as `column: (section, key)`.
 CONFIG_COLUMNS = {
@@ -299,7 +299,7 @@ def curve_statistics(runs: list[Path], x: str, y: str, statistic: str = "iqm", c
     return pd.DataFrame({"x": wide.index, "value": STATISTICS[statistic](values, axis=0), "lo": lo, "hi": hi})
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.analysis",
+    parser = Parser(prog="python -m pwl.analysis",
                                      description="Per-run summary of result folders, and seed statistics.")
     parser.add_argument("runs", nargs="+", type=Path, help="results/<name> folders (or a sweep folder)")
     parser.add_argument("--csv", type=Path, help="also write the summary as CSV")

@@ -11,7 +11,6 @@ Single-threaded, like an env worker, except `ppo_sps`.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -28,6 +27,7 @@ from pwl.app.bench_controllers import bench_controllers
 from pwl.app.bench_planners import bench_planners
 from pwl.app.timing import time_us
 from pwl.app.video import bench_render
+from pwl.core.cli import Parser
 from pwl.raceline import bench_raceline
 
 
@@ -172,7 +172,7 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.bench", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quick", action="store_true", help="shorter timing windows")
     args = parser.parse_args(argv)

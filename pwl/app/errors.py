@@ -11,11 +11,10 @@ import sys
 import pydantic
 
 from pwl.app.config import ConfigError
+from pwl.core.cli import EXIT_USER_ERROR
 from pwl.core.registry import RegistryError
 from pwl.core.results import FolderLockedError
 from pwl.core.track import TrackError
-
-EXIT_USER_ERROR = 2
 
 
 def error_types(inputs: bool = True) -> tuple[type[BaseException], ...]:
@@ -50,4 +49,5 @@ def describe(e: BaseException) -> str:
 def report(e: BaseException) -> int:
     print(describe(e), file=sys.stderr)
     return EXIT_USER_ERROR
+
 

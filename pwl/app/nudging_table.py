@@ -10,7 +10,6 @@ missing checkpoints are skipped. Prints a markdown table and writes summary.csv.
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import sys
@@ -20,6 +19,7 @@ import pandas as pd
 
 from pwl.app.config import load_experiment
 from pwl.app.stages import RunContext, eval_stage
+from pwl.core.cli import Parser
 
 ROOT = Path(__file__).resolve().parents[2]
 BASE = ROOT / "assets" / "experiments" / "lattice_random.yaml"
@@ -69,7 +69,7 @@ def summarise(df: pd.DataFrame, free_lap: float) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.app.nudging_table", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.app.nudging_table", description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "nudging_table")
     parser.add_argument("--agents", nargs="*", default=list(AGENTS))

@@ -7,7 +7,6 @@ snapshots from steps/<episode>.npz (paper Fig. 5, 8 top: horizon path yellow, mo
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import pandas as pd  # noqa: E402
 from envs.world import box_corners  # noqa: E402
 from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.app.steps import load_steps, open_run  # noqa: E402
+from pwl.core.cli import Parser  # noqa: E402
 
 X_DEFAULTS = ("samples", "global_step")
 
@@ -122,7 +122,7 @@ def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.plot", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.plot", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("curves", help="learning curves from train.csv")
     c.add_argument("runs", nargs="+", type=Path)

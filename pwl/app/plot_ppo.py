@@ -10,12 +10,13 @@ rate and lap time) and draws episodic return and lap rate against planning steps
 """
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from pwl.core.cli import Parser
 
 
 def load_train(folder: str | Path) -> pd.DataFrame:
@@ -145,7 +146,7 @@ def snapshot(experiment: str | Path, policy: str | Path, out: str | Path, seed: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.plot_ppo", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.plot_ppo", description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", help="result folders with a PPO train.csv "
                                                    "(with --snapshot: EXPERIMENT.yaml POLICY.pt)")
     parser.add_argument("-o", "--out", default=None, help="figure file (PNG); omitted: summary only")

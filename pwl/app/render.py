@@ -8,7 +8,6 @@ Reads `steps/<episode>.npz` (written with `eval.save_steps: true`); nothing is r
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from pathlib import Path
@@ -19,6 +18,7 @@ from envs.render import VIEWS, Renderer
 from pwl.app.errors import error_types, report
 from pwl.app.steps import load_steps, open_run
 from pwl.app.video import EpisodeVideo, VideoWriter, draw_snapshots, write_gif
+from pwl.core.cli import Parser
 
 log = logging.getLogger("pwl")
 
@@ -88,7 +88,7 @@ def render_run(run_dir: Path, out_dir: Path | None = None, ppm: float | None = N
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.render", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.render", description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a results/<name> folder with steps/*.npz")
     parser.add_argument("-o", "--out", type=Path, default=None, help="output folder (default RUN/render)")
     parser.add_argument("--view", choices=VIEWS, default=None, help="default: the run's eval.view (auto)")

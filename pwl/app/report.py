@@ -8,7 +8,6 @@ referring to the run's mp4 by a path relative to the page. Default output: `<fir
 """
 from __future__ import annotations
 
-import argparse
 import base64
 import datetime
 import html
@@ -27,6 +26,7 @@ import pandas as pd  # noqa: E402
 
 import pwl  # noqa: E402
 from pwl.app.analysis import format_statistics, load, run_folders, seed_groups, seed_statistics, summary  # noqa: E402
+from pwl.core.cli import Parser  # noqa: E402
 
 CURVE_COLUMNS = ("eval_return", "eval_lap_rate", "episodic_return", "lap_rate")  # BC, then PPO train.csv
 FIGURE_METRICS = ("clean_lap_rate", "mean_cte_m", "lap_time_s", "return")
@@ -133,7 +133,7 @@ def build(paths: list[Path], out: Path, n_resamples: int = 9999) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.report", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.report", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="a sweep folder results/<sweep>, or run folders")
     parser.add_argument("-o", "--out", type=Path, default=None, help="default: <first folder>/report.html")
     parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")

@@ -19,6 +19,7 @@ from pwl.app.config import ConfigError, Experiment, load_experiments
 from pwl.app.errors import error_types, report
 from pwl.app.stages import RunContext, resuming
 from pwl.core import registry
+from pwl.core.cli import Parser
 from pwl.core.interfaces import VehicleParams
 from pwl.core.results import RunLock, clean_temp_files, write_yaml
 
@@ -94,7 +95,7 @@ def _positive(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.run", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.run", description=__doc__.splitlines()[0])
     parser.add_argument("experiment", type=Path, help="experiment YAML file")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set eval.episodes=3 (repeatable)")

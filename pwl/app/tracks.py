@@ -17,7 +17,6 @@ same whatever N is (its generator is seeded by (S, i)).
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pydantic
 
+from pwl.core.cli import Parser
 from pwl.core.interfaces import StrictModel
 from pwl.core.track import TrackError, load_track_folder, write_raceline_csv
 
@@ -379,7 +379,7 @@ def check_folders(folders: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pwl.tracks", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m pwl.tracks", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser("generate", help="seeded random closed tracks (map, centerline, raceline)")
     gen.add_argument("out", type=Path, help="folder to write one sub-folder per track into")

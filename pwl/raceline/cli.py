@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pwl.core.cli import Parser
 from pwl.core.interfaces import VehicleParams
 from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv
 from pwl.raceline.cache import check_walls
@@ -94,7 +95,7 @@ def _centerline(args) -> tuple[np.ndarray, str, str, OccupancyMap | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m pwl.raceline",
         description="Minimum-curvature raceline with speed profile from a centerline CSV "
                     "(x_m, y_m, w_tr_right_m, w_tr_left_m) and/or a ROS map.")
