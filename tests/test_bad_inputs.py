@@ -387,6 +387,12 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("override", ["output=~no-such-user-pwl/x", "track.map=~no-such-user-pwl/m.yaml",
+                                      "track.pool=[~no-such-user-pwl/a]", "obstacles.file=~no-such-user-pwl/o.yaml"])
+def test_a_home_of_no_user_is_a_config_error(tmp_path, capsys, override):
+    assert_refused(capsys, experiment(tmp_path), override, expect="cannot expand '~'")
+
+
 @pytest.mark.parametrize("module, args", [
     ("pwl.app.run", ["exp.yaml", "--bogus"]),
     ("pwl.app.run", ["exp.yaml", "--workers", "0"]),

@@ -178,6 +178,14 @@ def apply_override(data: dict, assignment: str) -> None:
     node[parts[-1]] = value
 
 
+def _expand(v: str) -> Path:
+    """`v` with a leading ~ or ~user expanded (ConfigError, not RuntimeError, for an unknown user)."""
+    try:
+        return Path(v).expanduser()
+    except RuntimeError:
+        raise ConfigError(f"{v}: cannot expand '~' (no such user or no home directory)") from None
+
+
 def _resolve_track(track: Any, base: Path) -> Any:
     """A track section's paths against `base`: map/raceline/centerline and pool entries (globs too)."""
     if isinstance(track, (str, list)):
@@ -187,10 +195,10 @@ def _resolve_track(track: Any, base: Path) -> Any:
     for key in ("map", "raceline", "centerline"):
         v = track.get(key)
         if isinstance(v, str) and v != "optimize":
-            p = Path(v).expanduser()
+            p = _expand(v)
             track[key] = str(p if p.is_absolute() else (base / p).resolve())
     if isinstance(track.get("pool"), list):
-        track["pool"] = [str(Path(v).expanduser() if Path(v).expanduser().is_absolute() else base / v)
+        track["pool"] = [str(_expand(v) if _expand(v).is_absolute() else base / v)
                          if isinstance(v, str) else v for v in track["pool"]]
     return track
 
@@ -209,7 +217,7 @@ def _resolve_paths(data: dict, base: Path) -> None:
         else:
             v = node.get(keys[-1]) if isinstance(node, dict) else None
             if isinstance(v, str) and v != "optimize":
-                p = Path(v).expanduser()
+                p = _expand(v)
                 node[keys[-1]] = str(p if p.is_absolute() else (base / p).resolve())
 
 
