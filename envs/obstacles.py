@@ -44,6 +44,30 @@ def load_layouts(path: str | Path) -> tuple[dict[str, np.ndarray], tuple[float, 
     return layouts, size
 
 
+def check_layouts(layouts: dict[str, np.ndarray], size: tuple[float, float], checker, path: str | Path,
+                  track: str = "the track") -> None:
+    """Refuse (TrackError) a box off the track's map or wholly inside its walls: centres given in
+    pixels, or a layout made for another map, would otherwise run clean laps past boxes nobody can
+    meet. `checker` is the track's FootprintChecker (None: a track without a map, nothing to check)."""
+    if checker is None:
+        return
+    # the signed distance is sqrt(2)-Lipschitz (pwl/core/trackcheck.py): below -sqrt(2) x the box's
+    # half diagonal at its centre, no point of the box is in free space
+    buried_below = -np.sqrt(2.0) * 0.5 * float(np.hypot(*size))
+    x0, y0, x1, y1 = checker.occ.extent
+    for name, centres in layouts.items():
+        if not len(centres):
+            continue
+        d = checker.field(centres)
+        for bad, what in ((~np.isfinite(d), f"is off {track}'s map (it spans x {x0:.1f}..{x1:.1f}, "
+                                            f"y {y0:.1f}..{y1:.1f} m)"),
+                          (d < buried_below, f"lies wholly inside a wall of {track}")):
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise TrackError(f"{path}: layouts.{name}: box {k} at ({centres[k, 0]:.2f}, {centres[k, 1]:.2f}) "
+                                 f"{what}; box centres are metres in the map's frame, on the track")
+
+
 def _box_size(path: Path, size) -> tuple[float, float]:
     """`size: s` or `size: [w, h]`: finite, > 0 and at most 10 m."""
     sides = [size] if not isinstance(size, list) else size

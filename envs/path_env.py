@@ -16,7 +16,7 @@ import numpy as np
 
 from envs.config import PathEnvConfig
 from envs.observations import Observation
-from envs.obstacles import load_layouts, random_layout, start_is_clear
+from envs.obstacles import check_layouts, load_layouts, random_layout, start_is_clear
 from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
 from pwl.core.trackcheck import FootprintChecker, check_track
 from envs.vehicle import BicycleModel
@@ -134,6 +134,8 @@ class PathPlanningEnv(gym.Env):
                 raise TrackError("obstacles.layout needs obstacles.file when the track has no map")
             file = Path(self.cfg.track.map).parent / "obstacles.yaml"
         layouts, size = load_layouts(file)
+        for track, checker in zip(self.tracks, self._checkers):  # on every map the layout is used on
+            check_layouts(layouts, size, checker, file, track.name)
         if oc.layout not in layouts:
             raise TrackError(f"obstacles.layout {oc.layout!r} is not in {file}; "
                              f"allowed: none, random, {', '.join(layouts)}")

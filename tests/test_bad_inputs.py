@@ -137,6 +137,8 @@ def test_unknown_set_key_is_an_error(tmp_path, capsys):
     ("layouts:\n  a:\n    - [1.0, .nan]\n", "layouts.a"),
     ("layouts:\n  a:\n    - [true, 2.0]\n", "layouts.a"),
     ("layouts:\n  a: [[1, 2]]\nsizes: 3\n", "unknown key"),
+    ("layouts:\n  a: [[3.83, 6.33], [316, 340]]\n", "layouts.a: box 1 at (316.00, 340.00) is off skir's map"),  # pixels
+    ("layouts:\n  a: [[-11.9, -10.6]]\n", "lies wholly inside a wall of skir"),  # the map's corner, outside the track
 ])
 def test_bad_obstacle_files_name_the_file(tmp_path, capsys, text, expect):
     obstacles = tmp_path / "obstacles.yaml"
