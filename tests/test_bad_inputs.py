@@ -389,6 +389,10 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_no_stages_is_refused(tmp_path, capsys):
+    assert_refused(capsys, experiment(tmp_path, stages=[]), expect="stages: empty, nothing to run")
+
+
 @pytest.mark.parametrize("override", ["output=~no-such-user-pwl/x", "track.map=~no-such-user-pwl/m.yaml",
                                       "track.pool=[~no-such-user-pwl/a]", "obstacles.file=~no-such-user-pwl/o.yaml"])
 def test_a_home_of_no_user_is_a_config_error(tmp_path, capsys, override):

@@ -122,6 +122,8 @@ class Experiment(StrictModel):
 
     @pydantic.model_validator(mode="after")
     def _stages(self):
+        if not self.stages:
+            raise ValueError(f"stages: empty, nothing to run; list some of {', '.join(registry.names('stage'))}")
         for stage in self.stages:
             registry.get("stage", stage)
         for stage, params in self.train.items():
