@@ -18,3 +18,17 @@ def skir():
     return SKIR
 
 
+@pytest.fixture
+def fresh_log_handler():
+    """The commands bind the `pwl` log handler to the sys.stdout of their first call, and pytest swaps
+    sys.stdout per test: each test gets a handler of its own (modules that run commands use this
+    with `pytestmark = pytest.mark.usefixtures("fresh_log_handler")`)."""
+    import logging
+
+    logger = logging.getLogger("pwl")
+    saved = logger.handlers[:]
+    logger.handlers.clear()
+    yield
+    logger.handlers[:] = saved
+
+

@@ -28,16 +28,7 @@ SKIR = ROOT / "assets" / "tracks" / "skir"
 QUICK = {"eval": {"episodes": 1, "video": False, "progress_bar": False}, "env": {"time_limit_s": 0.5}}
 
 
-@pytest.fixture(autouse=True)
-def fresh_log_handler():
-    """pwl.run binds its log handler to the sys.stdout of the first call; pytest swaps it per test."""
-    import logging
-
-    logger = logging.getLogger("pwl")
-    saved = logger.handlers[:]
-    logger.handlers.clear()
-    yield
-    logger.handlers[:] = saved
+pytestmark = pytest.mark.usefixtures("fresh_log_handler")
 
 
 def experiment(tmp_path: Path, **sections) -> Path:

@@ -133,6 +133,9 @@ def test_rerender_in_follow_view_matches_live_and_gif(tmp_path):
 
     with Image.open(tmp_path / "gif" / "episode_000.gif") as gif:
         assert gif.n_frames == 10  # 2 s at 5 fps
+    assert render_main([str(out), "--gif", "--fps", "0", "--ppm", "10", "-o", str(tmp_path / "gif0")]) == 0
+    with Image.open(tmp_path / "gif0" / "episode_000.gif") as gif:
+        assert gif.n_frames == 20  # --fps 0: one frame per planning step (2 s at 10 Hz)
     assert render_main([str(out), "--fps", "-3"]) == 2
     assert render_main([str(tmp_path / "nothing")]) == 2
 

@@ -1,6 +1,5 @@
 """Parallel sweeps (pwl/app/sweep.py): executors give byte-identical results, failures are isolated."""
 import importlib.util
-import logging
 import os
 import sys
 from pathlib import Path
@@ -15,12 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SKIR = ROOT / "assets" / "tracks" / "skir"
 
 
-@pytest.fixture(autouse=True)
-def fresh_log_handler():
-    """pwl.run installs its stdout handler once; let each test's captured stdout get its own."""
-    logging.getLogger("pwl").handlers.clear()
-    yield
-    logging.getLogger("pwl").handlers.clear()
+pytestmark = pytest.mark.usefixtures("fresh_log_handler")
 
 
 def sweep_file(tmp_path, out: str, controllers=("pure_pursuit", "stanley"), **eval_):

@@ -76,14 +76,17 @@ def test_x_convention_file_detected_and_same_geometry(skir, tmp_path):
     np.testing.assert_allclose(a, b)
 
 
-def test_unknown_psi_convention_warns(skir, tmp_path):
+def test_unknown_psi_convention_is_reported(skir, tmp_path):
+    """A psi column of neither convention: the geometry's heading is used, and meta says so (the
+    warning is a `pwl` log line: tests/test_bad_tracks.py)."""
     raw = read_raceline_csv(skir / "skir_raceline.csv")
     raw[:, 3] = np.random.default_rng(0).uniform(-np.pi, np.pi, len(raw))
     path = tmp_path / "junk_psi.csv"
     np.savetxt(path, raw, delimiter="; ", fmt="%.7f")
-    with pytest.warns(UserWarning, match="neither"):
-        wp, meta = load_waypoints(path)
+    wp, meta = load_waypoints(path)
+    good, _ = load_waypoints(skir / "skir_raceline.csv")
     assert meta["psi_convention"] == "unknown"
+    np.testing.assert_allclose(wp[:, 3], good[:, 3], atol=1e-6)  # heading from x/y, not from psi
 
 
 def test_reversed_file_drives_the_other_way(skir, tmp_path):

@@ -12,18 +12,21 @@ runs within each group (rliable's stratified bootstrap, Agarwal et al. 2021; `sc
 """
 from __future__ import annotations
 
+import csv
 import inspect
+import io
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 from scipy import stats
 
 from pwl.app.errors import error_types, report
+from pwl.app.steps import read_run_config
 from pwl.core.cli import Parser
+from pwl.core.outputs import check_output_file, write_outputs
 
 # Config values that tell runs apart, as `column: (section, key)`.
 CONFIG_COLUMNS = {
@@ -48,16 +51,84 @@ def _get(cfg: dict, keys: tuple[str, ...]):
     return node
 
 
+# ---- reading result files: a damaged file is one ValueError naming it -----------------------------------
+
+BOOL_COLUMNS = ("lap_completed", "collided")
+NUMBER_COLUMNS = ("mean_cte_m", "max_cte_m", "lap_time_s", "mean_abs_offset_m")
+EPISODE_COLUMNS = ("track", "controller", "agent", "obstacles", *BOOL_COLUMNS, *NUMBER_COLUMNS)  # what summary reads
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """A CSV file the project wrote, refused (ValueError naming it) when it is not UTF-8, empty, or
+    has a row of the wrong length: a row cut short (a truncated file, or a stray line) would otherwise
+    be read as a row of NaNs and counted."""
+    path = Path(path)
+    data = path.read_bytes()  # OSError (missing, a folder, unreadable): reported as is
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: damaged (not UTF-8 text: byte {e.start})") from None
+    if not text.strip():
+        raise ValueError(f"{path}: damaged (empty file)")
+    rows = list(csv.reader(io.StringIO(text)))
+    width = len(rows[0])
+    for line, row in enumerate(rows[1:], start=2):
+        if row and len(row) != width:
+            cut = ": the file is cut short" if line == len(rows) and not text.endswith("\n") else ""
+            raise ValueError(f"{path}: damaged (line {line} has {len(row)} of {width} fields{cut})")
+    if len(rows) > 1 and not text.endswith(("\n", "\r")):
+        raise ValueError(f"{path}: damaged (the last row is cut short: no line end)")
+    try:
+        return pd.read_csv(io.StringIO(text))
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as e:
+        raise ValueError(f"{path}: damaged ({' '.join(str(e).split())[:200]})") from None
+
+
+def read_episodes(run: str | Path) -> pd.DataFrame:
+    """A run's episodes.csv (`read_table`), with the columns the summary reads and of the right kind;
+    a header without rows is an error too (no episodes to summarise)."""
+    path = Path(run) / "episodes.csv"
+    df = read_table(path)
+    missing = [c for c in EPISODE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: damaged (no column {missing[0]!r}; columns: {', '.join(map(str, df.columns))})")
+    if df.empty:
+        raise ValueError(f"{path}: no episodes (only a header)")
+    for col in BOOL_COLUMNS:
+        if df[col].dtype != bool:
+            raise ValueError(f"{path}: damaged (a row has a non-boolean {col})")
+    for col in (*NUMBER_COLUMNS, *(c for c in ("return",) if c in df.columns)):
+        if not pd.api.types.is_numeric_dtype(df[col]) or pd.api.types.is_bool_dtype(df[col]):
+            raise ValueError(f"{path}: damaged (a row has a non-numeric {col})")
+    return df
+
+
+def read_train(run: str | Path) -> pd.DataFrame:
+    """A run's train.csv (`read_table`); only a header is fine (a training killed before its first log)."""
+    return read_table(Path(run) / "train.csv")
+
+
+def _config(run: Path) -> dict:
+    """The run's config.yaml (`read_run_config`), or {} if it has none."""
+    return read_run_config(run) if (run / "config.yaml").is_file() else {}
+
+
+def numbers(df: pd.DataFrame, col: str, path: Path) -> np.ndarray:
+    """A column as floats (empty cells NaN); a cell that is not a number is a ValueError naming the file."""
+    values = pd.to_numeric(df[col], errors="coerce")
+    if (values.isna() & df[col].notna()).any() or pd.api.types.is_bool_dtype(df[col]):
+        raise ValueError(f"{path}: damaged (a row has a non-numeric {col})")
+    return values.to_numpy(float)
+
+
 def load(*paths: str | Path) -> pd.DataFrame:
     """The episodes of every given result folder (those with an episodes.csv), with config columns."""
     frames = []
     for p in run_folders(*paths):
-        csv = p / "episodes.csv"
-        if not csv.is_file():
+        if not (p / "episodes.csv").is_file():
             continue
-        df = pd.read_csv(csv)
-        cfg_path = p / "config.yaml"
-        cfg = yaml.safe_load(cfg_path.read_text()) if cfg_path.is_file() else {}
+        df = read_episodes(p)
+        cfg = _config(p)
         for col, keys in CONFIG_COLUMNS.items():
             df[col] = _get(cfg, keys)
         df["run"] = df["run"].fillna(p.name) if "run" in df else p.name
@@ -136,6 +207,8 @@ def bootstrap_ci(values, statistic="iqm", confidence: float = 0.95, n_resamples:
                  axis: int = 0) -> tuple:
     """Percentile bootstrap CI of `statistic` ("mean", "iqm" or a function of (x, axis)) over `axis`
     (the runs of one group); NaN for fewer than 2 runs. Seeded: the same input gives the same interval."""
+    if n_resamples < 1:
+        raise ValueError(f"bootstrap resamples must be at least 1, got {n_resamples}")
     fn = STATISTICS[statistic] if isinstance(statistic, str) else statistic
     x = np.asarray(values, dtype=float)
     if x.shape[axis] < 2:
@@ -147,10 +220,9 @@ def bootstrap_ci(values, statistic="iqm", confidence: float = 0.95, n_resamples:
 
 
 def _config_key(run: Path) -> str:
-    cfg_path = run / "config.yaml"
-    if not cfg_path.is_file():
+    if not (run / "config.yaml").is_file():
         return f"path:{run}"
-    cfg = yaml.safe_load(cfg_path.read_text()) or {}
+    cfg = read_run_config(run)
     return json.dumps(_without_nulls({k: v for k, v in cfg.items() if k not in IGNORED_KEYS}), sort_keys=True,
                       default=str)
 
@@ -215,8 +287,7 @@ def seed_groups(*paths: str | Path) -> dict[str, list[Path]]:
 
 
 def _run_name(run: Path) -> str:
-    cfg = yaml.safe_load((run / "config.yaml").read_text()) or {}
-    return str(cfg.get("name") or run.name)
+    return str(_config(run).get("name") or run.name)
 
 
 def run_metrics(df: pd.DataFrame) -> pd.DataFrame:
@@ -230,7 +301,7 @@ def run_metrics(df: pd.DataFrame) -> pd.DataFrame:
 def training_metrics(*paths: str | Path, rate: float = 0.9) -> pd.DataFrame:
     """Per run with a PPO train.csv (index `path`): the first step whose rolling training lap rate
     (last 50 episodes) reaches `rate` (NaN if never), whether it did (1/0), and the final rolling rate."""
-    from pwl.app.plot_ppo import load_train, rolling_lap_rate, steps_to_lap_rate
+    from pwl.app.plot_ppo import NotAPPOLog, load_train, rolling_lap_rate, steps_to_lap_rate
 
     rows = {}
     for run in run_folders(*paths):
@@ -238,7 +309,7 @@ def training_metrics(*paths: str | Path, rate: float = 0.9) -> pd.DataFrame:
             continue
         try:
             df = load_train(run)
-        except ValueError:  # not a PPO log (e.g. a BC-only run's train.csv)
+        except NotAPPOLog:  # e.g. a BC-only run's train.csv (a damaged one is an error)
             continue
         steps, roll = steps_to_lap_rate(df, rate), rolling_lap_rate(df).dropna()
         pct = int(round(rate * 100))
@@ -287,16 +358,26 @@ def curve_statistics(runs: list[Path], x: str, y: str, statistic: str = "iqm", c
     their x values within the range they share."""
     series = []
     for run in runs:
-        df = pd.read_csv(Path(run) / "train.csv")
+        df = read_train(run)
         if y not in df.columns or x not in df.columns:
-            raise KeyError(f"{run}/train.csv: no column {y if y not in df.columns else x!r}")
-        d = df[[x, y]].dropna().drop_duplicates(x, keep="last")
+            raise ValueError(f"{run}/train.csv: no column {y if y not in df.columns else x!r}")
+        path = Path(run) / "train.csv"
+        d = pd.DataFrame({x: numbers(df, x, path), y: numbers(df, y, path)}).dropna().drop_duplicates(x, keep="last")
         series.append(pd.Series(d[y].to_numpy(float), index=d[x].to_numpy(float)))
     wide = pd.concat(series, axis=1).sort_index()
     wide = wide.interpolate(method="index", limit_area="inside").dropna()
     values = wide.to_numpy().T  # (runs, x)
     lo, hi = bootstrap_ci(values, statistic, confidence, n_resamples, seed, axis=0)
     return pd.DataFrame({"x": wide.index, "value": STATISTICS[statistic](values, axis=0), "lo": lo, "hi": hi})
+
+MAX_RESAMPLES = 1_000_000  # the bootstrap holds resamples x runs values per metric
+
+
+def check_resamples(n: int) -> None:
+    """`--resamples`: scipy's bootstrap needs at least one; a cap keeps its memory bounded."""
+    if not 1 <= n <= MAX_RESAMPLES:
+        raise ValueError(f"--resamples must be between 1 and {MAX_RESAMPLES:,}, got {n}")
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m pwl.analysis",
@@ -309,9 +390,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
+    outputs = {"--csv": args.csv, "--markdown": args.markdown, "--stats-csv": args.stats_csv,
+               "--stats-markdown": args.stats_markdown}
     try:
+        check_resamples(args.resamples)
+        for option, path in outputs.items():
+            if path is not None:
+                check_output_file(path, option)
         table = summary(load(*args.runs))
         st = seed_statistics(*args.runs, n_resamples=args.resamples)
+        texts = {"--csv": lambda: table.to_csv(index=False), "--markdown": lambda: to_markdown(table),
+                 "--stats-csv": lambda: st.to_csv(index=False),
+                 "--stats-markdown": lambda: to_markdown(format_statistics(st))}
+        write_outputs({path: texts[option]() for option, path in outputs.items() if path is not None})
     except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
         if args.debug:
             raise
@@ -321,14 +412,6 @@ def main(argv: list[str] | None = None) -> int:
         if (st["runs"] > 1).any():
             print("\nseed statistics: per group of runs differing only by seed, 95 % bootstrap CIs over runs")
             print(format_statistics(st).to_string(index=False))
-    if args.csv:
-        table.to_csv(args.csv, index=False)
-    if args.markdown:
-        args.markdown.write_text(to_markdown(table))
-    if args.stats_csv:
-        st.to_csv(args.stats_csv, index=False)
-    if args.stats_markdown:
-        args.stats_markdown.write_text(to_markdown(format_statistics(st)))
     return 0
 
 

@@ -7,6 +7,7 @@ snapshots from steps/<episode>.npz (paper Fig. 5, 8 top: horizon path yellow, mo
 """
 from __future__ import annotations
 
+import io
 import sys
 from pathlib import Path
 
@@ -18,9 +19,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from envs.world import box_corners  # noqa: E402
+from pwl.app.analysis import numbers, read_train  # noqa: E402
 from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.app.steps import load_steps, open_run  # noqa: E402
 from pwl.core.cli import Parser  # noqa: E402
+from pwl.core.outputs import check_output_file, write_outputs  # noqa: E402
 
 X_DEFAULTS = ("samples", "global_step")
 
@@ -38,12 +41,12 @@ def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list
         csv = Path(run) / "train.csv"
         if not csv.is_file():
             raise FileNotFoundError(f"{run} has no train.csv")
-        df = pd.read_csv(csv)
+        df = read_train(run)
         xcol = x or next((c for c in X_DEFAULTS if c in df.columns), df.columns[0])
         for ax, col in zip(axes[0], ys):
             if col not in df.columns:
-                raise KeyError(f"{csv}: no column {col!r}; columns: {', '.join(df.columns)}")
-            d = df[[xcol, col]].dropna()
+                raise ValueError(f"{csv}: no column {col!r}; columns: {', '.join(df.columns)}")
+            d = pd.DataFrame({xcol: numbers(df, xcol, csv), col: numbers(df, col, csv)}).dropna()
             ax.plot(d[xcol], d[col], marker="o", ms=3, label=Path(run).name)
             ax.set_xlabel(xcol)
             ax.set_ylabel(col)
@@ -52,9 +55,21 @@ def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list
         ax.legend()
     fig.suptitle(title or "training curves")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
+    return _save(fig, out)
+
+
+def check_figure_path(out: Path) -> None:
+    """`-o` must name an image file of a format matplotlib writes (README: `-o fig6.png`), in a folder
+    this process may create or write."""
+    check_output_file(out, "-o", image=True, create_parents=True)
+
+
+def _save(fig, out: Path) -> Path:
+    """The figure written atomically in the format of `out`'s suffix (never a partial file)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format=out.suffix.lstrip(".").lower(), dpi=130)
     plt.close(fig)
+    write_outputs({out: buf.getvalue()})
     return out
 
 
@@ -65,7 +80,7 @@ def _ci_curves(axes, runs: list[Path], x: str | None, ys: list[str], statistic: 
         missing = [r for r in members if not (r / "train.csv").is_file()]
         if missing:
             raise FileNotFoundError(f"{missing[0]} has no train.csv")
-        columns = pd.read_csv(members[0] / "train.csv", nrows=0).columns
+        columns = read_train(members[0]).columns
         xcol = x or next((c for c in X_DEFAULTS if c in columns), columns[0])
         for ax, col in zip(axes, ys):
             c = curve_statistics(members, xcol, col, statistic)
@@ -97,8 +112,10 @@ def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode
         ax.plot(track.waypoints[:, 0], track.waypoints[:, 1], ".", color="0.7", ms=3, label="waypoints")
         for c in obstacles:
             ax.add_patch(plt.Rectangle(c - half, *(2 * half), color="firebrick"))
-        ax.plot(*f["horizon_path"].T, "-o", color="gold", ms=4, label="horizon path")
-        ax.plot(*f["modified_path"].T, "-^", color="red", ms=4, label="modified path")
+        if "horizon_path" in f:
+            ax.plot(*f["horizon_path"].T, "-o", color="gold", ms=4, label="horizon path")
+        if "modified_path" in f:
+            ax.plot(*f["modified_path"].T, "-^", color="red", ms=4, label="modified path")
         if "lookahead_point" in f:
             ax.plot(*f["lookahead_point"], "^", color="cyan", ms=10, mec="k", label="lookahead point")
         if "front_axle_target" in f:
@@ -115,10 +132,7 @@ def plot_snapshots(run: Path, out: Path, steps: list[int] | None = None, episode
         ax.set_title(f"{run.name}: t = {float(f['t']):.1f} s")
     axes[0][0].legend(loc="lower left", fontsize=7)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,10 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     try:
+        out = args.out if args.cmd == "curves" else args.out or args.run / "snapshots.png"
+        check_figure_path(out)
         if args.cmd == "curves":
             path = plot_curves(args.runs, args.out, args.x, args.y, args.title, args.ci)
         else:
-            path = plot_snapshots(args.run, args.out or args.run / "snapshots.png", args.steps, args.episode)
+            path = plot_snapshots(args.run, out, args.steps, args.episode)
     except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
         if args.debug:
             raise

@@ -19,10 +19,17 @@ import pandas as pd
 from pwl.core.cli import Parser
 
 
+class NotAPPOLog(ValueError):
+    """A readable train.csv of another stage (BC): skipped where PPO logs are looked for."""
+
+
 def load_train(folder: str | Path) -> pd.DataFrame:
-    df = pd.read_csv(Path(folder) / "train.csv")
+    """The PPO log of a run; a damaged train.csv is a ValueError naming it (`analysis.read_train`)."""
+    from pwl.app.analysis import read_train
+
+    df = read_train(folder)
     if "update" not in df.columns:
-        raise ValueError(f"{folder}/train.csv is not a PPO log (no 'update' column)")
+        raise NotAPPOLog(f"{folder}/train.csv is not a PPO log (no 'update' column)")
     return df
 
 
@@ -59,7 +66,9 @@ def summary(folder: str | Path, rate: float = 0.9) -> dict:
            f"steps_to_{int(rate * 100)}pct_laps": steps_to_lap_rate(df, rate)}
     ep = folder / "episodes.csv"
     if ep.is_file():
-        e = pd.read_csv(ep)
+        from pwl.app.analysis import read_episodes
+
+        e = read_episodes(folder)
         row.update({"eval_episodes": len(e), "eval_lap_rate": float(e["lap_completed"].mean()),
                     "eval_collision_rate": float(e["collided"].mean()),
                     "eval_lap_time_s": float(e.loc[e["lap_completed"], "lap_time_s"].mean())})
@@ -159,7 +168,12 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--snapshot needs EXPERIMENT.yaml POLICY.pt -o OUT.png")
         print(f"snapshot -> {snapshot(args.folders[0], args.folders[1], args.out, args.seed)}")
         return 0
-    table = pd.DataFrame([summary(f) for f in args.folders])
+    from pwl.app.errors import error_types, report
+
+    try:
+        table = pd.DataFrame([summary(f) for f in args.folders])
+    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
+        return report(e)
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     if args.out:

@@ -25,8 +25,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 import pwl  # noqa: E402
-from pwl.app.analysis import format_statistics, load, run_folders, seed_groups, seed_statistics, summary  # noqa: E402
+from pwl.app.analysis import (check_resamples, format_statistics, load, read_train, run_folders,  # noqa: E402
+                              seed_groups, seed_statistics, summary)
+from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.core.cli import Parser  # noqa: E402
+from pwl.core.outputs import check_output_file, write_outputs  # noqa: E402
 
 CURVE_COLUMNS = ("eval_return", "eval_lap_rate", "episodic_return", "lap_rate")  # BC, then PPO train.csv
 FIGURE_METRICS = ("clean_lap_rate", "mean_cte_m", "lap_time_s", "return")
@@ -83,7 +86,7 @@ def curves_figure(runs: list[Path]) -> str | None:
     trained = [r for r in runs if (r / "train.csv").is_file()]
     if not trained:
         return None
-    common = set.intersection(*(set(pd.read_csv(r / "train.csv", nrows=0).columns) for r in trained))
+    common = set.intersection(*(set(read_train(r).columns) for r in trained))
     ys = [c for c in CURVE_COLUMNS if c in common][:2]
     if not ys:
         return None
@@ -137,15 +140,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="a sweep folder results/<sweep>, or run folders")
     parser.add_argument("-o", "--out", type=Path, default=None, help="default: <first folder>/report.html")
     parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     out = args.out or args.runs[0] / "report.html"
     try:
+        check_resamples(args.resamples)
+        check_output_file(out, "-o", create_parents=True)
         page = build(args.runs, out, args.resamples)
-    except (FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page)
+        write_outputs({out: page})
+    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)
+        if args.debug:
+            raise
+        return report(e)
     print(out)
     return 0
 

@@ -16,17 +16,20 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pwl.core.results import atomic_write_bytes
+from pwl.core.results import atomic_write_bytes, read_yaml
 
 FORMAT = "pwl-steps-1"
 RAGGED = "__len"
 EXTRA = ("obstacles", "obstacle_size", "meta")
+POSE = ("t", "x", "y", "theta")  # what every frame needs to be drawn
 
 
 class StepRecorder:
@@ -121,13 +124,55 @@ class StepRecords:
 
 
 def load_steps(path: str | Path) -> StepRecords:
-    """Read a `steps/<episode>.npz` written by `StepRecorder.save`."""
-    with np.load(Path(path), allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
-    meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
-    size = arrays.get("obstacle_size", np.array([0.35, 0.35]))
-    return StepRecords(unpack(arrays), arrays.get("obstacles", np.zeros((0, 2))).reshape(-1, 2),
-                       (float(size[0]), float(size[1])), meta)
+    """Read a `steps/<episode>.npz` written by `StepRecorder.save`; a damaged file (truncated, not an
+    npz, arrays missing or of inconsistent lengths, bad `meta`) is a ValueError naming it, so the
+    commands report it in one line."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (FileNotFoundError, PermissionError, IsADirectoryError):
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error, KeyError) as e:
+        what = "0 bytes" if path.is_file() and path.stat().st_size == 0 else "not a readable .npz"
+        raise ValueError(f"{path}: damaged ({what}: {e.__class__.__name__})") from None
+    if not isinstance(arrays, dict):  # np.load of a plain .npy gives an array
+        raise ValueError(f"{path}: damaged (a single array, not a steps .npz)")
+    try:
+        meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    except ValueError:
+        raise ValueError(f"{path}: damaged (its meta entry is not JSON)") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: damaged (its meta entry is not a JSON object)")
+    _check_arrays(path, arrays)
+    size = np.asarray(arrays.get("obstacle_size", np.array([0.35, 0.35])), dtype=float).reshape(-1)
+    obstacles = np.asarray(arrays.get("obstacles", np.zeros((0, 2))), dtype=float)
+    if size.shape != (2,) or obstacles.size % 2:
+        raise ValueError(f"{path}: damaged (obstacles or obstacle_size of the wrong shape)")
+    return StepRecords(unpack(arrays), obstacles.reshape(-1, 2), (float(size[0]), float(size[1])), meta)
+
+
+def _check_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """The pose keys present and finite, every array one entry per planning step (ragged keys: their
+    lengths add up): otherwise frames would silently lack keys or be cut short."""
+    for key in POSE:
+        if key not in arrays:
+            raise ValueError(f"{path}: damaged (no {key!r} array)")
+    n = len(arrays["t"])
+    for key, arr in arrays.items():
+        if key in EXTRA or key.endswith(RAGGED):
+            continue
+        if key + RAGGED in arrays:
+            lengths = arrays[key + RAGGED]
+            ok = arr.ndim >= 1 and lengths.ndim == 1 and len(lengths) == n and lengths.min(initial=0) >= 0 \
+                and int(lengths.sum()) == len(arr)
+        else:
+            ok = arr.ndim >= 1 and len(arr) == n
+        if not ok:
+            raise ValueError(f"{path}: damaged ({key!r} does not have one entry per planning step)")
+    for key in POSE:
+        if not np.issubdtype(arrays[key].dtype, np.number) or not np.isfinite(arrays[key]).all():
+            raise ValueError(f"{path}: damaged (non-finite or non-numeric {key!r})")
 
 
 @dataclass
@@ -167,21 +212,36 @@ class RunSetup:
         return self.tracks[folder.name]
 
 
+def read_run_config(run_dir: str | Path) -> dict[str, Any]:
+    """A results folder's config.yaml as a dict; invalid YAML, an empty file or anything but a mapping
+    at the top is a ValueError naming the file (FileNotFoundError if there is none)."""
+    cfg_path = Path(run_dir) / "config.yaml"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
+    cfg = read_yaml(cfg_path)
+    if cfg is None:
+        raise ValueError(f"{cfg_path}: empty (not a pwl run config)")
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{cfg_path}: a {type(cfg).__name__} at the top, not a mapping (not a pwl run config)")
+    return cfg
+
+
 def open_run(run_dir: str | Path) -> RunSetup:
     """Track(s), lidar and vehicle of a results folder (from its config.yaml), for offline drawing."""
     import math
 
-    import yaml
-
     from envs.world import World
     from pwl.core.interfaces import VehicleParams
 
-    cfg_path = Path(run_dir) / "config.yaml"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
-    cfg = yaml.safe_load(cfg_path.read_text())
-    env = cfg["env"]
-    vehicle = VehicleParams(**(env.get("vehicle") or {}))
-    world = World([], vehicle, lidar_beams=env["lidar_beams"], lidar_fov=math.radians(env["lidar_fov_deg"]),
-                  lidar_range=env["lidar_range"], lidar_offset=env["lidar_offset"])
+    cfg = read_run_config(run_dir)
+    try:
+        env = cfg["env"]
+        vehicle = VehicleParams(**(env.get("vehicle") or {}))
+        world = World([], vehicle, lidar_beams=env["lidar_beams"], lidar_fov=math.radians(env["lidar_fov_deg"]),
+                      lidar_range=env["lidar_range"], lidar_offset=env["lidar_offset"])
+        if not isinstance(cfg["track"], dict):
+            raise TypeError("track is not a mapping")
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        what = f"no {e} entry" if isinstance(e, KeyError) else str(e)
+        raise ValueError(f"{Path(run_dir) / 'config.yaml'}: not a usable pwl run config ({what})") from None
     return RunSetup(cfg, world, vehicle)

@@ -23,6 +23,8 @@ import logging
 import os
 import shutil
 import sys
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +36,14 @@ from pwl.core.track import TrackError, load_track_folder, write_raceline_csv
 
 log = logging.getLogger("pwl")
 GENERATOR_VERSION = "tracks-1"
+# Sane ranges (checked before any work): a lap of 20-1000 m (the F1-like circuits are 250-550 m; a
+# 1000 m loop's map is already up to ~70 M pixels at 0.05 m), up to 10 m wide, 30 polygon corners
+# (more and the corner-spacing redraw loop practically never ends), 1 cm - 1 m pixels, and at most
+# MAX_MAP_PIXELS per map image (rasterising costs ~60 bytes per pixel).
+LENGTH_RANGE = (20.0, 1000.0)  # m
+MAX_WIDTH = 10.0  # m
+MAX_CORNERS = 30
+MAX_MAP_PIXELS = 40_000_000
 
 
 class GenerateParams(StrictModel):
@@ -45,7 +55,7 @@ class GenerateParams(StrictModel):
     width: tuple[float, float] = (2.0, 2.4)      # m, total track width drawn uniformly
     min_radius: float = pydantic.Field(3.0, gt=0)  # m, tightest centerline corner
     corners: tuple[int, int] = (5, 10)  # corners of the polygon-style loops, drawn uniformly (many: F1-like)
-    resolution: float = pydantic.Field(0.05, gt=0)  # m per map pixel
+    resolution: float = pydantic.Field(0.05, ge=0.01, le=1.0)  # m per map pixel
 
     @pydantic.field_validator("length", "width", "corners", mode="before")
     @classmethod
@@ -63,10 +73,17 @@ class GenerateParams(StrictModel):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be a range lo,hi with 0 < lo <= hi, got {lo},{hi}")
+        if not LENGTH_RANGE[0] <= self.length[0] <= self.length[1] <= LENGTH_RANGE[1]:
+            raise ValueError(f"length {self.length[0]:g},{self.length[1]:g} m: a lap must be within "
+                             f"{LENGTH_RANGE[0]:g}..{LENGTH_RANGE[1]:g} m")
         if self.corners[0] < 3:
             raise ValueError(f"corners {self.corners[0]}: a loop needs at least 3")
+        if self.corners[1] > MAX_CORNERS:
+            raise ValueError(f"corners {self.corners[1]}: at most {MAX_CORNERS}")
         if self.width[0] < 1.0:
             raise ValueError(f"width {self.width[0]} m leaves no room for a 0.31 m car and a margin")
+        if self.width[1] > MAX_WIDTH:
+            raise ValueError(f"width {self.width[1]:g} m: at most {MAX_WIDTH:g} m")
         if self.length[0] < 8 * np.pi * self.min_radius / 4:
             raise ValueError(f"length {self.length[0]} m is too short for corners of radius {self.min_radius} m")
         return self
@@ -185,6 +202,9 @@ def occupancy_image(centerline: np.ndarray, resolution: float, pad: float = 1.0)
     lo = np.floor((dense[:, :2].min(axis=0) - dense[:, 2:].max() - pad) / resolution) * resolution
     hi = dense[:, :2].max(axis=0) + dense[:, 2:].max() + pad
     cols, rows = np.ceil((hi - lo) / resolution).astype(int)
+    if rows * cols > MAX_MAP_PIXELS:
+        raise TrackError(f"the map would be {cols} x {rows} pixels (at most {MAX_MAP_PIXELS:,}); "
+                         "a shorter length or a coarser resolution")
     cc, rr = np.meshgrid(np.arange(cols), np.arange(rows))
     centres = lo + (np.column_stack([cc.ravel(), rr.ravel()]) + 0.5) * resolution
     dist, j = cKDTree(dense[:, :2]).query(centres, distance_upper_bound=dense[:, 2:].max() * 1.5 + resolution)
@@ -271,28 +291,73 @@ def generate_one(out: Path, seed: int, index: int, p: GenerateParams, tries: int
     raise TrackError(f"track {name}: no valid draw in {tries} tries (last: {last})")
 
 
-def generate(out: str | Path, p: GenerateParams) -> list[Path]:
+def generate(out: str | Path, p: GenerateParams, shown_as: Path | None = None) -> list[Path]:
+    """Tracks 0..count-1 of `p` into `out` (written in place: see `generate_folder`), each logged as
+    in `shown_as` (where they will be moved to) or `out`."""
     out = Path(out)
     folders = []
     for i in range(p.count):
         folders.append(generate_one(out, p.seed, i, p))
-        log.info(f"tracks: {folders[-1]}")
+        log.info(f"tracks: {Path(shown_as or out) / folders[-1].name}")
+    return folders
+
+
+@contextmanager
+def staging(folder: Path):
+    """A new temporary folder inside `folder` (made, with its missing parents, if need be), removed
+    when the block ends; when it fails, also the folders this made (those still empty): a failed
+    command leaves nothing behind. Its name starts with a dot (`*` globs of pools skip it)."""
+    made, up = [], Path(folder)
+    while not up.exists():
+        made.append(up)
+        up = up.parent
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tracks.", suffix=".tmp", dir=folder))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        for d in made:  # deepest first
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def generate_folder(out: str | Path, p: GenerateParams, plot: Path | None = None) -> list[Path]:
+    """`generate` for the command line: every track (and the `plot`) is made in a temporary folder in
+    `out` and moved into place only when all of them are done, so a failure writes nothing."""
+    out = Path(out)
+    with staging(out) as tmp:
+        made = generate(tmp, p, shown_as=out)
+        if plot is not None:
+            plot_tracks(made[:12], tmp / f"plot{plot.suffix}")
+            shutil.move(tmp / f"plot{plot.suffix}", plot)
+        folders = []
+        for folder in made:
+            folders.append(out / folder.name)
+            if folders[-1].exists():
+                shutil.rmtree(folders[-1])
+            os.replace(folder, folders[-1])
     return folders
 
 
 def generated_pool(params: dict | GenerateParams, cache_dir: str | Path) -> list[Path]:
     """The folders of a `generate:` pool, generated once into a cache keyed by the parameters (absolute
-    paths: a results folder's config.yaml, which lists them, runs again from anywhere)."""
+    paths: a results folder's config.yaml, which lists them, runs again from anywhere). Generated in a
+    temporary folder: a failure leaves nothing in the cache (nor the cache folders it made)."""
     p = params if isinstance(params, GenerateParams) else GenerateParams(**params)
     key = hashlib.sha256((json.dumps(p.model_dump(mode="json"), sort_keys=True) + GENERATOR_VERSION).encode())
     root = Path(cache_dir).resolve() / f"gen{p.seed}_{p.count}_{key.hexdigest()[:12]}"
     if not (root / "done").is_file():
-        tmp = root.with_name(f".{root.name}.{os.getpid()}.tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        generate(tmp, p)
-        (tmp / "done").write_text("ok\n")
-        shutil.rmtree(root, ignore_errors=True)
-        os.replace(tmp, root)
+        with staging(root.parent) as tmp:
+            pool = tmp / root.name
+            generate(pool, p)
+            (pool / "done").write_text("ok\n")
+            shutil.rmtree(root, ignore_errors=True)
+            os.replace(pool, root)
     return sorted(f for f in root.iterdir() if f.is_dir())
 
 
@@ -363,19 +428,23 @@ def plot_tracks(folders: list[Path], path: str | Path, columns: int = 4) -> None
 
 
 def check_folders(folders: list[str]) -> int:
+    """The track checks of each folder: the good ones on stdout, the bad ones in one line on stderr."""
     from envs.path_env import PathPlanningEnv
 
-    code = 0
+    bad = []
     for folder in folders:
         try:
             env = PathPlanningEnv({"track": {"pool": [folder]}, "env": {"observation": ["horizon_path"]}})
             prof = env._checkers[0].along(env.track.waypoints) if env._checkers[0] is not None else None
             clear = f"footprint clearance >= {prof.clearance.min():.3f} m" if prof is not None else "no map"
             print(f"{folder}: ok ({env.track.length:.1f} m, {clear})")
-        except (TrackError, ValueError) as e:
-            print(f"{folder}: {str(e).splitlines()[0]}")
-            code = 2
-    return code
+        except (TrackError, ValueError, OSError) as e:
+            bad.append(f"{folder}: {' '.join(str(e).split())}")
+    if bad:
+        print(f"pwl.tracks: error: {len(bad)} of {len(folders)} track folders failed: {'; '.join(bad)}",
+              file=sys.stderr)
+        return 2
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -390,29 +459,32 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--min-radius", type=float, default=3.0, help="tightest corner radius, m")
     gen.add_argument("--corners", default="5,10", help="corner count range lo,hi of the polygon-style loops "
                      "(default 5,10; e.g. 15,30 with --length 250,550 for F1-like circuits)")
-    gen.add_argument("--plot", type=Path, help="PNG with a grid of the generated tracks")
+    gen.add_argument("--plot", type=Path, help="image (PNG) with a grid of the generated tracks")
     chk = sub.add_parser("check", help="run the load-time track checks on track folders")
     chk.add_argument("folders", nargs="+")
     args = parser.parse_args(argv)
     from pwl.app.run import setup_logging
+    from pwl.core.outputs import check_output_file
 
     setup_logging()
     if args.command == "check":
         return check_folders(args.folders)
-    try:
+    try:  # the options and the plot's file name first: a bad one is refused before any work
         p = GenerateParams(count=args.count, seed=args.seed, length=args.length, width=args.width,
                            min_radius=args.min_radius, corners=args.corners)
-        folders = generate(args.out, p)
+        if args.out.exists() and not args.out.is_dir():
+            raise ValueError(f"{args.out} exists and is not a folder")
+        plot = check_output_file(args.plot, "--plot", image=True,  # into OUT, which this makes
+                                 create_parents=args.plot.parent.resolve() == args.out.resolve()) if args.plot else None
+        generate_folder(args.out, p, plot)
     except pydantic.ValidationError as e:
         err = e.errors()[0]
         where = ".".join(str(k) for k in err["loc"]) or "options"
         print(f"pwl.tracks: error: {where}: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
         return 2
     except (TrackError, ValueError, OSError) as e:
-        print(f"pwl.tracks: error: {str(e).splitlines()[0]}", file=sys.stderr)
+        print(f"pwl.tracks: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    if args.plot:
-        plot_tracks(folders[:12], args.plot)
     return 0
 
 

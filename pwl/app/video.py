@@ -44,6 +44,8 @@ class VideoWriter:
         w, h = size
         if w % 2 or h % 2:
             raise ValueError(f"video frame size must be even for yuv420p, got {w}x{h}")
+        if not (math.isfinite(fps) and fps > 0):  # else PyAV fails and OpenCV's fallback names the codec
+            raise ValueError(f"video frame rate must be finite and > 0, got {fps}")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path, self.size, self.frames = path, (w, h), 0
@@ -121,6 +123,8 @@ class EpisodeVideo:
 
     def __init__(self, renderer: Renderer, writer: VideoWriter | None, obstacle_corners: np.ndarray,
                  vehicle: VehicleParams, dt: float, fps: float | None):
+        if fps is not None and not (math.isfinite(fps) and fps > 0):  # an infinite fps never reaches a step's end
+            raise ValueError(f"video frame rate must be finite and > 0, got {fps}")
         self.renderer, self.writer, self.corners, self.vehicle = renderer, writer, obstacle_corners, vehicle
         self.dt, self.fps = dt, fps
         self.trail: list[tuple[float, float]] = []

@@ -8,7 +8,7 @@ direction is the order of the rows. Headings are always derived from the x/y geo
 """
 from __future__ import annotations
 
-import warnings
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,8 +18,18 @@ import numpy as np
 from pwl.core.geometry import loop_heading_curvature, wrap_angle
 from pwl.core.results import read_yaml
 
+log = logging.getLogger("pwl")
+
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
+# What a closed reference line must be (`check_loop`): the car is 0.58 m long and looks 2-4 m ahead
+# (speed x predict_time), so a loop under 5 m (~9 car lengths) is a fragment or a unit mistake;
+# consecutive segments turning by more than 150 degrees double back on themselves (no car drives
+# that; real racelines turn by a few degrees per point); a closing gap (last point to first) above
+# 2.5x the median point spacing, and 1.5x the longest other segment, is an open fragment, not a loop.
+MIN_LOOP_LENGTH = 5.0  # m
+MAX_TURN_DEG = 150.0
+MAX_CLOSING_GAP = 2.5  # x the median point spacing
 
 
 class TrackError(ValueError):
@@ -98,7 +108,7 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
         image_path = yaml_path.parent / image_path
     if not image_path.is_file():
         raise TrackError(f"{yaml_path}: image: cannot read map image {image_path} (file not found)")
-    img = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
+    img = _read_image(image_path)
     if img is None or img.size == 0:
         raise TrackError(f"{yaml_path}: image: cannot read map image {image_path} (not an image)")
     if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
@@ -109,6 +119,16 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     occ_prob = img / 255.0 if negate else (255.0 - img) / 255.0
     occupied = occ_prob > thresh.get("occupied_thresh", 0.65)
     return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
+
+
+def _read_image(path: Path) -> np.ndarray | None:
+    """cv2.imread without OpenCV's own log lines (a damaged file is our one-line error, not theirs)."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
 
 
 def is_real(v) -> bool:
@@ -285,6 +305,84 @@ def _drop_closing_duplicate(rows: np.ndarray, xy_cols: slice) -> np.ndarray:
     return rows[:n]
 
 
+def _distinct_rows(path: Path, rows: np.ndarray, xy_cols: slice) -> np.ndarray:
+    """Rows without exact consecutive repeats of a point (dropped, as `pwl.raceline` does) and
+    without the closing duplicate; fewer than 4 distinct points is an error."""
+    xy = rows[:, xy_cols]
+    rows = rows[np.concatenate([[True], np.any(np.diff(xy, axis=0) != 0, axis=1)])]
+    if len(rows) >= 4:
+        rows = _drop_closing_duplicate(rows, xy_cols)
+    if len(rows) < 4:
+        raise TrackError(f"{path}: need at least 4 distinct waypoints for a closed loop, got "
+                         f"{len(np.unique(xy, axis=0))}")
+    return rows
+
+
+def _at(p: np.ndarray) -> str:
+    """A point for a message: "(x, y)" in cm, or 3 digits when absurdly large."""
+    return "({:.2f}, {:.2f})".format(*p) if np.max(np.abs(p)) < 1e6 else "({:.3g}, {:.3g})".format(*p)
+
+
+def check_loop(xy: np.ndarray, where: str, crossing: bool = False) -> None:
+    """Refuse (TrackError, one line) a closed polyline (n, 2), without repeated points, that is no
+    reference line: shorter than MIN_LOOP_LENGTH, an open fragment (closing gap much larger than the
+    point spacing), doubling back (consecutive segments turning by > MAX_TURN_DEG) or, with
+    `crossing`, crossing itself."""
+    seg = np.roll(xy, -1, axis=0) - xy
+    lengths = np.hypot(*seg.T)
+    total = float(lengths.sum())
+    if total < MIN_LOOP_LENGTH:
+        raise TrackError(f"{where}: the closed line is only {total:.3g} m long; a track must be at least "
+                         f"{MIN_LOOP_LENGTH:g} m (a fragment of a line, or the wrong units?)")
+    inner, gap = lengths[:-1], float(lengths[-1])
+    spacing = float(np.median(inner))
+    if gap > MAX_CLOSING_GAP * spacing and gap > 1.5 * inner.max():
+        raise TrackError(f"{where}: not a closed loop: the last point {_at(xy[-1])} is "
+                         f"{gap:.3g} m from the first, {gap / spacing:.0f}x the point spacing of "
+                         f"{spacing:.3g} m (an open fragment of a line?)")
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    turn = np.degrees(np.abs(wrap_angle(np.roll(heading, -1) - heading)))  # turn[i] at point i + 1
+    if turn.max() > MAX_TURN_DEG:
+        i = int(np.argmax(turn > MAX_TURN_DEG))
+        k = (i + 1) % len(xy)
+        raise TrackError(f"{where}: the line doubles back at point {k} {_at(xy[k])}: "
+                         f"consecutive segments turn by {turn[i]:.0f} degrees (at most {MAX_TURN_DEG:g})")
+    if crossing:
+        hit = first_self_crossing(xy)
+        if hit is not None:
+            raise TrackError(f"{where}: the line crosses itself at {_at(hit)}; "
+                             "a track must be a simple loop")
+
+
+def first_self_crossing(xy: np.ndarray) -> np.ndarray | None:
+    """A point where the closed polyline (n, 2) crosses itself (None: a simple loop).
+
+    Two crossing segments have midpoints at most the longest segment apart, so only such pairs
+    (a k-d tree) are tested; neighbours (sharing a vertex) are not."""
+    from scipy.spatial import cKDTree
+
+    n = len(xy)
+    d = np.roll(xy, -1, axis=0) - xy
+    pairs = cKDTree(xy + 0.5 * d).query_pairs(float(np.hypot(*d.T).max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return None
+    i, j = pairs.min(axis=1), pairs.max(axis=1)
+    far = (j - i > 1) & ~((i == 0) & (j == n - 1))
+    i, j = i[far], j[far]
+
+    def cross(a, b):
+        return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+
+    den, r = cross(d[i], d[j]), xy[j] - xy[i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, t = cross(r, d[j]) / den, cross(r, d[i]) / den
+    hit = (den != 0) & (s >= 0) & (s < 1) & (t >= 0) & (t < 1)
+    if not hit.any():
+        return None
+    k = int(np.argmax(hit))
+    return xy[i[k]] + s[k] * d[i[k]]
+
+
 def detect_psi_convention(psi: np.ndarray, theta: np.ndarray, tol: float = 0.3) -> str:
     """Which convention a psi column follows against the geometric heading theta.
 
@@ -302,19 +400,21 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
 
     The format is told by the header names, else by the column count. Heading always
     comes from the x/y geometry; `meta["psi_convention"]` reports what the file's psi followed
-    (a warning is issued when it follows neither). Centerlines get `v = speed` (default 2 m/s),
+    (a warning on the `pwl` logger when it follows neither). Exact consecutive repeats of a point
+    are dropped; a line that is no closed loop is refused (`check_loop`). Centerlines get `v = speed` (default 2 m/s),
     heading and curvature from a smoothing periodic spline, and `meta["widths"]` (n, 2) right/left.
     """
     path = Path(path)
     meta: dict = {"path": str(path)}
     if waypoint_format(path) == "raceline":
-        raw = _drop_closing_duplicate(read_raceline_csv(path), slice(1, 3))
+        raw = _distinct_rows(path, read_raceline_csv(path), slice(1, 3))
         xy = raw[:, 1:3]
+        check_loop(xy, str(path))
         theta, kappa_geo = loop_heading_curvature(xy)
         conv = "none" if np.isnan(raw[:, 3]).any() else detect_psi_convention(raw[:, 3], theta)
-        if conv == "unknown":
-            warnings.warn(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
-                          "using the heading of the x/y geometry", stacklevel=2)
+        if conv == "unknown":  # a log line (pwl's logger), not Python's two-line warning
+            log.warning(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
+                        "using the heading of the x/y geometry")
         meta.update(format="raceline", psi_convention=conv)
         kappa = raw[:, 4]
         if np.isnan(kappa).any():
@@ -328,13 +428,12 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
             v = np.where(np.isnan(raw[:, 5]), 2.0, raw[:, 5])
         wp = np.column_stack([xy, v, theta, kappa])
     else:
-        raw = _drop_closing_duplicate(read_centerline_csv(path), slice(0, 2))
+        raw = _distinct_rows(path, read_centerline_csv(path), slice(0, 2))
+        check_loop(raw[:, :2], str(path))
         xy, theta, kappa = _smooth_loop(raw[:, :2])
         meta.update(format="centerline", psi_convention="none", widths=raw[:, 2:4].copy())
         v = np.full(len(xy), 2.0 if speed is None else float(speed))
         wp = np.column_stack([xy, v, theta, kappa])
-    if np.min(np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)) <= 0:
-        raise TrackError(f"{path}: consecutive duplicate waypoints")
     return wp, meta
 
 

@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from pwl.core.cli import Parser
 from pwl.core.interfaces import VehicleParams
+from pwl.core.outputs import check_output_file, write_outputs
 from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv
 from pwl.raceline.cache import check_walls
+from pwl.raceline.corridor import validate_centerline
 from pwl.raceline.from_map import (centerline_from_map, direction_of_file, infer_direction, loop_direction,
                                    reverse_centerline)
 from pwl.raceline.optimizer import RacelineResult, optimize_raceline, write_raceline
@@ -81,7 +84,7 @@ def _centerline(args) -> tuple[np.ndarray, str, str, OccupancyMap | None]:
         else:
             direction, why = infer_direction(args.map, args.direction_from)
         return centerline_from_map(occ, direction=direction), Path(args.map).name, why, occ
-    centerline = read_centerline_csv(args.centerline)
+    centerline = validate_centerline(read_centerline_csv(args.centerline), Path(args.centerline).name)
     own = loop_direction(centerline)
     wanted, why = own, f"the row order of {Path(args.centerline).name}"
     if args.direction != "auto":
@@ -119,19 +122,23 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         print(f"pwl.raceline: error: {problem}", file=sys.stderr)
         return 2
-    try:
-        centerline, source, why, occ = _centerline(args)
-        result = optimize_raceline(
-            centerline, occ, width_car=args.width_car, length_car=args.length_car,
+    try:  # options and output paths first: a bad one is refused before any work
+        opts = RacelineOptions(
+            width_car=args.width_car, length_car=args.length_car,
             rear_overhang=max(0.0, 0.5 * (args.length_car - VehicleParams().wheelbase)),
             margin=args.margin, spacing=args.spacing, v_max=args.v_max, a_lat_max=args.a_lat_max,
             a_long_max=args.a_long_max, a_brake_max=args.a_brake_max,
             bounds=args.bounds or "auto", qp_solver=args.qp_solver)
+        output = check_output_file(args.output, "-o")
+        plot = check_output_file(args.plot, "--plot", image=True) if args.plot else None
+        centerline, source, why, occ = _centerline(args)
+        result = optimize_raceline(centerline, occ, **asdict(opts))
         if occ is not None:
             check_walls(result, source, Path(args.map).name)
-        write_raceline(args.output, result, source)
-        if args.plot:
-            plot_raceline(result, args.plot, occ)
+        outputs = {output: lambda p: write_raceline(p, result, source)}
+        if plot is not None:
+            outputs[plot] = lambda p: plot_raceline(result, p, occ)
+        write_outputs(outputs)
     except (TrackError, ValueError, OSError) as e:
         print(f"pwl.raceline: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pwl.core.track import TrackError
+from pwl.core.track import TrackError, check_loop
 from pwl.raceline.geometry import ClosedCurve, chords, cross, smooth_closed
 
 
@@ -164,22 +164,26 @@ def _cut_loops(poly: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def validate_centerline(centerline: np.ndarray) -> np.ndarray:
-    """(n, 4) `[x, y, w_right, w_left]` as floats, closing duplicate dropped; errors are clear."""
+def validate_centerline(centerline: np.ndarray, name: str = "centerline") -> np.ndarray:
+    """(n, 4) `[x, y, w_right, w_left]` as floats, closing duplicate and exact consecutive repeats
+    dropped; errors are clear (`name` is the file). A line that is no simple closed loop (too short,
+    open, doubling back or crossing itself: `pwl.core.track.check_loop`) is refused: the corridor
+    measures offsets at the nearest centerline point, which is ambiguous where the line crosses."""
     c = np.asarray(centerline, dtype=float)
     if c.ndim != 2 or c.shape[1] < 4:
-        raise TrackError(f"centerline must be (n, 4) [x, y, w_tr_right, w_tr_left], got {c.shape}")
+        raise TrackError(f"{name} must be (n, 4) [x, y, w_tr_right, w_tr_left], got {c.shape}")
     c = c[:, :4]
     if not np.all(np.isfinite(c)):
-        raise TrackError("centerline contains non-finite values")
+        raise TrackError(f"{name} contains non-finite values")
     if np.any(c[:, 2:] <= 0):
-        raise TrackError("centerline track widths must be > 0")
+        raise TrackError(f"{name}: track widths must be > 0")
     step = np.median(chords(c[:, :2]))
     while len(c) > 4 and np.hypot(*(c[-1, :2] - c[0, :2])) < 0.25 * step:
         c = c[:-1]  # closed files repeat the first point
     c = c[chords(c[:, :2]) > 1e-9 * max(step, 1e-9)]
     if len(c) < 4:
-        raise TrackError(f"centerline needs at least 4 distinct points, got {len(c)}")
+        raise TrackError(f"{name} needs at least 4 distinct points, got {len(c)}")
+    check_loop(c[:, :2], name, crossing=True)
     return c
 
 

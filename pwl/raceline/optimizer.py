@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from pwl.core.track import OccupancyMap, TrackError, write_raceline_csv
-from pwl.raceline.corridor import Corridor, build_corridor, check_width
-from pwl.raceline.geometry import ClosedCurve
+from pwl.raceline.corridor import Corridor, build_corridor, check_width, validate_centerline
+from pwl.raceline.geometry import ClosedCurve, chords
 from pwl.raceline.mapbounds import Footprint, FreeSpace, Intersection, footprint_clearance
 from pwl.raceline.optimise import Reference, make_reference, min_curvature_alpha
-from pwl.raceline.options import ALGORITHM_VERSION, RacelineOptions
+from pwl.raceline.options import ALGORITHM_VERSION, MAX_POINTS, RacelineOptions
 from pwl.raceline.speed import speed_profile
 
 
@@ -69,6 +69,19 @@ def resolve_bounds(bounds: str, occ: OccupancyMap | None) -> str:
     return bounds
 
 
+def check_size(centerline: np.ndarray, opts: RacelineOptions) -> None:
+    """A lap of more than MAX_POINTS output points or QP nodes (a spacing far too fine for the track,
+    or a track in the wrong units) would run for minutes or hours; one of fewer than 4 is no loop."""
+    length = float(np.sum(chords(centerline[:, :2])))
+    for name, spacing in (("spacing", opts.spacing), ("step", opts.step)):
+        if spacing > length / 4:
+            raise TrackError(f"raceline {name} {spacing:g} m is more than a quarter of the {length:.3g} m lap")
+        if length / spacing > MAX_POINTS:
+            raise TrackError(f"raceline {name} {spacing:g} m makes {length / spacing:,.0f} points of the "
+                             f"{length:.3g} m lap; at most {MAX_POINTS:,} (a coarser {name}, or a track "
+                             "in metres?)")
+
+
 def check_in_free_space(corridor: Corridor, free: FreeSpace) -> None:
     """A centerline through a wall of the map (wrong map, origin or file) is an error."""
     walled = np.flatnonzero(free.walled(corridor.base.pts))
@@ -93,6 +106,7 @@ def optimize_raceline(centerline: np.ndarray, occ: OccupancyMap | None = None,
     t0 = time.perf_counter()
     opts = RacelineOptions(**options)
     bounds = resolve_bounds(opts.bounds, occ)
+    check_size(validate_centerline(centerline), opts)
     corridor = build_corridor(centerline, opts.clearance, opts.smoothing)
     free = FreeSpace(occ, opts.clearance) if occ is not None else None
     if bounds != "map":

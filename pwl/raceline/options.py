@@ -9,6 +9,8 @@ from pwl.core.interfaces import VehicleParams
 ALGORITHM_VERSION = "mincurv-3"
 
 QP_SOLVERS = ("piqp", "osqp", "clarabel")
+MIN_SPACING = 0.01  # m, the finest output / node spacing (1 cm: finer is no better line, only slower)
+MAX_POINTS = 50_000  # output points or QP nodes of a lap: the optimiser takes ~1 s per 1,500 nodes
 BOUNDS = ("auto", "map", "csv", "both")
 _CAR = VehicleParams()
 
@@ -39,11 +41,14 @@ class RacelineOptions:
     def __post_init__(self) -> None:
         for name in ("width_car", "length_car", "spacing", "step", "v_max", "a_lat_max",
                      "a_long_max", "a_brake_max"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"raceline option {name} must be > 0, got {getattr(self, name)}")
+            if not 0 < getattr(self, name) < float("inf"):
+                raise ValueError(f"raceline option {name} must be finite and > 0, got {getattr(self, name)}")
+        for name in ("spacing", "step"):
+            if not getattr(self, name) >= MIN_SPACING:
+                raise ValueError(f"raceline option {name} must be >= {MIN_SPACING} m, got {getattr(self, name)}")
         for name in ("margin", "smoothing", "start_smoothing", "damping", "rear_overhang"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"raceline option {name} must be >= 0, got {getattr(self, name)}")
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ValueError(f"raceline option {name} must be finite and >= 0, got {getattr(self, name)}")
         if self.rear_overhang >= self.length_car:
             raise ValueError("raceline option rear_overhang must be < length_car")
         for name, allowed in (("qp_solver", QP_SOLVERS), ("bounds", BOUNDS)):
