@@ -8,6 +8,7 @@ double back or cross themselves)."""
 from __future__ import annotations
 
 import logging
+import shutil
 import warnings
 from pathlib import Path
 
@@ -175,6 +176,18 @@ def test_check_errors_go_to_stderr_results_to_stdout(tmp_path, capfd):
     assert len(err.strip().splitlines()) == 1 and "nonexist" in err and "Traceback" not in err
     assert listing(tmp_path) == before
     refused(capfd, tmp_path, tracks.main, ["check", tmp_path / "nonexist"], "not found")
+
+
+@pytest.mark.parametrize("layouts, expect", [("a: [[1.0, .nan]]", "finite numbers"),
+                                             ("a: [[316, 340]]", "is off skir's map")])
+def test_tracks_check_reads_the_folders_obstacle_layouts(tmp_path, capfd, layouts, expect):
+    folder = tmp_path / "skir"
+    shutil.copytree(SKIR, folder)
+    capfd.readouterr()
+    assert tracks.main(["check", str(folder)]) == 0
+    assert "3 obstacle layouts" in capfd.readouterr().out  # 2obs, 3obs, 4obs
+    (folder / "obstacles.yaml").write_text(f"layouts:\n  {layouts}\n")
+    refused(capfd, tmp_path, tracks.main, ["check", folder], expect)
 
 
 # ------------------------------------------------------------------------------------------ 6. sizes

@@ -429,6 +429,7 @@ def plot_tracks(folders: list[Path], path: str | Path, columns: int = 4) -> None
 
 def check_folders(folders: list[str]) -> int:
     """The track checks of each folder: the good ones on stdout, the bad ones in one line on stderr."""
+    from envs.obstacles import check_layouts, load_layouts
     from envs.path_env import PathPlanningEnv
 
     bad = []
@@ -437,7 +438,12 @@ def check_folders(folders: list[str]) -> int:
             env = PathPlanningEnv({"track": {"pool": [folder]}, "env": {"observation": ["horizon_path"]}})
             prof = env._checkers[0].along(env.track.waypoints) if env._checkers[0] is not None else None
             clear = f"footprint clearance >= {prof.clearance.min():.3f} m" if prof is not None else "no map"
-            print(f"{folder}: ok ({env.track.length:.1f} m, {clear})")
+            boxes = ""
+            if (Path(folder) / "obstacles.yaml").is_file():  # the layouts an experiment would load
+                layouts, size = load_layouts(Path(folder) / "obstacles.yaml")
+                check_layouts(layouts, size, env._checkers[0], Path(folder) / "obstacles.yaml", env.track.name)
+                boxes = f", {len(layouts)} obstacle layouts"
+            print(f"{folder}: ok ({env.track.length:.1f} m, {clear}{boxes})")
         except (TrackError, ValueError, OSError) as e:
             bad.append(f"{folder}: {' '.join(str(e).split())}")
     if bad:
