@@ -178,6 +178,10 @@ class EnvConfig(StrictModel):
             raise ValueError(f"1 / (planner_hz * dt) must be a whole number of substeps, got {n:g}")
         if round(n) > 10_000:
             raise ValueError(f"1 / (planner_hz * dt) = {n:g} substeps per planning step; at most 10000")
+        if self.predict_time < 1.0 / self.planner_hz - 1e-9:  # the car would drive past its plan's end
+            raise ValueError(f"predict_time {self.predict_time:g} s is shorter than a planning period "
+                             f"(1 / planner_hz = {1.0 / self.planner_hz:g} s): the car would drive past the end "
+                             "of each plan before the next")
         if not self.observation:
             raise ValueError("observation needs at least one component")
         for key in ("speed", "start_speed"):

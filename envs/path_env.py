@@ -53,6 +53,10 @@ class PathPlanningEnv(gym.Env):
                           for t in self.tracks]
         for t, checker in zip(self.tracks, self._checkers):
             check_track(t, self.vehicle, tc.clearance_margin, checker)
+            reach = (cfg.speed or float(t.waypoints[:, 2].max())) * cfg.predict_time  # the horizon path's length
+            if reach > 0.5 * t.length:  # it would wrap round the loop towards the car's own position
+                raise TrackError(f"track {t.name}: the horizon path (speed x env.predict_time = {reach:.1f} m) is "
+                                 f"longer than half the {t.length:.1f} m lap; lower env.predict_time")
         self.controller = self._make_controller()
         self._own_controller = self.controller  # wrappers (e.g. BC's noisy expert) may replace self.controller
         self._track_index = -1

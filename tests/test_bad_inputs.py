@@ -380,6 +380,46 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("sections, expect", [
+    ({"stages": ["eval", "eval"]}, "stages: eval listed twice"),
+    ({"eval": {"tracks": {"a/b": {"pool": [str(ROOT / "assets" / "tracks" / "heldout")]}}}}, "'a/b' is no usable name"),
+    ({"eval": {"tracks": {"": {"pool": [str(ROOT / "assets" / "tracks" / "heldout")]}}}}, "'' is no usable name"),
+    ({"agent": {"name": "lattice", "checkpoint": str(SKIR / "skir_map.yaml")}}, "agent 'lattice' loads no checkpoint"),
+    ({"agent": {"name": "zero", "checkpoint": str(SKIR / "skir_map.yaml")}}, "agent 'zero' loads no checkpoint"),
+    ({"agent": {"name": "zero", "init": str(SKIR / "skir_map.yaml")}}, "agent.init: only stage ppo starts from it"),
+    ({"env": {"planner_hz": 0.5, "time_limit_s": 0.5}}, "shorter than a planning period"),
+    ({"env": {"predict_time": 20.0, "time_limit_s": 0.5}}, "longer than half the 31.0 m lap"),  # skir at 2 m/s
+    ({"eval": {"tracks": {"h": {"pool": [str(ROOT / "assets" / "tracks" / "heldout")]}}, "obstacles": {"layout": "2obs"},
+               "episodes": 1, "video": False, "progress_bar": False}},
+     "obstacles.layout needs obstacles.file"),  # the held-out track has no obstacles.yaml: refused before eval
+])
+def test_settings_that_would_be_ignored_or_fail_late_are_refused(tmp_path, capsys, sections, expect):
+    assert_refused(capsys, experiment(tmp_path, **sections), expect=expect)
+
+
+def test_a_late_error_does_not_touch_an_earlier_run(tmp_path, capsys):
+    """An eval track set that cannot take the eval obstacles is refused in prepare(): the earlier
+    run's files in the same folder stay as they were (the eval used to run, then fail)."""
+    path = experiment(tmp_path)
+    assert main([str(path)]) == 0
+    before = {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file() and p.name != ".lock"}
+    bad = experiment(tmp_path, eval={"tracks": {"h": {"pool": [str(ROOT / "assets" / "tracks" / "heldout")]}},
+                                     "obstacles": {"layout": "2obs"}, "episodes": 1, "video": False,
+                                     "progress_bar": False})
+    capsys.readouterr()
+    assert main([str(bad)]) == 2
+    assert {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file() and p.name != ".lock"} == before
+
+
+def test_sweeping_output_or_name_is_refused(tmp_path, capsys):
+    for key in ("output", "name"):
+        path = experiment(tmp_path)
+        data = yaml.safe_load(path.read_text())
+        data["sweep"] = {key: ["a", "b"]}
+        path.write_text(yaml.safe_dump(data))
+        assert_refused(capsys, path, expect=f"sweep: {key} cannot be swept")
+
+
 def test_no_stages_is_refused(tmp_path, capsys):
     assert_refused(capsys, experiment(tmp_path, stages=[]), expect="stages: empty, nothing to run")
 

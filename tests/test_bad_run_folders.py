@@ -293,3 +293,165 @@ def test_write_outputs_leaves_nothing_when_one_file_fails(tmp_path):
     write_outputs({tmp_path / "old.csv": "new", tmp_path / "new" / "a.txt": b"x", tmp_path / "b.txt": lambda p: p.write_text("y")})
     assert [(tmp_path / n).read_text() for n in ("old.csv", "new/a.txt", "b.txt")] == ["new", "x", "y"]
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["a.txt", "b.txt", "new", "old.csv"]
+
+
+# ---- 6. an output is never one of the command's inputs, nor another output -------------------------------
+
+def contents(folder: Path) -> dict[str, bytes | None]:
+    """Every path under `folder` with its bytes (folders: None): compared before and after a refusal."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
+
+
+def assert_untouched(capsys, call, args: list, folder: Path, *expect: str) -> None:
+    """`call(args)` exits 2 with one stderr line naming every `expect`, and `folder` keeps every byte."""
+    capsys.readouterr()
+    before = contents(folder)
+    code = call([str(a) for a in args])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.splitlines()) == 1 and err.endswith("\n") and "Traceback" not in err, repr(err)
+    assert all(e in err for e in expect), err
+    assert contents(folder) == before
+
+
+def sweep_of_two(folder: Path) -> Path:
+    """A sweep folder of two seeds of one config (a group of two runs), each with a snapshot frame."""
+    for seed in (0, 1):
+        r = fake_run(folder / f"s{seed}")
+        (r / "frames").mkdir()
+        (r / "frames" / "frame_0.png").write_bytes(b"\x89PNG fake")
+    return folder
+
+
+@pytest.mark.parametrize("option", ["--csv", "--markdown", "--stats-csv", "--stats-markdown"])
+@pytest.mark.parametrize("name", ["episodes.csv", "config.yaml", "train.csv"])
+def test_analysis_refuses_to_write_over_a_file_it_reads(tmp_path, capsys, option, name):
+    r = fake_run(tmp_path / "r")  # no train.csv: writing one would be read as it next time
+    assert_untouched(capsys, analysis_main, [r, option, r / name], tmp_path, option, "input file", name)
+
+
+def test_analysis_refuses_inputs_of_a_sweep_and_through_a_link(tmp_path, capsys):
+    sweep = sweep_of_two(tmp_path / "sweep")
+    assert_untouched(capsys, analysis_main, [sweep, "--csv", sweep / "s1" / "episodes.csv"], tmp_path,
+                     "--csv", "s1/episodes.csv")
+    # an episodes.csv in the sweep folder would make it a (broken) run folder for the next analysis
+    assert_untouched(capsys, analysis_main, [sweep, "--stats-csv", sweep / "episodes.csv"], tmp_path, "--stats-csv")
+    (tmp_path / "link.csv").symlink_to(sweep / "s0" / "episodes.csv")
+    assert_untouched(capsys, analysis_main, [sweep, "--csv", tmp_path / "link.csv"], tmp_path, "link.csv", "input file")
+    assert_untouched(capsys, analysis_main, [sweep, "--csv", sweep / "s0" / ".." / "s0" / "config.yaml"], tmp_path,
+                     "config.yaml")
+
+
+@pytest.mark.parametrize("a, b", [("--csv", "--markdown"), ("--stats-csv", "--stats-markdown"),
+                                  ("--csv", "--stats-csv"), ("--markdown", "--stats-markdown")])
+def test_analysis_refuses_two_outputs_in_one_file(tmp_path, capsys, a, b):
+    r = fake_run(tmp_path / "r")
+    (tmp_path / "old.txt").write_text("kept")
+    for first, second in ((tmp_path / "s.txt", tmp_path / "s.txt"), (tmp_path / "old.txt", tmp_path / "." / "old.txt")):
+        assert_untouched(capsys, analysis_main, [r, a, first, b, second], tmp_path, a, b, "the same file")
+
+
+@pytest.mark.parametrize("target", ["s0/episodes.csv", "s0/config.yaml", "s1/train.csv", "s0/frames/frame_0.png",
+                                    "episodes.csv"])
+def test_report_refuses_to_write_over_what_it_reads(tmp_path, capsys, target):
+    sweep = sweep_of_two(tmp_path / "sweep")
+    assert_untouched(capsys, report_main, [sweep, "-o", sweep / target], tmp_path, "-o", "input file")
+
+
+def test_report_refuses_a_run_video_and_a_run_given_directly(tmp_path, capsys):
+    r = fake_run(tmp_path / "r")
+    (r / "episode_000.mp4").write_bytes(b"not really a video")
+    assert_untouched(capsys, report_main, [r, "-o", r / "episode_000.mp4"], tmp_path, "episode_000.mp4")
+    assert_untouched(capsys, report_main, [r, "-o", r / "episodes.csv"], tmp_path, "episodes.csv")
+
+
+def test_new_summary_files_inside_a_sweep_folder_are_allowed(tmp_path, capsys):
+    sweep = sweep_of_two(tmp_path / "sweep")
+    runs_before = {**contents(sweep / "s0"), **{"s1/" + k: v for k, v in contents(sweep / "s1").items()}}
+    args = [str(sweep), "--csv", str(sweep / "summary.csv"), "--markdown", str(sweep / "summary.md"),
+            "--stats-csv", str(sweep / "stats.csv"), "--stats-markdown", str(sweep / "stats.md"), "--resamples", "200"]
+    for _ in range(2):  # and again: the summary of the first call is not an input
+        capsys.readouterr()
+        assert analysis_main(args) == 0
+        assert capsys.readouterr().err == ""
+    assert pd.read_csv(sweep / "summary.csv")["episodes"].tolist() == [2, 2]
+    assert {"summary.md", "stats.csv", "stats.md"} <= {p.name for p in sweep.iterdir()}
+    for _ in range(2):  # the report's default <sweep>/report.html, written again by the next call
+        assert report_main([str(sweep), "--resamples", "200"]) == 0
+    assert (sweep / "report.html").read_text().startswith("<!DOCTYPE html>")
+    assert report_main([str(sweep / "s0"), "-o", str(sweep / "s0" / "report.html"), "--resamples", "200"]) == 0
+    after = {**contents(sweep / "s0"), **{"s1/" + k: v for k, v in contents(sweep / "s1").items()}}
+    assert after.pop("report.html").startswith(b"<!DOCTYPE html>")
+    assert after == runs_before  # the runs' files are as they were
+
+
+@pytest.fixture
+def track(tmp_path) -> Path:
+    folder = tmp_path / "track"
+    shutil.copytree(SKIR, folder)
+    return folder
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["skir_centerline.csv", "-o", "skir_centerline.csv", "--map", "skir_map.yaml"], ("-o", "the centerline")),
+    (["skir_centerline.csv", "-o", "./skir_centerline.csv"], ("-o", "the centerline")),
+    (["skir_centerline.csv", "-o", "skir_map.yaml", "--map", "skir_map.yaml"], ("-o", "--map")),
+    (["-o", "skir_map.pgm", "--map", "skir_map.yaml"], ("-o", "the map image")),
+    (["skir_centerline.csv", "-o", "new.csv", "--plot", "new.csv.png", "--map", "skir_map.yaml"], None),
+    (["skir_centerline.csv", "-o", "same.png", "--plot", "same.png"], ("--plot", "-o", "the same file")),
+])
+def test_raceline_refuses_to_write_over_its_inputs(track, capsys, monkeypatch, args, expect):
+    from pwl.raceline.cli import main as raceline_main
+
+    monkeypatch.chdir(track)
+    if expect is None:  # -o/--plot distinct from the inputs: refused only for later reasons, not these
+        monkeypatch.setattr("pwl.raceline.cli._centerline", lambda a: (_ for _ in ()).throw(ValueError("stop here")))
+        assert raceline_main(args) == 2 and "stop here" in capsys.readouterr().err
+        return
+    assert_untouched(capsys, raceline_main, args, track, *expect)
+
+
+def test_raceline_refuses_the_image_of_a_map_that_is_a_png(track, capsys, monkeypatch):
+    from pwl.raceline.cli import main as raceline_main
+
+    import cv2
+    cv2.imwrite(str(track / "img.png"), cv2.imread(str(track / "skir_map.pgm"), cv2.IMREAD_UNCHANGED))
+    (track / "png.yaml").write_text((track / "skir_map.yaml").read_text().replace("skir_map.pgm", "img.png"))
+    assert_untouched(capsys, raceline_main, [track / "skir_centerline.csv", "-o", track / "r.csv", "--map",
+                                             track / "png.yaml", "--plot", track / "img.png"], track, "--plot", "img.png")
+
+
+# ---- 7. --resamples: a floor that gives a 95 % interval, and no numpy warning on stderr -----------------
+
+@pytest.mark.parametrize("tool", ["analysis", "report"])
+@pytest.mark.parametrize("n", ["1", "2", "99"])
+def test_too_few_bootstrap_resamples_are_refused(tmp_path, capsys, tool, n):
+    r = fake_run(tmp_path / "r")
+    assert_untouched(capsys, TOOLS[tool], [r, "--resamples", n], tmp_path, "--resamples", "100")
+
+
+@pytest.mark.parametrize("tool", ["analysis", "report"])
+def test_small_groups_and_the_fewest_resamples_print_no_warning(tmp_path, capsys, tool):
+    sweep = sweep_of_two(tmp_path / "sweep")
+    fake_run(tmp_path / "alone")  # a group of one run (another env.speed)
+    cfg = yaml.safe_load((tmp_path / "alone" / "config.yaml").read_text())
+    cfg["env"]["speed"] = 3.0
+    (tmp_path / "alone" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    capsys.readouterr()
+    assert TOOLS[tool]([str(sweep), str(tmp_path / "alone"), "--resamples", "100"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_bootstrap_ci_of_degenerate_groups_warns_nothing():
+    import warnings
+
+    from pwl.app.analysis import bootstrap_ci
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for x in ([1.0, 2.0], [1.0, 1.0], [np.inf, 1.0], [1.0, 2.0, 3.0]):
+            for statistic in ("mean", "iqm"):
+                lo, hi = bootstrap_ci(x, statistic, n_resamples=100)
+                assert lo <= hi or np.isnan(lo)
+        assert np.isnan(bootstrap_ci([1.0], "mean", n_resamples=100)[0])  # one run: NaN, documented
+        assert bootstrap_ci([1.0, 1.0], "iqm", n_resamples=100) == (1.0, 1.0)  # all equal: zero width

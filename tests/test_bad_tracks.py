@@ -236,13 +236,18 @@ def test_degenerate_raceline_is_refused_by_run(tmp_path, capfd):
 
     xy, _ = degenerate_lines()["fragment"]
     folder = track_folder(tmp_path / "t", xy + 6.0)
+    capfd.readouterr()
+    refused(capfd, tmp_path, run, [eval_experiment(tmp_path, folder)], "at least 5 m")
+
+
+def eval_experiment(tmp_path: Path, folder: Path) -> Path:
+    """A one-episode eval on the ring track in `folder` (its map and raceline)."""
     exp = tmp_path / "e.yaml"
     exp.write_text(yaml.safe_dump({"name": "bad", "output": str(tmp_path / "out"), "stages": ["eval"],
                                    "track": {"map": str(folder / "ring_map.yaml"),
                                              "raceline": str(folder / "ring_raceline.csv")},
                                    "eval": {"episodes": 1, "video": False, "progress_bar": False}}))
-    capfd.readouterr()
-    refused(capfd, tmp_path, run, [exp], "at least 5 m")
+    return exp
 
 
 def test_real_racelines_and_a_repeated_row_still_load(tmp_path):
@@ -271,3 +276,166 @@ def test_raceline_drops_a_repeated_centerline_row(tmp_path, capfd):
     np.savetxt(tmp_path / "d.csv", np.insert(cl, 7, cl[7], axis=0), delimiter=",", fmt="%.6f")
     assert raceline([str(tmp_path / "d.csv"), "-o", str(tmp_path / "r.csv")]) == 0
     assert capfd.readouterr().err == "" and (tmp_path / "r.csv").is_file()
+
+
+# ------------------------------------------------------------------------------------------ 8. map yaml values
+
+import cv2  # noqa: E402
+
+from pwl.core.track import load_map  # noqa: E402
+
+
+def set_map_keys(folder: Path, name: str = "ring_map.yaml", **keys) -> Path:
+    """Set (None: delete) keys of a track folder's map yaml."""
+    path = folder / name
+    meta = yaml.safe_load(path.read_text())
+    for key, value in keys.items():
+        if value is None:
+            meta.pop(key, None)
+        else:
+            meta[key] = value
+    path.write_text(yaml.safe_dump(meta))
+    return path
+
+
+def ring_layout(size: int = 240, resolution: float = 0.05) -> np.ndarray:
+    """The ring of `write_circle_track` by hand: occupied[row, col], row 0 at the bottom."""
+    c = (np.arange(size) + 0.5) * resolution
+    X, Y = np.meshgrid(c, c)
+    r = np.hypot(X - 6, Y - 6)
+    return (r < 3.0) | (r > 5.0)
+
+
+@pytest.mark.parametrize("keys, expect", [
+    ({"mode": "bogus"}, "mode: expected one of trinary, scale, raw"),
+    ({"mode": "Trinary"}, "mode: expected one of"),
+    ({"mode": 1}, "mode: expected one of"),
+    ({"occupied_thresh": 1.5}, "occupied_thresh: must be in [0, 1]"),
+    ({"occupied_thresh": -0.2}, "occupied_thresh: must be in [0, 1]"),
+    ({"free_thresh": -0.1}, "free_thresh: must be in [0, 1]"),
+    ({"free_thresh": 2}, "free_thresh: must be in [0, 1]"),
+    ({"occupied_thresh": "high"}, "occupied_thresh: expected a finite number"),
+    ({"occupied_thresh": float("nan")}, "occupied_thresh: expected a finite number"),
+    ({"free_thresh": True}, "free_thresh: expected a finite number"),
+    ({"free_thresh": [0.2]}, "free_thresh: expected a finite number"),
+    ({"free_thresh": 0.8}, "free_thresh: must be below occupied_thresh, got free_thresh 0.8 >= occupied_thresh 0.65"),
+    ({"free_thresh": 0.65}, "free_thresh: must be below occupied_thresh"),
+    ({"occupied_thresh": 0.1, "free_thresh": None}, "free_thresh 0.196 (the default) >= occupied_thresh 0.1"),
+    ({"occupied_thresh": 1.0}, "occupied_thresh 1.0: no cell can be occupied"),
+    ({"occupied_thresh": 1}, "occupied_thresh 1.0: no cell can be occupied"),
+    ({"occupied_thresh": 1.0, "mode": "scale"}, "occupied_thresh 1.0: no cell can be occupied"),
+    ({"free_thresh": 0.9, "mode": "raw"}, "free_thresh: must be below occupied_thresh"),
+    ({"negate": 2}, "negate: expected 0 or 1"),
+    ({"negate": 0.5}, "negate: expected 0 or 1"),
+    ({"negate": "yes"}, "negate: expected 0 or 1"),
+    ({"mode": "raw"}, "no occupied cell: mode raw"),  # a trinary image (0 / 254) has no raw 100
+    ({"negate": 1}, "no occupied cell"),  # the ring image negated: 254 is p = 0.996 (walls), 0 is free
+])
+def test_bad_map_yaml_values_are_refused_by_check(tmp_path, capfd, keys, expect):
+    folder = track_folder(tmp_path / "t")
+    yaml_path = set_map_keys(folder, **keys)
+    if keys == {"negate": 1}:  # an image with no pixel above 0.65 once negated
+        cv2.imwrite(str(folder / "ring.pgm"), np.full((240, 240), 100, np.uint8))
+    capfd.readouterr()
+    err = refused(capfd, tmp_path, tracks.main, ["check", folder], expect)
+    assert str(yaml_path) in err
+
+
+def test_bad_map_mode_is_refused_by_run(tmp_path, capfd):
+    from pwl.app.run import main as run
+
+    folder = track_folder(tmp_path / "t")
+    set_map_keys(folder, mode="bogus")
+    exp = eval_experiment(tmp_path, folder)
+    capfd.readouterr()
+    refused(capfd, tmp_path, run, [exp], "mode: expected one of trinary, scale, raw")
+
+
+def test_blank_map_is_refused_not_reported_as_leaving_the_map(tmp_path, capfd):
+    folder = track_folder(tmp_path / "t")
+    cv2.imwrite(str(folder / "ring.pgm"), np.full((240, 240), 254, np.uint8))
+    capfd.readouterr()
+    err = refused(capfd, tmp_path, tracks.main, ["check", folder], "no occupied cell")
+    assert "leaves" not in err
+
+
+def test_raw_mode_map_gives_the_grid_of_the_equivalent_trinary_map(tmp_path, capfd):
+    wall = ring_layout()
+    trinary = track_folder(tmp_path / "trinary")  # 0 = wall, 254 = free, thresholds 0.65 / 0.196
+    assert np.array_equal(load_map(trinary / "ring_map.yaml").occupied, wall)
+    raw = track_folder(tmp_path / "raw")
+    # raw values: 100 occupied, 0 free, anything else unknown (free in a binary grid)
+    rng = np.random.default_rng(0)
+    other = rng.choice(np.array([0, 1, 50, 99, 101, 200, 255], np.uint8), size=wall.shape)
+    img = np.where(wall, 100, other).astype(np.uint8)[::-1]  # image row 0 is the top
+    cv2.imwrite(str(raw / "ring.pgm"), img)
+    set_map_keys(raw, mode="raw")
+    assert np.array_equal(load_map(raw / "ring_map.yaml").occupied, wall)
+    capfd.readouterr()
+    assert tracks.main(["check", str(raw)]) == 0
+    assert capfd.readouterr().out.startswith(f"{raw}: ok")
+    # negate: the value is 255 - pixel (155 is occupied)
+    cv2.imwrite(str(raw / "ring.pgm"), 255 - img)
+    set_map_keys(raw, negate=1)
+    assert np.array_equal(load_map(raw / "ring_map.yaml").occupied, wall)
+    # the same image read as trinary (what the mode was ignored for) is another grid entirely
+    cv2.imwrite(str(raw / "ring.pgm"), img)
+    set_map_keys(raw, mode="trinary", negate=0)
+    assert not np.array_equal(load_map(raw / "ring_map.yaml").occupied, wall)
+    # 16-bit raw: a value stands for value / 257
+    cv2.imwrite(str(raw / "ring16.png"), img.astype(np.uint16) * 257)
+    set_map_keys(raw, mode="raw", image="ring16.png")
+    assert np.array_equal(load_map(raw / "ring_map.yaml").occupied, wall)
+
+
+def test_scale_mode_and_bool_negate_give_the_trinary_grid(tmp_path):
+    folder = track_folder(tmp_path / "t")
+    rng = np.random.default_rng(1)
+    wall = ring_layout()
+    grey = np.where(wall, rng.integers(0, 90, wall.shape), rng.integers(90, 256, wall.shape)).astype(np.uint8)
+    cv2.imwrite(str(folder / "ring.pgm"), grey[::-1])  # p > 0.65 <=> value <= 89
+    assert np.array_equal(load_map(folder / "ring_map.yaml").occupied, wall)
+    set_map_keys(folder, mode="scale")
+    assert np.array_equal(load_map(folder / "ring_map.yaml").occupied, wall)
+    cv2.imwrite(str(folder / "ring.pgm"), 255 - grey[::-1])
+    set_map_keys(folder, mode="trinary", negate=True)
+    assert np.array_equal(load_map(folder / "ring_map.yaml").occupied, wall)
+
+
+def test_16bit_map_equals_its_8bit_version(tmp_path, capfd):
+    folder = track_folder(tmp_path / "t")
+    rng = np.random.default_rng(2)
+    wall = ring_layout()
+    grey = np.where(wall, rng.integers(0, 90, wall.shape), rng.integers(90, 256, wall.shape)).astype(np.uint8)[::-1]
+    cv2.imwrite(str(folder / "ring.png"), grey)
+    cv2.imwrite(str(folder / "ring16.png"), grey.astype(np.uint16) * 257)
+    assert cv2.imread(str(folder / "ring16.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+    set_map_keys(folder, image="ring.png")
+    eight = load_map(folder / "ring_map.yaml").occupied
+    set_map_keys(folder, image="ring16.png")
+    sixteen = load_map(folder / "ring_map.yaml").occupied
+    assert np.array_equal(eight, wall) and np.array_equal(sixteen, eight)
+    capfd.readouterr()
+    assert tracks.main(["check", str(folder)]) == 0
+    # a 16-bit image whose values are all <= 255 is dark (out of 65535), not an 8-bit image
+    cv2.imwrite(str(folder / "ring16.png"), grey.astype(np.uint16))
+    assert load_map(folder / "ring_map.yaml").occupied.all()
+    set_map_keys(folder, negate=1)  # negated, every pixel is nearly free: no walls
+    with pytest.raises(tracks.TrackError, match="no occupied cell"):
+        load_map(folder / "ring_map.yaml")
+
+
+@pytest.mark.parametrize("folder", [SKIR, HELDOUT], ids=["skir", "heldout"])
+def test_shipped_maps_match_an_independent_reading_with_the_ros_formula(folder):
+    from PIL import Image
+
+    yaml_path = next(folder.glob("*_map.yaml"))
+    meta = yaml.safe_load(yaml_path.read_text())
+    assert meta.get("mode", "trinary") == "trinary" and meta.get("negate", 0) == 0
+    image = Image.open(folder / meta["image"])
+    assert image.mode == "L"  # 8-bit grey
+    value = np.asarray(image, dtype=np.float64)
+    occupied = (255.0 - value) / 255.0 > meta["occupied_thresh"]  # ROS map_server: p = (255 - value) / 255
+    m = load_map(yaml_path)
+    assert m.occupied.dtype == bool and np.array_equal(m.occupied, occupied[::-1])
+    assert 0.3 < m.occupied.mean() < 0.9

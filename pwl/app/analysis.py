@@ -17,6 +17,8 @@ import inspect
 import io
 import json
 import sys
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +28,7 @@ from scipy import stats
 from pwl.app.errors import error_types, report
 from pwl.app.steps import read_run_config
 from pwl.core.cli import Parser
-from pwl.core.outputs import check_output_file, write_outputs
+from pwl.core.outputs import check_distinct, check_output_file, write_outputs
 
 # Config values that tell runs apart, as `column: (section, key)`.
 CONFIG_COLUMNS = {
@@ -181,6 +183,26 @@ def run_folders(*paths: str | Path) -> list[Path]:
     return out
 
 
+RUN_FILES = ("episodes.csv", "train.csv", "config.yaml")  # what a results folder is read by
+
+
+def input_files(*paths: str | Path) -> dict[str, Path]:
+    """The files `pwl.analysis` reads from `paths`, `{description: path}`, for `check_distinct`: the
+    episodes.csv, train.csv and config.yaml of every run folder and of every folder given (a sweep).
+
+    The rule is by these names, whether the file exists or not, and not "any file in a run folder":
+    an output written as one of them would replace the run's data, or (a missing train.csv, or an
+    episodes.csv in a sweep folder) be read as it by the next analysis and turn a sweep into a broken
+    run. Any other name is a new file the commands never read, so a summary written into a sweep or
+    run folder (`results/sweep/summary.csv`, a report's default `<folder>/report.html`) stays allowed,
+    and writing it again on the next call too."""
+    out: dict[str, Path] = {}
+    for folder in dict.fromkeys([*map(Path, paths), *run_folders(*paths)]):
+        for name in RUN_FILES:
+            out.setdefault(f"the {name} of {folder}", folder / name)
+    return out
+
+
 # ---- seed statistics ---------------------------------------------------------------------------------
 
 IGNORED_KEYS = ("seed", "name", "output")  # what may differ between the runs of one group
@@ -203,19 +225,33 @@ STATISTICS = {"mean": _mean, "iqm": iqm}
 _RNG_KEY = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"  # scipy < 1.15
 
 
+@contextmanager
+def quiet_numerics():
+    """No numpy/scipy RuntimeWarning on stderr (invalid value, degrees of freedom <= 0, scipy's
+    DegenerateDataWarning) for inputs where one is expected: a group of few runs, all runs equal, an
+    infinite value. The result says it instead (NaN or a zero-width interval)."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
 def bootstrap_ci(values, statistic="iqm", confidence: float = 0.95, n_resamples: int = 9999, seed: int = 0,
                  axis: int = 0) -> tuple:
     """Percentile bootstrap CI of `statistic` ("mean", "iqm" or a function of (x, axis)) over `axis`
-    (the runs of one group); NaN for fewer than 2 runs. Seeded: the same input gives the same interval."""
-    if n_resamples < 1:
-        raise ValueError(f"bootstrap resamples must be at least 1, got {n_resamples}")
+    (the runs of one group); NaN for fewer than 2 runs. With 2 runs the resamples take only three
+    values, so the interval is about the range of the two (coarse, but not an error); runs all equal
+    give a zero-width interval. Seeded: the same input gives the same interval. No RuntimeWarning is
+    printed for such degenerate inputs (`quiet_numerics`)."""
+    if n_resamples < 2:  # scipy's standard error (ddof=1) needs two; the commands ask for MIN_RESAMPLES
+        raise ValueError(f"bootstrap resamples must be at least 2, got {n_resamples}")
     fn = STATISTICS[statistic] if isinstance(statistic, str) else statistic
     x = np.asarray(values, dtype=float)
     if x.shape[axis] < 2:
         nan = np.full(np.delete(x.shape, axis), np.nan) if x.ndim > 1 else np.nan
         return nan, nan
-    res = stats.bootstrap((x,), fn, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
-                          vectorized=True, axis=axis, **{_RNG_KEY: np.random.default_rng(seed)})
+    with quiet_numerics():
+        res = stats.bootstrap((x,), fn, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
+                              vectorized=True, axis=axis, **{_RNG_KEY: np.random.default_rng(seed)})
     return res.confidence_interval.low, res.confidence_interval.high
 
 
@@ -331,7 +367,8 @@ def seed_statistics(*paths: str | Path, confidence: float = 0.95, n_resamples: i
             x = per_run.loc[runs, metric].dropna().to_numpy()
             row = {"group": label, "metric": metric, "runs": len(x)}
             for name, fn in STATISTICS.items():
-                row[name] = float(fn(x)) if len(x) else np.nan
+                with quiet_numerics():  # e.g. inf - inf in an IQM
+                    row[name] = float(fn(x)) if len(x) else np.nan
                 lo, hi = bootstrap_ci(x, name, confidence, n_resamples, seed) if len(x) else (np.nan, np.nan)
                 row[f"{name}_lo"], row[f"{name}_hi"] = float(lo), float(hi)
             rows.append(row)
@@ -368,15 +405,26 @@ def curve_statistics(runs: list[Path], x: str, y: str, statistic: str = "iqm", c
     wide = wide.interpolate(method="index", limit_area="inside").dropna()
     values = wide.to_numpy().T  # (runs, x)
     lo, hi = bootstrap_ci(values, statistic, confidence, n_resamples, seed, axis=0)
-    return pd.DataFrame({"x": wide.index, "value": STATISTICS[statistic](values, axis=0), "lo": lo, "hi": hi})
+    with quiet_numerics():
+        value = STATISTICS[statistic](values, axis=0)
+    return pd.DataFrame({"x": wide.index, "value": value, "lo": lo, "hi": hi})
 
+# A 95 % percentile interval is the 2.5th and 97.5th percentile of the resampled statistic: below ~100
+# resamples those rest on one or two resamples each (at 1, numpy warns and the interval has width 0).
+# scipy.stats.bootstrap's default is 9,999; rliable uses 2,000 and more.
+MIN_RESAMPLES = 100
 MAX_RESAMPLES = 1_000_000  # the bootstrap holds resamples x runs values per metric
+RESAMPLES_HELP = (f"bootstrap resamples, {MIN_RESAMPLES} to {MAX_RESAMPLES:,} (default 9999, scipy's): fewer than "
+                  f"{MIN_RESAMPLES} leave the 2.5 %% / 97.5 %% percentiles of a 95 %% interval resting on one or two "
+                  "resamples")
 
 
 def check_resamples(n: int) -> None:
-    """`--resamples`: scipy's bootstrap needs at least one; a cap keeps its memory bounded."""
-    if not 1 <= n <= MAX_RESAMPLES:
-        raise ValueError(f"--resamples must be between 1 and {MAX_RESAMPLES:,}, got {n}")
+    """`--resamples`: enough for the percentiles of a 95 % interval (MIN_RESAMPLES); a cap keeps the
+    bootstrap's memory bounded."""
+    if not MIN_RESAMPLES <= n <= MAX_RESAMPLES:
+        raise ValueError(f"--resamples must be between {MIN_RESAMPLES} and {MAX_RESAMPLES:,} "
+                         f"(a 95 % interval needs the tails of the resamples), got {n}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -387,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--markdown", type=Path, help="also write the summary as a Markdown table")
     parser.add_argument("--stats-csv", type=Path, help="also write the seed statistics as CSV")
     parser.add_argument("--stats-markdown", type=Path, help="also write the seed statistics as Markdown")
-    parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
+    parser.add_argument("--resamples", type=int, default=9999, help=RESAMPLES_HELP)
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     outputs = {"--csv": args.csv, "--markdown": args.markdown, "--stats-csv": args.stats_csv,
@@ -397,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
         for option, path in outputs.items():
             if path is not None:
                 check_output_file(path, option)
+        check_distinct(outputs, input_files(*args.runs))  # not a file it reads, nor two outputs in one file
         table = summary(load(*args.runs))
         st = seed_statistics(*args.runs, n_resamples=args.resamples)
         texts = {"--csv": lambda: table.to_csv(index=False), "--markdown": lambda: to_markdown(table),

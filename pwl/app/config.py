@@ -8,6 +8,7 @@ registry names (controller, agent, stage) and missing files.
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
@@ -124,6 +125,13 @@ class Experiment(StrictModel):
     def _stages(self):
         if not self.stages:
             raise ValueError(f"stages: empty, nothing to run; list some of {', '.join(registry.names('stage'))}")
+        twice = sorted({s for s in self.stages if self.stages.count(s) > 1})
+        if twice:  # the second would only redo the first, into the same files
+            raise ValueError(f"stages: {', '.join(twice)} listed twice")
+        bad_names = [n for n in self.eval.tracks if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", n)]
+        if bad_names:  # the name is a folder, eval_<name>/
+            raise ValueError(f"eval.tracks: {bad_names[0]!r} is no usable name (letters, digits, _ . -; "
+                             f"it names the folder eval_<name>)")
         for stage in self.stages:
             registry.get("stage", stage)
         for stage, params in self.train.items():
@@ -247,6 +255,10 @@ def load_experiments(path: str | Path, overrides: list[str] | None = None) -> li
     import math
     import re
 
+    fixed = [k for k in sweep if k in ("name", "output")]
+    if fixed:  # each variant's name and folder are the file's + the variant's label
+        raise ConfigError(f"{path}: sweep: {fixed[0]} cannot be swept (each variant writes to <output>/<values>); "
+                          f"sweep the settings and give one {fixed[0]}")
     n_variants = math.prod(len(v) for v in sweep.values())
     if n_variants > MAX_VARIANTS:
         raise ConfigError(f"{path}: sweep has {n_variants} variants; at most {MAX_VARIANTS}")
@@ -343,10 +355,17 @@ def _check_files(exp: Experiment, source: str) -> None:
         raise ConfigError(f"{source}: track.raceline: 'optimize' needs track.centerline or track.map")
     for stage in exp.stages:
         produced |= set(registry.get("stage", stage).produces)  # a Stage: RunContext field -> file
+    needs = getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False)
+    if exp.agent.checkpoint is not None and not needs:  # it would be ignored (zero) or fail late (lattice)
+        loaders = [n for n in registry.names("agent") if getattr(registry.get("agent", n), "needs_checkpoint", False)]
+        raise ConfigError(f"{source}: agent.checkpoint: agent {exp.agent.name!r} loads no checkpoint (only "
+                          f"{', '.join(loaders)} do); remove it or change agent.name")
+    if exp.agent.init is not None and "ppo" not in exp.stages:
+        raise ConfigError(f"{source}: agent.init: only stage ppo starts from it, and stages are "
+                          f"[{', '.join(exp.stages)}]; for eval use agent.checkpoint")
     if "checkpoint" not in produced:
         checks.append(("agent.checkpoint", exp.agent.checkpoint))
         checks.append(("agent.init", exp.agent.init))
-        needs = getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False)
         if needs and exp.agent.checkpoint is None and "eval" in exp.stages:
             raise ConfigError(f"{source}: agent.checkpoint: agent {exp.agent.name!r} needs a policy.pt "
                               "(or a training stage before eval)")

@@ -47,7 +47,7 @@ def build_agent(exp, env: PathPlanningEnv, checkpoint: Path | None = None) -> Ag
     """The experiment's agent for `env` (a checkpoint from an earlier stage overrides the file's)."""
     params = exp.agent.params
     ckpt = checkpoint or exp.agent.checkpoint
-    if ckpt is not None and exp.agent.name != "zero":
+    if ckpt is not None and getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False):
         params = {**params, "checkpoint": Path(ckpt)}
     return registry.make("agent", exp.agent.name, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0],
                          **params)

@@ -25,11 +25,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 import pwl  # noqa: E402
-from pwl.app.analysis import (check_resamples, format_statistics, load, read_train, run_folders,  # noqa: E402
-                              seed_groups, seed_statistics, summary)
+from pwl.app.analysis import (RESAMPLES_HELP, check_resamples, format_statistics, input_files, load,  # noqa: E402
+                              read_train, run_folders, seed_groups, seed_statistics, summary)
 from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.core.cli import Parser  # noqa: E402
-from pwl.core.outputs import check_output_file, write_outputs  # noqa: E402
+from pwl.core.outputs import check_distinct, check_output_file, write_outputs  # noqa: E402
 
 CURVE_COLUMNS = ("eval_return", "eval_lap_rate", "episodic_return", "lap_rate")  # BC, then PPO train.csv
 FIGURE_METRICS = ("clean_lap_rate", "mean_cte_m", "lap_time_s", "return")
@@ -96,6 +96,18 @@ def curves_figure(runs: list[Path]) -> str | None:
         return _img(path.read_bytes(), "training curves")
 
 
+def report_inputs(paths: list[Path]) -> dict[str, Path]:
+    """What the page is made of, for `check_distinct` on -o: the files `pwl.analysis` reads
+    (`input_files`: each run's episodes.csv, train.csv, config.yaml), the snapshots under each run's
+    frames/ and the evaluation videos the page links to. Any other name, as the default
+    `<folder>/report.html` (written again by the next call), is allowed."""
+    out = input_files(*paths)
+    for run in run_folders(*paths):
+        for f in sorted((run / "frames").glob("*.png")) + sorted(run.glob("episode_*.mp4")):
+            out[f"{f.relative_to(run).as_posix()} of {run}"] = f
+    return out
+
+
 def build(paths: list[Path], out: Path, n_resamples: int = 9999) -> str:
     """The page's HTML for the result folders `paths` (a sweep folder stands for its runs)."""
     runs = run_folders(*paths)
@@ -139,13 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m pwl.report", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="a sweep folder results/<sweep>, or run folders")
     parser.add_argument("-o", "--out", type=Path, default=None, help="default: <first folder>/report.html")
-    parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples (default 9999)")
+    parser.add_argument("--resamples", type=int, default=9999, help=RESAMPLES_HELP)
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
     out = args.out or args.runs[0] / "report.html"
     try:
         check_resamples(args.resamples)
         check_output_file(out, "-o", create_parents=True)
+        check_distinct({"-o": out}, report_inputs(args.runs))
         page = build(args.runs, out, args.resamples)
         write_outputs({out: page})
     except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/errors.py)

@@ -372,8 +372,13 @@ def materialise_pools(exp, cache_dir: str | Path = Path("results") / ".cache" / 
         if spec.generate is not None:  # pool + generate: the pool's folders, then the generated ones
             have = [Path(p) for p in spec.pool or []]
             spec.pool = have + [g for g in generated_pool(spec.generate, cache_dir) if g not in have]
+    ev = exp.for_eval()  # with eval.obstacles: the track sets are evaluated with them
     for name in exp.eval.tracks:
-        PathPlanningEnv(eval_env_config(exp, name)).close()
+        env = PathPlanningEnv(eval_env_config(ev, name))
+        try:
+            env.reset(seed=exp.eval_seed0)  # a random layout must fit, a start pose be clear
+        finally:
+            env.close()
 
 
 def eval_env_config(exp, name: str, raceline: Path | None = None):

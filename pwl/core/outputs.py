@@ -4,7 +4,8 @@ A command that writes files (`pwl.analysis --csv`, `pwl.report -o`, `pwl.plot -o
 --plot`, `pwl.tracks generate --plot`) first asks `check_output_file` of each path, so a bad one is
 refused before minutes of work, and then writes them through `write_outputs`: every file under a
 temporary name first, renamed into place only when all are written, so a failure leaves neither a
-partial file nor the folders it made.
+partial file nor the folders it made. `check_distinct` refuses, before any work as well, an output
+that is one of the command's input files or another of its outputs.
 """
 from __future__ import annotations
 
@@ -55,6 +56,38 @@ def check_output_file(path: str | Path, option: str, image: bool = False, create
         for folder in missing:  # deepest first
             folder.rmdir()
     return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    """Whether `a` and `b` name one file: the same path once symlinks and `..` are resolved, or (both
+    existing) the same inode, e.g. a hard link or another spelling on a case-insensitive disk."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): only the path could tell
+        return False
+
+
+def check_distinct(outputs: dict[str, str | Path | None], inputs: list[str | Path] | dict[str, str | Path]) -> None:
+    """Refuse (one-line ValueError naming both) an output that is the same file as an input or as
+    another output, before any work: writing it would replace the input the command reads (a run's
+    episodes.csv, a centerline) or leave only the last of two outputs.
+
+    `outputs` is `{option: path}` (None: not given); `inputs` the files the command reads, a list of
+    paths or `{what: path}` to name them in the message. An input need not exist: writing one of the
+    names a command would read (e.g. a run folder's train.csv) is refused too, as the next reading
+    would take the output for it."""
+    given = [(option, Path(path)) for option, path in outputs.items() if path is not None]
+    named = list(inputs.items()) if isinstance(inputs, dict) else [(str(p), p) for p in inputs]
+    for i, (option, path) in enumerate(given):
+        for other, other_path in given[:i]:
+            if _same(path, other_path):
+                raise ValueError(f"{option} {path}: the same file as {other} {other_path}; give each output its own file")
+        for what, source in named:
+            if _same(path, Path(source)):
+                where = "" if str(what) == str(source) else f" ({source})"
+                raise ValueError(f"{option} {path}: is an input file, {what}{where}; writing it would replace it")
 
 
 def write_outputs(outputs: dict[Path, Content]) -> None:

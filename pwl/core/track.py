@@ -77,8 +77,34 @@ class OccupancyMap:
         return (*corners.min(axis=0), *corners.max(axis=0))
 
 
+MAP_MODES = ("trinary", "scale", "raw")  # ROS map_server's `mode` values; trinary is the default
+DEFAULT_OCCUPIED_THRESH = 0.65  # map_server requires both; these are the values map_saver writes
+DEFAULT_FREE_THRESH = 0.196
+RAW_OCCUPIED = 100  # a raw map's occupied value (0 = free; every other value is unknown)
+
+
 def load_map(yaml_path: str | Path) -> OccupancyMap:
-    """Load a ROS map_server yaml + image, honouring resolution, origin, negate, occupied_thresh."""
+    """Load a ROS map_server yaml + image (https://wiki.ros.org/map_server, "Value Interpretation").
+
+    Keys: `image`, `resolution`, `origin` (required), `mode` (trinary | scale | raw, default
+    trinary), `negate` (0/1 or a bool, default 0), `occupied_thresh` / `free_thresh` (numbers in
+    [0, 1] with free_thresh < occupied_thresh; defaults 0.65 / 0.196). A pixel's value is the mean
+    of its colour channels (alpha ignored); a 16-bit image (uint16) counts in 0..65535, whatever its
+    values, an 8-bit one in 0..255 (full = 65535 or 255).
+
+    - trinary and scale: p = (full - value) / full (value / full with negate); p > occupied_thresh
+      is occupied, p < free_thresh free, the rest unknown (scale gives the unknown band graded
+      probabilities, which a binary grid does not keep: the two modes give the same grid).
+    - raw: the value is the occupancy itself, as map_server passes it through (255 - value with
+      negate; a 16-bit value is first rounded to the 8-bit value it stands for, value / 257, and a
+      colour mean truncated to an integer): 100 is occupied, 0 free, anything else (1..99 graded
+      probabilities, 255 = -1 as int8, ...) unknown; the thresholds are checked but not used.
+
+    `occupied` is binary: unknown counts as free. Refused (TrackError naming the yaml and the key):
+    an unknown mode, a bad negate, non-numeric thresholds or thresholds outside [0, 1],
+    free_thresh >= occupied_thresh, occupied_thresh 1.0 in trinary/scale mode (nothing can exceed
+    it), and a map with no occupied cell at all (no walls: not a track map).
+    """
     yaml_path = Path(yaml_path)
     if not yaml_path.is_file():
         raise TrackError(f"map file not found: {yaml_path}")
@@ -95,12 +121,14 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     if not isinstance(raw_origin, list) or len(raw_origin) not in (2, 3):
         raise TrackError(f"{yaml_path}: origin: expected [x, y, yaw], got {raw_origin!r}")
     origin = [_map_number(yaml_path, {"origin": v}, "origin") for v in raw_origin] + [0.0]
+    mode = meta.get("mode", "trinary")
+    if not isinstance(mode, str) or mode not in MAP_MODES:
+        raise TrackError(f"{yaml_path}: mode: expected one of {', '.join(MAP_MODES)} (ROS map_server), got {mode!r}")
     negate = meta.get("negate", 0)
     if negate not in (0, 1) or isinstance(negate, float):
         raise TrackError(f"{yaml_path}: negate: expected 0 or 1, got {negate!r}")
-    thresh = {k: _map_number(yaml_path, meta, k) for k in ("occupied_thresh", "free_thresh") if k in meta}
-    if not all(0.0 <= v <= 1.0 for v in thresh.values()):
-        raise TrackError(f"{yaml_path}: occupied_thresh / free_thresh: must be in [0, 1], got {thresh}")
+    negate = int(negate)
+    occupied_thresh, free_thresh = _map_thresholds(yaml_path, meta, mode)
     if not isinstance(meta["image"], str) or not meta["image"].strip():
         raise TrackError(f"{yaml_path}: image: expected a file name, got {meta['image']!r}")
     image_path = Path(meta["image"])
@@ -111,14 +139,49 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     img = _read_image(image_path)
     if img is None or img.size == 0:
         raise TrackError(f"{yaml_path}: image: cannot read map image {image_path} (not an image)")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise TrackError(f"{yaml_path}: image: {image_path.name} has {img.dtype} pixels; "
+                         "a map image must be 8- or 16-bit (unsigned)")
+    full = 65535.0 if img.dtype == np.uint16 else 255.0  # by the pixel type, never by the values
     if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
         img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
     img = img.astype(float)
-    if img.max() > 255:  # 16-bit images
-        img = img / 257.0
-    occ_prob = img / 255.0 if negate else (255.0 - img) / 255.0
-    occupied = occ_prob > thresh.get("occupied_thresh", 0.65)
+    if mode == "raw":
+        value = np.floor(img) if full == 255.0 else np.rint(img / 257.0)
+        if negate:
+            value = 255.0 - value
+        occupied = value == RAW_OCCUPIED
+        if not occupied.any():
+            raise TrackError(f"{yaml_path}: no occupied cell: mode raw marks a cell occupied only where "
+                             f"{image_path.name}{' negated' if negate else ''} has the value {RAW_OCCUPIED} "
+                             "(0 = free, others unknown), and no pixel has it (is the map trinary?)")
+    else:
+        occ_prob = img / full if negate else (full - img) / full
+        occupied = occ_prob > occupied_thresh
+        if not occupied.any():
+            raise TrackError(f"{yaml_path}: no occupied cell: no pixel of {image_path.name} is "
+                             f"{'bright' if negate else 'dark'} enough for an occupancy probability above "
+                             f"occupied_thresh {occupied_thresh:g} (negate {negate}); a track map needs walls")
     return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
+
+
+def _map_thresholds(yaml_path: Path, meta: dict, mode: str) -> tuple[float, float]:
+    """(occupied_thresh, free_thresh) of a map yaml, checked (see `load_map`)."""
+    values = {}
+    for key, default in (("occupied_thresh", DEFAULT_OCCUPIED_THRESH), ("free_thresh", DEFAULT_FREE_THRESH)):
+        v = _map_number(yaml_path, meta, key) if key in meta else default
+        if not 0.0 <= v <= 1.0:
+            raise TrackError(f"{yaml_path}: {key}: must be in [0, 1], got {meta[key]!r}")
+        values[key] = v
+    occ, free = values["occupied_thresh"], values["free_thresh"]
+    if free >= occ:
+        given = {k: f"{values[k]:g}" + ("" if k in meta else " (the default)") for k in values}
+        raise TrackError(f"{yaml_path}: free_thresh: must be below occupied_thresh, got free_thresh "
+                         f"{given['free_thresh']} >= occupied_thresh {given['occupied_thresh']}")
+    if occ >= 1.0 and mode != "raw":
+        raise TrackError(f"{yaml_path}: occupied_thresh 1.0: no cell can be occupied (a cell is occupied "
+                         "when its occupancy probability, at most 1, exceeds occupied_thresh)")
+    return occ, free
 
 
 def _read_image(path: Path) -> np.ndarray | None:

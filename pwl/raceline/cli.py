@@ -10,7 +10,8 @@ import numpy as np
 
 from pwl.core.cli import Parser
 from pwl.core.interfaces import VehicleParams
-from pwl.core.outputs import check_output_file, write_outputs
+from pwl.core.outputs import check_distinct, check_output_file, write_outputs
+from pwl.core.results import read_yaml
 from pwl.core.track import OccupancyMap, TrackError, load_map, read_centerline_csv
 from pwl.raceline.cache import check_walls
 from pwl.raceline.corridor import validate_centerline
@@ -75,6 +76,26 @@ def _options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--qp-solver", choices=QP_SOLVERS, default="piqp", help="QP solver")
 
 
+def _inputs(args) -> dict[str, Path]:
+    """The files -o and --plot must not replace: the centerline CSV, the --map yaml and its image
+    (when the yaml names one; a yaml that cannot be read is reported by `load_map` later).
+    --direction-from and the map's <name>_raceline.csv are read only for their row order, which the
+    new raceline keeps, so writing over them (regenerating a raceline) stays allowed."""
+    out = {}
+    if args.centerline is not None:
+        out["the centerline"] = Path(args.centerline)
+    if args.map:
+        out["--map"] = Path(args.map)
+        try:
+            meta = read_yaml(args.map)
+        except ValueError:
+            meta = None
+        image = meta.get("image") if isinstance(meta, dict) else None
+        if isinstance(image, str) and image.strip():
+            out["the map image"] = Path(args.map).parent / image  # an absolute image path stays as it is
+    return out
+
+
 def _centerline(args) -> tuple[np.ndarray, str, str, OccupancyMap | None]:
     """(centerline, source name, what the direction came from, map)."""
     occ = load_map(args.map) if args.map else None
@@ -131,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
             bounds=args.bounds or "auto", qp_solver=args.qp_solver)
         output = check_output_file(args.output, "-o")
         plot = check_output_file(args.plot, "--plot", image=True) if args.plot else None
+        check_distinct({"-o": output, "--plot": plot}, _inputs(args))
         centerline, source, why, occ = _centerline(args)
         result = optimize_raceline(centerline, occ, **asdict(opts))
         if occ is not None:
