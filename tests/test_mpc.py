@@ -349,3 +349,19 @@ def test_closed_loop_lap_on_skir_beats_pure_pursuit():
     assert lap["cte_max"] < 0.1
     assert mpc.stats["mpc_fallbacks"] == 0
     assert mpc.stats["mpc_solves"] == pytest.approx(lap["lap_time"] * 10, abs=1)
+
+
+def test_an_eval_whose_solver_keeps_falling_back_warns(caplog):
+    import logging
+
+    from pwl.app.evaluate import warn_fallbacks
+
+    rows = [{"controller_mpc_solves": 100, "controller_mpc_fallbacks": 6},
+            {"controller_mpc_solves": 100, "controller_mpc_fallbacks": 4}]
+    with caplog.at_level(logging.WARNING, logger="pwl"):
+        warn_fallbacks("mpc", rows)  # 10 of 200: 5 %, no warning
+        assert not caplog.records
+        warn_fallbacks("mpc", rows + [{"controller_mpc_solves": 50, "controller_mpc_fallbacks": 50}])
+    (record,) = caplog.records
+    assert "60 of 250 solves fell back" in record.getMessage()
+    warn_fallbacks("pure_pursuit", [{"controller_x": 1}])  # no solver: nothing to say

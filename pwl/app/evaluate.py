@@ -6,6 +6,7 @@ everything offline. Videos stream to the encoder while the episode runs (pwl/app
 """
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -115,4 +116,19 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
             rows.append(row)
             laps = sum(r["lap_completed"] for r in rows)
             bar.set_postfix(laps=f"{laps}/{len(rows)}", cte=f"{np.mean([r['mean_cte_m'] for r in rows]):.3f}")
+    warn_fallbacks(exp.controller.name, rows)
     return rows
+
+
+def warn_fallbacks(controller: str, rows: list[dict]) -> None:
+    """A warning when the controller's solver fell back (kept its last plan) on more than a tenth of
+    its solves (`controller_<x>_fallbacks` / `controller_<x>_solves` in episodes.csv): a controller
+    that never solves drives nowhere, and the episodes alone read as a slow or timid car."""
+    for key in {k for r in rows for k in r if k.startswith("controller_") and k.endswith("_fallbacks")}:
+        solves = sum(r.get(key.removesuffix("_fallbacks") + "_solves", 0) for r in rows)
+        fallbacks = sum(r[key] for r in rows)
+        if solves and fallbacks > 0.1 * solves:
+            logging.getLogger("pwl").warning(
+                f"controller {controller}: {fallbacks} of {solves} solves fell back to the last plan "
+                f"({100 * fallbacks / solves:.0f} %; the solver did not converge): check its horizon, dt and "
+                "iteration limit (controller.*)")
