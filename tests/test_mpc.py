@@ -351,17 +351,24 @@ def test_closed_loop_lap_on_skir_beats_pure_pursuit():
     assert mpc.stats["mpc_solves"] == pytest.approx(lap["lap_time"] * 10, abs=1)
 
 
-def test_an_eval_whose_solver_keeps_falling_back_warns(caplog):
+def test_an_eval_whose_solver_keeps_falling_back_warns():
     import logging
 
     from pwl.app.evaluate import warn_fallbacks
 
-    rows = [{"controller_mpc_solves": 100, "controller_mpc_fallbacks": 6},
-            {"controller_mpc_solves": 100, "controller_mpc_fallbacks": 4}]
-    with caplog.at_level(logging.WARNING, logger="pwl"):
+    seen = []  # a handler on pwl's logger itself (the commands stop it propagating to pytest's)
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = seen.append
+    logger = logging.getLogger("pwl")
+    logger.addHandler(handler)
+    try:
+        rows = [{"controller_mpc_solves": 100, "controller_mpc_fallbacks": 6},
+                {"controller_mpc_solves": 100, "controller_mpc_fallbacks": 4}]
         warn_fallbacks("mpc", rows)  # 10 of 200: 5 %, no warning
-        assert not caplog.records
+        assert not seen
         warn_fallbacks("mpc", rows + [{"controller_mpc_solves": 50, "controller_mpc_fallbacks": 50}])
-    (record,) = caplog.records
+        warn_fallbacks("pure_pursuit", [{"controller_x": 1}])  # no solver: nothing to say
+    finally:
+        logger.removeHandler(handler)
+    (record,) = seen
     assert "60 of 250 solves fell back" in record.getMessage()
-    warn_fallbacks("pure_pursuit", [{"controller_x": 1}])  # no solver: nothing to say
