@@ -225,6 +225,7 @@ def passable(ref: ReferencePath, segments: np.ndarray, centres: np.ndarray, size
     ok = np.zeros(len(centres), dtype=bool)
     for i, c in enumerate(centres):
         others = np.delete(centres, i, axis=0)
+        on_line = ref.sample(np.array([ref.project(c)[0]]))[0, :2]  # where the car meets the box
         for lane in side_lanes(ref, c, size, width, length):
             origin = lane[0]
             t = (lane[1] - lane[0]) / np.linalg.norm(lane[1] - lane[0])
@@ -232,7 +233,20 @@ def passable(ref: ReferencePath, segments: np.ndarray, centres: np.ndarray, size
             u_lim = (0.0, float(np.linalg.norm(lane[1] - lane[0])))
             v_lim = (0.0, float(np.linalg.norm(lane[3] - lane[0])))
             if not (_segments_hit_rect(segments, origin, t, n, u_lim, v_lim)
-                    or _boxes_hit_rect(others, size, origin, t, n, u_lim, v_lim)):
+                    or _boxes_hit_rect(others, size, origin, t, n, u_lim, v_lim)
+                    or _beyond_a_wall(segments, on_line, lane.mean(axis=0))):
                 ok[i] = True
                 break
     return ok
+
+
+def _beyond_a_wall(segments: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether a wall segment crosses the way from `a` (the raceline at a box) to `b` (a lane's centre):
+    a lane clear of walls can still lie behind one (beside a box wider than the corridor, or on the
+    other side of a thin wall), where no car gets to."""
+    d = b - a
+    length = float(np.hypot(*d))
+    if length < 1e-9:
+        return False
+    t = d / length
+    return _segments_hit_rect(segments, a, t, np.array([-t[1], t[0]]), (0.0, length), (0.0, 0.0))

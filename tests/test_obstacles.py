@@ -16,7 +16,8 @@ SIZE = 0.35
 
 def lane_is_free(env: PathPlanningEnv, centre: np.ndarray, side: float, width: float, length: float) -> bool:
     """pymunk: a lane `width` wide beside the box (along the raceline normal at its projection) and
-    (box extent + length) long overlaps no wall and no other box. Shrunk by 2 mm against ties."""
+    (box extent + length) long overlaps no wall and no other box, and no wall lies between it and the
+    raceline at the box. Shrunk by 2 mm against ties."""
     s, _, _ = env.ref.project(centre)
     th = env.ref.sample(np.array([s]))[0, 3]
     t, n = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
@@ -27,7 +28,13 @@ def lane_is_free(env: PathPlanningEnv, centre: np.ndarray, side: float, width: f
     corners = [tuple(centre + a * t + b * n) for a, b in ((-u, v0), (u, v0), (u, v1), (-u, v1))]
     probe = pymunk.Poly(env.world.space.static_body, corners)
     probe.filter = pymunk.ShapeFilter(mask=WORLD_FILTER.categories)
-    return not env.world.space.shape_query(probe)
+    if env.world.space.shape_query(probe):
+        return False
+    # and reachable: no wall segment between the raceline at the box and the lane's centre
+    on_line = tuple(env.ref.sample(np.array([s]))[0, :2])
+    mid = tuple(centre + 0.5 * (v0 + v1) * n)
+    hits = env.world.space.segment_query(on_line, mid, 0.0, pymunk.ShapeFilter(mask=WORLD_FILTER.categories))
+    return not any(isinstance(h.shape, pymunk.Segment) for h in hits)
 
 
 def test_random_layouts_leave_a_lane_beside_every_box():
@@ -76,6 +83,25 @@ def test_two_boxes_side_by_side_with_a_narrow_gap_are_passed_as_one():
     assert not lane_is_free(env, narrow[0], -1.0, 0.51, 0.58) and not lane_is_free(env, narrow[1], 1.0, 0.51, 0.58)
     expect = [lane_is_free(env, narrow[0], 1.0, 0.51, 0.58), lane_is_free(env, narrow[1], -1.0, 0.51, 0.58)]
     assert list(ok) == expect
+
+
+def test_a_lane_behind_a_wall_is_not_a_way_past():
+    """A straight corridor 2 m wide between two walls, a second corridor beyond the upper one: a box
+    wider than the corridor has its lanes outside it, clear of walls, but behind them."""
+    from envs.obstacles import _beyond_a_wall
+
+    segs = np.array([[[-50.0, -1.0], [50.0, -1.0]], [[-50.0, 1.0], [50.0, 1.0]], [[-50.0, 3.1], [50.0, 3.1]]])
+    on_line = np.array([0.0, 0.0])
+    assert not _beyond_a_wall(segs, on_line, np.array([0.0, 0.6]))  # beside a small box, in the corridor
+    assert _beyond_a_wall(segs, on_line, np.array([0.0, 2.0]))  # in the next corridor, behind a wall
+    assert _beyond_a_wall(segs, on_line, np.array([0.0, -5.5]))  # outside, beside a 10 m box
+    assert not _beyond_a_wall(segs, on_line, on_line)
+
+
+def test_a_random_box_wider_than_the_track_is_refused():
+    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": 1, "size": 10.0}})
+    with pytest.raises(TrackError, match="no passable layout"):  # its lanes were outside the walls
+        env.reset(seed=0)
 
 
 def test_impossible_layouts_are_a_clear_error():
