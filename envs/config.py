@@ -20,8 +20,9 @@ ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets"]
 class TrackConfig(StrictModel):
     """Where the track comes from: a ROS map (walls) and a raceline or centerline CSV, or a pool.
 
-    The skir defaults apply only when `track` is absent: a section naming a map, a centerline or a
-    pool gets no default raceline (`{map: X, centerline: Y}` drives Y on X). A pool is a list of
+    The skir defaults apply only when `track` is absent: a section naming any of map, raceline,
+    centerline or pool gets no default for the others (`{map: X, centerline: Y}` drives Y on X,
+    `{raceline: Y}` drives Y with no map: no walls). A pool is a list of
     track folders or glob patterns (`track: [a, b]`, `track: "gen/*"` or `track: {pool: [...]}`);
     each episode draws one of its tracks (env seed).
     """
@@ -43,11 +44,10 @@ class TrackConfig(StrictModel):
             data = [data]
         if isinstance(data, (list, tuple)):
             data = {"pool": list(data)}
-        if isinstance(data, dict) and any(k in data for k in ("map", "centerline", "pool", "generate")):
-            data = dict(data)
+        if isinstance(data, dict) and any(k in data for k in ("map", "raceline", "centerline", "pool", "generate")):
+            data = dict(data)  # a track named in part is that track: none of skir's files fill the rest
             data.setdefault("raceline", None)
-            if "pool" in data or "generate" in data:
-                data.setdefault("map", None)
+            data.setdefault("map", None)
         return data
 
     @pydantic.model_validator(mode="after")
@@ -208,3 +208,26 @@ class PathEnvConfig(StrictModel):
     obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
     env: EnvConfig = pydantic.Field(default_factory=EnvConfig)
     controller: ControllerConfig = pydantic.Field(default_factory=ControllerConfig)
+
+
+class EnvConfigError(ValueError):
+    """A bad env config (`gym.make("pwl/PathPlanning-v0", config=...)`), in one line naming the key."""
+
+
+def parse_env_config(config) -> PathEnvConfig:
+    """`config` (a PathEnvConfig, a dict of sections, or None) as a PathEnvConfig; EnvConfigError in
+    one line (pydantic's own message spans several) for anything else."""
+    if isinstance(config, PathEnvConfig):
+        return config
+    if config is None:
+        config = {}
+    if not isinstance(config, dict):
+        raise EnvConfigError(f"env config must be a mapping of sections ({', '.join(PathEnvConfig.model_fields)}), "
+                             f"got {type(config).__name__}")
+    try:
+        return PathEnvConfig(**config)
+    except pydantic.ValidationError as e:
+        err, more = e.errors()[0], e.error_count() - 1
+        loc = ".".join(str(p) for p in err["loc"])
+        raise EnvConfigError(f"env config: {loc + ': ' if loc else ''}{err['msg'].removeprefix('Value error, ')}"
+                             + (f" (and {more} more)" if more else "")) from None

@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.config import PathEnvConfig
+from envs.config import PathEnvConfig, parse_env_config
 from envs.observations import Observation
 from envs.obstacles import check_layouts, load_layouts, random_layout, start_is_clear
 from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
@@ -33,7 +33,7 @@ class PathPlanningEnv(gym.Env):
 
     def __init__(self, config: dict | PathEnvConfig | None = None, render_mode: str | None = None,
                  track: Track | None = None):
-        self.cfg = config if isinstance(config, PathEnvConfig) else PathEnvConfig(**(config or {}))
+        self.cfg = parse_env_config(config)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not supported; allowed: rgb_array")
         self.render_mode = render_mode
@@ -59,6 +59,12 @@ class PathPlanningEnv(gym.Env):
                                  f"longer than half the {t.length:.1f} m lap; lower env.predict_time")
         self.controller = self._make_controller()
         self._own_controller = self.controller  # wrappers (e.g. BC's noisy expert) may replace self.controller
+        if cfg.speed is None and getattr(self.controller.params, "speed", None) is None:  # the raceline's vx is driven
+            for t in self.tracks:
+                if not (t.waypoints[:, 2] > 0).all():
+                    raise TrackError(f"track {t.name}: the raceline's speeds (vx_mps) go down to "
+                                     f"{t.waypoints[:, 2].min():g} m/s, and with env.speed: null they are driven; "
+                                     "give speeds > 0 or set env.speed")
         self._track_index = -1
         self._built: dict[int, tuple[ReferencePath, World]] = {}  # per pool track, see _use_track
         self._use_track(0)
@@ -69,6 +75,7 @@ class PathPlanningEnv(gym.Env):
         self._layouts, self._obstacle_size = self._load_obstacles()
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
         self._scan: np.ndarray | None = None
+        self._ended = False  # the last step ended the episode (step() then needs a reset())
         self.last_offsets = np.zeros(cfg.horizon)  # the offsets applied last (observation prev_offsets)
         self.observe = Observation(self, list(cfg.observation))
         self.observation_space = gym.spaces.Box(self.observe.low, self.observe.high, dtype=np.float32)
@@ -213,6 +220,7 @@ class PathPlanningEnv(gym.Env):
         self.controller.reset()
 
         self._s, self._idx, lateral = self.ref.project((x, y))
+        self._ended = False
         self._progress = 0.0
         self._time = 0.0
         self._steps = 0
@@ -227,6 +235,8 @@ class PathPlanningEnv(gym.Env):
         return obs, {"s": self._s, "start_s": start_s, "track": self.track.name, "obstacles": obstacles.copy()}
 
     def step(self, action):
+        if self._ended:  # gymnasium leaves this undefined; here it would keep counting laps and penalties
+            raise RuntimeError("step() after the episode ended (terminated or truncated): call reset() first")
         cfg, rew = self.cfg.env, self.cfg.env.reward
         o = np.asarray(action, dtype=np.float64).reshape(-1)
         if o.shape != (cfg.horizon,):
@@ -308,6 +318,7 @@ class PathPlanningEnv(gym.Env):
                 "cte": abs(lateral), "progress": self._progress / goal, "sim_time": self._time}
         if terminated or truncated:
             info["episode_stats"] = self.episode_stats(collided, lap_completed)
+            self._ended = True
         return obs, reward, terminated, truncated, info
 
     def episode_stats(self, collided: bool, lap_completed: bool) -> dict[str, Any]:

@@ -1,4 +1,6 @@
 """The gymnasium env: API contract, determinism, episode logic, and zero-offset Pure Pursuit laps."""
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -178,3 +180,52 @@ def test_pool_weights_set_the_draw_frequencies_and_unknown_names_are_refused():
     assert abs(np.mean(draws) - 0.75) < 4 * np.sqrt(0.75 * 0.25 / 400)
     with pytest.raises(TrackError, match="nowhere not in the pool"):
         PathPlanningEnv({"track": {**pool, "weights": {"nowhere": 2.0}}})
+
+
+def test_a_track_named_by_its_raceline_alone_gets_no_default_map():
+    """`track: {raceline: Y}` drives Y without walls, not on skir's map (whose default used to fill in)."""
+    heldout = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "heldout" / "heldout_raceline.csv"
+    env = PathPlanningEnv({"track": {"raceline": str(heldout)}})
+    assert env.cfg.track.map is None and env.track.occupancy is None and not env.track.walls
+    env.reset(seed=0)
+    assert np.all(env.scan() == env.world.lidar.max_range)  # nothing to see: no walls
+
+
+@pytest.mark.parametrize("config, expect", [({"env": 5}, "env config: env: Input should be a valid dictionary"),
+                                            ({"foo": 1}, "env config: foo: Extra inputs"),
+                                            ({"env": {"horizon": 0}}, "env config: env.horizon"),
+                                            ([1, 2], "must be a mapping of sections")])
+def test_gym_make_config_errors_are_one_line(config, expect):
+    import envs  # noqa: F401  (registers the id)
+    from envs.config import EnvConfigError
+
+    with pytest.raises(EnvConfigError) as e:
+        gym.make("pwl/PathPlanning-v0", config=config)
+    assert expect in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("vx", [0.0, -3.0])
+def test_a_raceline_whose_speeds_are_driven_must_move_forward(tmp_path, vx):
+    from pwl.core.track import TrackError, read_raceline_csv
+
+    skir = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir"
+    rows = read_raceline_csv(skir / "skir_raceline.csv")
+    rows[:, 5] = vx
+    np.savetxt(tmp_path / "r.csv", rows, delimiter="; ", fmt="%.7f")
+    track = {"map": str(skir / "skir_map.yaml"), "raceline": str(tmp_path / "r.csv")}
+    with pytest.raises(TrackError, match="speeds .vx_mps. go down to"):
+        PathPlanningEnv({"track": track, "env": {"speed": None}})
+    PathPlanningEnv({"track": track, "env": {"speed": 2.0}}).close()  # a fixed speed never reads them
+
+
+def test_step_after_the_episode_ended_needs_a_reset():
+    env = PathPlanningEnv({"env": {"time_limit_s": 0.3}})
+    env.reset(seed=0)
+    ended = False
+    while not ended:
+        _, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape))
+        ended = term or trunc
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(env.action_space.shape))
+    env.reset(seed=1)
+    env.step(np.zeros(env.action_space.shape))  # a fresh episode steps again

@@ -10,6 +10,7 @@ import sys
 
 import pydantic
 
+from envs.config import EnvConfigError
 from pwl.app.config import ConfigError
 from pwl.core.cli import EXIT_USER_ERROR
 from pwl.core.registry import RegistryError
@@ -20,7 +21,7 @@ from pwl.core.track import TrackError
 def error_types(inputs: bool = True) -> tuple[type[BaseException], ...]:
     """The exception types of bad input (`inputs`: also OSError, e.g. an unreadable file)."""
     types: list[type[BaseException]] = [ConfigError, TrackError, RegistryError, pydantic.ValidationError,
-                                        FolderLockedError]
+                                        FolderLockedError, EnvConfigError]
     policy = sys.modules.get("agents.policy")  # not imported: no checkpoint was read (keeps torch out)
     if policy is not None:
         types.append(policy.CheckpointError)
@@ -40,7 +41,7 @@ def describe(e: BaseException) -> str:
         text = f"{where}{e.strerror}"
     else:
         text = str(e) or e.__class__.__name__
-    label = {"ConfigError": "config error", "TrackError": "track error",
+    label = {"ConfigError": "config error", "EnvConfigError": "config error", "TrackError": "track error",
              "CheckpointError": "checkpoint error"}.get(type(e).__name__, "error")
     line = " ".join(text.split())  # one line, whatever the message held
     return f"{label}: {line[:2000]}"
