@@ -455,3 +455,28 @@ def test_bootstrap_ci_of_degenerate_groups_warns_nothing():
                 assert lo <= hi or np.isnan(lo)
         assert np.isnan(bootstrap_ci([1.0], "mean", n_resamples=100)[0])  # one run: NaN, documented
         assert bootstrap_ci([1.0, 1.0], "iqm", n_resamples=100) == (1.0, 1.0)  # all equal: zero width
+
+
+# ---- runs of one YAML with other --set values, failed runs ---------------------------------------------
+
+def test_runs_sharing_a_name_are_not_averaged_into_one_row(tmp_path, capsys):
+    from pwl.app.analysis import load, summary
+
+    a, b = fake_run(tmp_path / "a"), fake_run(tmp_path / "b")
+    cfg = yaml.safe_load((a / "config.yaml").read_text())
+    for run in (a, b):
+        (run / "config.yaml").write_text(yaml.safe_dump({**cfg, "name": "same"}))
+    (b / "episodes.csv").write_text((b / "episodes.csv").read_text().replace("0.01", "0.05"))
+    table = summary(load(a, b))
+    assert list(table["run"]) == ["same (a)", "same (b)"]
+    assert table["mean_cte_m"].nunique() == 2  # each run's own figure, not their mean
+
+
+def test_a_failed_run_in_a_sweep_is_named_not_dropped_silently(tmp_path, capsys):
+    sweep = tmp_path / "sweep"
+    fake_run(sweep / "0")
+    (sweep / "1").mkdir()
+    (sweep / "1" / "config.yaml").write_text((sweep / "0" / "config.yaml").read_text())
+    assert analysis_main([str(sweep)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "left out 1 run folder(s) with no results" in err and str(sweep / "1") in err

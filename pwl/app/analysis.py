@@ -138,7 +138,25 @@ def load(*paths: str | Path) -> pd.DataFrame:
         frames.append(df)
     if not frames:
         raise FileNotFoundError("no results folder with an episodes.csv among: " + ", ".join(map(str, paths)))
-    return pd.concat(frames, ignore_index=True)
+    return _distinct_runs(pd.concat(frames, ignore_index=True))
+
+
+def _distinct_runs(df: pd.DataFrame) -> pd.DataFrame:
+    """`run` (the config's name) made unique per folder: two folders of one YAML run with other
+    `--set` values share a name, and the per-run table would average them into one row. Such
+    names get the folder appended, `name (folder)`, or its path where folder names repeat too."""
+    paths = df.groupby("run", sort=False)["path"].unique()
+    shared = {run: list(p) for run, p in paths.items() if len(p) > 1}
+    if not shared:
+        return df
+    label = {}
+    for run, folders in shared.items():
+        names = [Path(f).name for f in folders]
+        for f, name in zip(folders, names):
+            label[f] = f"{run} ({name if names.count(name) == 1 else f})"
+    df = df.copy()
+    df["run"] = [label.get(p, r) for p, r in zip(df["path"], df["run"])]
+    return df
 
 
 def summary(df: pd.DataFrame) -> pd.DataFrame:
@@ -169,6 +187,29 @@ def to_markdown(table: pd.DataFrame) -> str:
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
     return "\n".join(lines) + "\n"
 
+
+
+def unfinished_folders(*paths: str | Path) -> list[Path]:
+    """Run folders among `paths` (given, or inside a given sweep) with a config.yaml but neither
+    episodes.csv nor train.csv: runs that failed or have not finished, left out of every table."""
+    out = []
+    for p in map(Path, paths):
+        if not p.is_dir():
+            continue
+        for c in [p, *sorted(q for q in p.iterdir() if q.is_dir())]:
+            if (c / "config.yaml").is_file() and not any((c / f).is_file() for f in ("episodes.csv", "train.csv")):
+                out.append(c)
+    return out
+
+
+def note_unfinished(*paths: str | Path) -> None:
+    """One line on stderr naming the runs left out (`unfinished_folders`), so a seed statistic over
+    fewer seeds than run is not read as the whole sweep."""
+    left = unfinished_folders(*paths)
+    if left:
+        names = ", ".join(str(p) for p in left[:5]) + (f", ... ({len(left)} in all)" if len(left) > 5 else "")
+        print(f"note: left out {len(left)} run folder(s) with no results (failed or unfinished): {names}",
+              file=sys.stderr)
 
 
 def run_folders(*paths: str | Path) -> list[Path]:
@@ -456,6 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         return report(e)
+    note_unfinished(*args.runs)
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         if (st["runs"] > 1).any():

@@ -26,7 +26,7 @@ import pandas as pd  # noqa: E402
 
 import pwl  # noqa: E402
 from pwl.app.analysis import (RESAMPLES_HELP, check_resamples, format_statistics, input_files, load,  # noqa: E402
-                              read_train, run_folders, seed_groups, seed_statistics, summary)
+                              note_unfinished, read_train, run_folders, seed_groups, seed_statistics, summary)
 from pwl.app.errors import error_types, report  # noqa: E402
 from pwl.core.cli import Parser  # noqa: E402
 from pwl.core.outputs import check_distinct, check_output_file, write_outputs  # noqa: E402
@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         return report(e)
+    note_unfinished(*args.runs)
     print(out)
     return 0
 
