@@ -184,6 +184,12 @@ class EnvConfig(StrictModel):
                              "of each plan before the next")
         if not self.observation:
             raise ValueError("observation needs at least one component")
+        twice = sorted({o for o in self.observation if self.observation.count(o) > 1})
+        if twice:
+            raise ValueError(f"observation: {', '.join(twice)} listed twice")
+        if self.time_limit_s is not None and self.time_limit_s < 1.0 / self.planner_hz - 1e-9:
+            raise ValueError(f"time_limit_s {self.time_limit_s:g} s is shorter than one planning step "
+                             f"(1 / planner_hz = {1.0 / self.planner_hz:g} s)")
         for key in ("speed", "start_speed"):
             if (getattr(self, key) or 0.0) > self.vehicle.v_max:
                 raise ValueError(f"{key} {getattr(self, key)} exceeds vehicle.v_max {self.vehicle.v_max}")

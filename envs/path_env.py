@@ -183,6 +183,10 @@ class PathPlanningEnv(gym.Env):
         rng = self.np_random
         if len(self.tracks) > 1:  # a pool: draw this episode's track (options={"track": k} picks one)
             k = (options or {}).get("track")
+            if k is not None and not (isinstance(k, (int, np.integer)) and not isinstance(k, bool)
+                                      and 0 <= k < len(self.tracks)):
+                raise ValueError(f"reset options track: an index 0..{len(self.tracks) - 1} into the pool "
+                                 f"({', '.join(t.name for t in self.tracks[:4])}, ...), got {k!r}")
             if k is None:
                 self._resets += 1
                 if self.cfg.track.order == "cycle":

@@ -229,3 +229,12 @@ def test_step_after_the_episode_ended_needs_a_reset():
         env.step(np.zeros(env.action_space.shape))
     env.reset(seed=1)
     env.step(np.zeros(env.action_space.shape))  # a fresh episode steps again
+
+
+@pytest.mark.parametrize("env_cfg, expect", [({"observation": ["pose", "pose"]}, "pose listed twice"),
+                                             ({"time_limit_s": 0.01}, "shorter than one planning step")])
+def test_env_settings_that_make_no_sense_are_refused(env_cfg, expect):
+    from envs.config import EnvConfigError
+
+    with pytest.raises(EnvConfigError, match=expect):
+        PathPlanningEnv({"env": env_cfg})

@@ -74,6 +74,9 @@ def test_pool_switches_tracks_at_reset_seeded_with_fixed_spaces(generated):
     obs, info = env.reset(seed=0, options={"track": 2})
     assert info["track"] == generated[2].name and env.observation_space.contains(obs)
     assert env.ref.length == pytest.approx(env.track.length)
+    for bad in (len(generated), -1, 1.5, True, generated[0].name):  # an index into the pool, nothing else
+        with pytest.raises(ValueError, match="reset options track: an index"):
+            env.reset(seed=0, options={"track": bad})
 
 
 def test_no_start_pose_in_a_wall_over_200_resets(generated):
