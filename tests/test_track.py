@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pwl.core.track import (Track, TrackError, load_map, load_waypoints, read_raceline_csv,
+from pwl.core.track import (Track, TrackError, load_map, load_waypoints, read_centerline_csv, read_raceline_csv,
                         wall_polygons, write_raceline_csv)
 from pwl.core.planning import wrap_angle
 from helpers import write_map
@@ -311,3 +311,16 @@ def test_experiment_track_pool_and_centerline_sections(tmp_path, skir):
     exp_file.write_text(yaml.safe_dump({"name": "t", "track": {"generate": {"count": 3, "seed": 1}}}))
     gen = load_experiment(exp_file).track.generate
     assert (gen.count, gen.seed) == (3, 1)
+
+
+def test_a_header_without_hash_and_a_byte_order_mark_are_read(skir, tmp_path):
+    """pandas writes the header as a plain first line, Excel a UTF-8 BOM: the same numbers either way."""
+    import pandas as pd
+
+    rows = read_raceline_csv(skir / "skir_raceline.csv")
+    pd.DataFrame(rows[:, [1, 2, 0, 3, 4, 5, 6]], columns=["x_m", "y_m", "s_m", "psi_rad", "kappa_radpm", "vx_mps",
+                                                          "ax_mps2"]).to_csv(tmp_path / "pd.csv", index=False)
+    np.testing.assert_allclose(read_raceline_csv(tmp_path / "pd.csv"), rows, rtol=0, atol=1e-12)  # by name
+    text = (skir / "skir_centerline.csv").read_text()
+    (tmp_path / "bom.csv").write_text(text, encoding="utf-8-sig")
+    np.testing.assert_array_equal(read_centerline_csv(tmp_path / "bom.csv"), read_centerline_csv(skir / "skir_centerline.csv"))

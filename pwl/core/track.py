@@ -251,24 +251,33 @@ def read_table(path: str | Path) -> tuple[np.ndarray, list[str] | None]:
     """Numbers (n, k) of a CSV with '#' comment lines, and its column names if a header gives them.
 
     The delimiter (';', ',' or whitespace) is sniffed from the first data line; the names come
-    from the last comment line with exactly k non-numeric fields (e.g. `# s_m; x_m; y_m; ...`).
+    from the last comment line with exactly k non-numeric fields (e.g. `# s_m; x_m; y_m; ...`), or
+    from a first line of names without '#' (as pandas writes). A UTF-8 byte order mark (Excel) is
+    ignored.
     """
     path = Path(path)
     if not path.is_file():
         raise TrackError(f"waypoint file not found: {path}")
-    lines = path.read_text(errors="replace").splitlines()
+    lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
     data_lines = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
     if not data_lines:
         raise TrackError(f"{path}: no data rows")
     first = data_lines[0]
     delimiter = ";" if ";" in first else ("," if "," in first else None)
+    header = [f.strip() for f in first.split(delimiter)]
+    if not all(f and not _is_number(f) for f in header):
+        header = None
+    else:  # a line of names, not numbers
+        data_lines = data_lines[1:]
+        if not data_lines:
+            raise TrackError(f"{path}: no data rows (only the header {first.strip()!r})")
     try:
-        data = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2)
+        data = np.loadtxt(data_lines, delimiter=delimiter, comments="#", ndmin=2)
     except ValueError as e:
         raise TrackError(f"{path}: cannot parse as {delimiter or 'whitespace'}-separated numbers ({e})") from None
     if not np.all(np.isfinite(data)):
         raise TrackError(f"{path}: contains non-finite values")
-    names = None
+    names = header if header is not None and len(header) == data.shape[1] else None
     for ln in lines:
         if ln.lstrip().startswith("#"):
             fields = [f.strip() for f in ln.lstrip()[1:].split(delimiter)]
