@@ -373,7 +373,8 @@ def test_raw_mode_map_gives_the_grid_of_the_equivalent_trinary_map(tmp_path, cap
     assert np.array_equal(load_map(raw / "ring_map.yaml").occupied, wall)
     capfd.readouterr()
     assert tracks.main(["check", str(raw)]) == 0
-    assert capfd.readouterr().out.startswith(f"{raw}: ok")
+    out = capfd.readouterr().out  # ok, with a warning: most of the free cells are unknown values here
+    assert out.splitlines()[-1].startswith(f"{raw}: ok") and "runs over unknown cells" in out
     # negate: the value is 255 - pixel (155 is occupied)
     cv2.imwrite(str(raw / "ring.pgm"), 255 - img)
     set_map_keys(raw, negate=1)
@@ -439,3 +440,33 @@ def test_shipped_maps_match_an_independent_reading_with_the_ros_formula(folder):
     m = load_map(yaml_path)
     assert m.occupied.dtype == bool and np.array_equal(m.occupied, occupied[::-1])
     assert 0.3 < m.occupied.mean() < 0.9
+
+
+def test_a_line_over_unknown_cells_is_a_warning_not_silence(tmp_path):
+    """A slam map's unexplored grey (205) counts as free: a line over it gets one log warning naming
+    the share of its length; a map of free and occupied cells only gets none."""
+    from pwl.core.trackcheck import check_track
+    from pwl.core.track import Track
+
+    folder = track_folder(tmp_path / "t")
+    yaml_path = folder / "ring_map.yaml"
+    image = yaml_path.parent / yaml.safe_load(yaml_path.read_text())["image"]
+    img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+    track = Track.load(map=yaml_path, raceline=folder / "ring_raceline.csv")
+    seen = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = seen.append
+    logging.getLogger("pwl").addHandler(handler)
+    try:
+        check_track(track)
+        assert not seen
+        grey = img.copy()
+        grey[:, grey.shape[1] // 2:][grey[:, grey.shape[1] // 2:] == 254] = 205  # the right half unexplored
+        cv2.imwrite(str(image), grey)
+        check_track(Track.load(map=yaml_path, raceline=folder / "ring_raceline.csv"))
+    finally:
+        logging.getLogger("pwl").removeHandler(handler)
+    (record,) = seen
+    assert "runs over unknown cells" in record.getMessage()
+    share = float(record.getMessage().split(" for ")[1].split(" %")[0])
+    assert 35 <= share <= 65  # about half of a ring centred on the map

@@ -47,6 +47,7 @@ class OccupancyMap:
     resolution: float
     origin: tuple[float, float, float]
     path: Path | None = None
+    unknown: np.ndarray | None = None  # cells neither free nor occupied (counted as free), same layout
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -151,6 +152,7 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
         if negate:
             value = 255.0 - value
         occupied = value == RAW_OCCUPIED
+        unknown = (value != 0) & ~occupied
         if not occupied.any():
             raise TrackError(f"{yaml_path}: no occupied cell: mode raw marks a cell occupied only where "
                              f"{image_path.name}{' negated' if negate else ''} has the value {RAW_OCCUPIED} "
@@ -158,11 +160,13 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     else:
         occ_prob = img / full if negate else (full - img) / full
         occupied = occ_prob > occupied_thresh
+        unknown = ~occupied & (occ_prob >= free_thresh)
         if not occupied.any():
             raise TrackError(f"{yaml_path}: no occupied cell: no pixel of {image_path.name} is "
                              f"{'bright' if negate else 'dark'} enough for an occupancy probability above "
                              f"occupied_thresh {occupied_thresh:g} (negate {negate}); a track map needs walls")
-    return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path)
+    return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path,
+                        unknown[::-1].copy())
 
 
 def _map_thresholds(yaml_path: Path, meta: dict, mode: str) -> tuple[float, float]:

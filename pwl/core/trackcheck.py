@@ -11,6 +11,7 @@ to within half a pixel.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,8 @@ import numpy as np
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath
 from pwl.core.track import OccupancyMap, Track, TrackError
+
+log = logging.getLogger("pwl")
 
 DEFAULT_MARGIN = 0.02  # m between the car's body and a wall, everywhere along the reference line
 FIX_HINT = "python -m pwl.raceline CENTERLINE --map MAP -o OUT"
@@ -149,4 +152,22 @@ def check_track(track: Track, vehicle: VehicleParams = VehicleParams(), margin: 
                          f"{vehicle.length:.2f} m) {what} at s={prof.s[k]:.1f} m (x={prof.poses[k, 0]:.2f}, "
                          f"y={prof.poses[k, 1]:.2f}; {int(bad.sum())} of {len(prof.s)} poses too close); "
                          f"make a line that fits the map: {FIX_HINT}")
+    _warn_unknown(track, occ, prof, where, line)
     return prof
+
+
+def _warn_unknown(track: Track, occ: OccupancyMap, prof: LineClearance, where: str, line: str) -> None:
+    """A log warning when the line runs over unknown cells (a SLAM map's unexplored grey): they count
+    as free, so a wall missing there is no wall for the car, the lidar or the checks above."""
+    if occ.unknown is None or not occ.unknown.any():
+        return
+    cr = np.floor(occ.world_to_pixel(prof.poses[:, :2])).astype(int)
+    rows, cols = occ.unknown.shape
+    inside = (cr[:, 0] >= 0) & (cr[:, 0] < cols) & (cr[:, 1] >= 0) & (cr[:, 1] < rows)
+    on = np.zeros(len(cr), dtype=bool)
+    on[inside] = occ.unknown[cr[inside, 1], cr[inside, 0]]
+    if on.any():
+        k = int(np.argmax(on))
+        log.warning(f"track {track.name}: {line} runs over unknown cells of {where} for {on.mean() * 100:.0f} % of "
+                    f"its length (first at s={prof.s[k]:.1f} m, x={prof.poses[k, 0]:.2f}, y={prof.poses[k, 1]:.2f}); "
+                    "they count as free: a wall missing there is missing for the car and its lidar")
