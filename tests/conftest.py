@@ -21,13 +21,17 @@ def skir():
 @pytest.fixture
 def fresh_log_handler():
     """The commands bind the `pwl` log handler to the sys.stdout of their first call, and pytest swaps
-    sys.stdout per test: each test gets a handler of its own (modules that run commands use this
+    sys.stdout per test: each test gets a handler of its own, and the warnings given once per process
+    anew (modules that run commands use this
     with `pytestmark = pytest.mark.usefixtures("fresh_log_handler")`)."""
     import logging
+
+    from pwl.core import track
 
     logger = logging.getLogger("pwl")
     saved = logger.handlers[:]
     logger.handlers.clear()
+    track._warned.clear()  # `warn_once`: each test sees its own warnings
     yield
     logger.handlers[:] = saved
 

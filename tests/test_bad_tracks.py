@@ -463,7 +463,8 @@ def test_a_line_over_unknown_cells_is_a_warning_not_silence(tmp_path):
         grey = img.copy()
         grey[:, grey.shape[1] // 2:][grey[:, grey.shape[1] // 2:] == 254] = 205  # the right half unexplored
         cv2.imwrite(str(image), grey)
-        check_track(Track.load(map=yaml_path, raceline=folder / "ring_raceline.csv"))
+        for _ in range(3):  # every env checks its tracks again: the warning is given once per process
+            check_track(Track.load(map=yaml_path, raceline=folder / "ring_raceline.csv"))
     finally:
         logging.getLogger("pwl").removeHandler(handler)
     (record,) = seen

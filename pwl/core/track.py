@@ -19,6 +19,15 @@ from pwl.core.geometry import loop_heading_curvature, wrap_angle
 from pwl.core.results import read_yaml
 
 log = logging.getLogger("pwl")
+_warned: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    """`message` as a warning on the `pwl` log, once per process: every env built on a track (the
+    vector env's, the eval's) loads and checks it again, and would repeat it."""
+    if message not in _warned:
+        _warned.add(message)
+        log.warning(message)
 
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")
 CENTERLINE_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -489,7 +498,7 @@ def load_waypoints(path: str | Path, speed: float | None = None) -> tuple[np.nda
         theta, kappa_geo = loop_heading_curvature(xy)
         conv = "none" if np.isnan(raw[:, 3]).any() else detect_psi_convention(raw[:, 3], theta)
         if conv == "unknown":  # a log line (pwl's logger), not Python's two-line warning
-            log.warning(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
+            warn_once(f"{path}: psi_rad follows neither the +x nor the +y (north) convention; "
                         "using the heading of the x/y geometry")
         meta.update(format="raceline", psi_convention=conv)
         kappa = raw[:, 4]

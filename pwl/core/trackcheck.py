@@ -11,7 +11,6 @@ to within half a pixel.
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,9 +18,7 @@ import numpy as np
 
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath
-from pwl.core.track import OccupancyMap, Track, TrackError
-
-log = logging.getLogger("pwl")
+from pwl.core.track import OccupancyMap, Track, TrackError, warn_once
 
 DEFAULT_MARGIN = 0.02  # m between the car's body and a wall, everywhere along the reference line
 FIX_HINT = "python -m pwl.raceline CENTERLINE --map MAP -o OUT"
@@ -168,6 +165,6 @@ def _warn_unknown(track: Track, occ: OccupancyMap, prof: LineClearance, where: s
     on[inside] = occ.unknown[cr[inside, 1], cr[inside, 0]]
     if on.any():
         k = int(np.argmax(on))
-        log.warning(f"track {track.name}: {line} runs over unknown cells of {where} for {on.mean() * 100:.0f} % of "
+        warn_once(f"track {track.name}: {line} runs over unknown cells of {where} for {on.mean() * 100:.0f} % of "
                     f"its length (first at s={prof.s[k]:.1f} m, x={prof.poses[k, 0]:.2f}, y={prof.poses[k, 1]:.2f}); "
                     "they count as free: a wall missing there is missing for the car and its lidar")
