@@ -450,6 +450,7 @@ def curve_statistics(runs: list[Path], x: str, y: str, statistic: str = "iqm", c
         value = STATISTICS[statistic](values, axis=0)
     return pd.DataFrame({"x": wide.index, "value": value, "lo": lo, "hi": hi})
 
+
 # A 95 % percentile interval is the 2.5th and 97.5th percentile of the resampled statistic: below ~100
 # resamples those rest on one or two resamples each (at 1, numpy warns and the interval has width 0).
 # scipy.stats.bootstrap's default is 9,999; rliable uses 2,000 and more.
@@ -470,7 +471,7 @@ def check_resamples(n: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m pwl.analysis",
-                                     description="Per-run summary of result folders, and seed statistics.")
+                    description="Per-run summary of result folders, and seed statistics.")
     parser.add_argument("runs", nargs="+", type=Path, help="results/<name> folders (or a sweep folder)")
     parser.add_argument("--csv", type=Path, help="also write the summary as CSV")
     parser.add_argument("--markdown", type=Path, help="also write the summary as a Markdown table")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pwl.app.config import ConfigError, Experiment
+from pwl.app.config import ConfigError, Experiment, needs_checkpoint
 from pwl.core import registry
 from pwl.core.results import FolderLockedError, RunLock
 
@@ -75,7 +75,7 @@ def check_checkpoints(exp: Experiment, env) -> None:
     spec = env.obs_spec
     for stage in exp.stages:
         if stage == "eval" and "checkpoint" not in produced and exp.agent.checkpoint is not None \
-                and getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False):
+                and needs_checkpoint(exp.agent.name):
             _load_policy(exp.agent.checkpoint, spec, "agent.checkpoint")
         if stage == "ppo" and exp.agent.init is not None:
             _load_policy(exp.agent.init, spec, "agent.init")

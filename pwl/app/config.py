@@ -84,6 +84,19 @@ class EvalConfig(StrictModel):
     # (e.g. train with 6-9 random boxes, evaluate with 2).
     obstacles: Optional[ObstaclesConfig] = None
 
+    @pydantic.field_validator("tracks")
+    @classmethod
+    def _folder_names(cls, tracks: dict) -> dict:
+        bad = [n for n in tracks if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", n)]
+        if bad:  # the name is a folder, eval_<name>/
+            raise ValueError(f"{bad[0]!r} is no usable name (letters, digits, _ . -; it names the folder eval_<name>)")
+        return tracks
+
+
+def needs_checkpoint(agent: str) -> bool:
+    """Whether the registered agent `agent` plays a policy checkpoint (`agent.checkpoint`: bc, ppo)."""
+    return getattr(registry.get("agent", agent), "needs_checkpoint", False)
+
 
 class Experiment(StrictModel):
     """A whole experiment: what to simulate, which stages to run, where to write."""
@@ -128,10 +141,6 @@ class Experiment(StrictModel):
         twice = sorted({s for s in self.stages if self.stages.count(s) > 1})
         if twice:  # the second would only redo the first, into the same files
             raise ValueError(f"stages: {', '.join(twice)} listed twice")
-        bad_names = [n for n in self.eval.tracks if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", n)]
-        if bad_names:  # the name is a folder, eval_<name>/
-            raise ValueError(f"eval.tracks: {bad_names[0]!r} is no usable name (letters, digits, _ . -; "
-                             f"it names the folder eval_<name>)")
         for stage in self.stages:
             registry.get("stage", stage)
         for stage, params in self.train.items():
@@ -196,6 +205,12 @@ def _expand(v: str) -> Path:
         raise ConfigError(f"{v}: cannot expand '~' (no such user or no home directory)") from None
 
 
+def _resolve_entry(v: str, base: Path) -> str:
+    """A pool entry (a folder or a glob) against `base`, unless absolute after expanding ~."""
+    p = _expand(v)
+    return str(p if p.is_absolute() else base / v)
+
+
 def _resolve_track(track: Any, base: Path) -> Any:
     """A track section's paths against `base`: map/raceline/centerline and pool entries (globs too)."""
     if isinstance(track, (str, list)):
@@ -208,8 +223,7 @@ def _resolve_track(track: Any, base: Path) -> Any:
             p = _expand(v)
             track[key] = str(p if p.is_absolute() else (base / p).resolve())
     if isinstance(track.get("pool"), list):
-        track["pool"] = [str(_expand(v) if _expand(v).is_absolute() else base / v)
-                         if isinstance(v, str) else v for v in track["pool"]]
+        track["pool"] = [_resolve_entry(v, base) if isinstance(v, str) else v for v in track["pool"]]
     return track
 
 
@@ -355,9 +369,9 @@ def _check_files(exp: Experiment, source: str) -> None:
         raise ConfigError(f"{source}: track.raceline: 'optimize' needs track.centerline or track.map")
     for stage in exp.stages:
         produced |= set(registry.get("stage", stage).produces)  # a Stage: RunContext field -> file
-    needs = getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False)
+    needs = needs_checkpoint(exp.agent.name)
     if exp.agent.checkpoint is not None and not needs:  # it would be ignored (zero) or fail late (lattice)
-        loaders = [n for n in registry.names("agent") if getattr(registry.get("agent", n), "needs_checkpoint", False)]
+        loaders = [n for n in registry.names("agent") if needs_checkpoint(n)]
         raise ConfigError(f"{source}: agent.checkpoint: agent {exp.agent.name!r} loads no checkpoint (only "
                           f"{', '.join(loaders)} do); remove it or change agent.name")
     if exp.agent.init is not None and "ppo" not in exp.stages:

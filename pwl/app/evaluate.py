@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from envs.path_env import PathPlanningEnv
 from envs.render import Renderer
+from pwl.app.config import needs_checkpoint
 from pwl.core import registry
 from pwl.core.interfaces import Agent
 from pwl.core.results import CsvLog
@@ -48,7 +49,7 @@ def build_agent(exp, env: PathPlanningEnv, checkpoint: Path | None = None) -> Ag
     """The experiment's agent for `env` (a checkpoint from an earlier stage overrides the file's)."""
     params = exp.agent.params
     ckpt = checkpoint or exp.agent.checkpoint
-    if ckpt is not None and getattr(registry.get("agent", exp.agent.name), "needs_checkpoint", False):
+    if ckpt is not None and needs_checkpoint(exp.agent.name):
         params = {**params, "checkpoint": Path(ckpt)}
     return registry.make("agent", exp.agent.name, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0],
                          **params)

@@ -58,12 +58,6 @@ def plot_curves(runs: list[Path], out: Path, x: str | None = None, y: str | list
     return _save(fig, out)
 
 
-def check_figure_path(out: Path) -> None:
-    """`-o` must name an image file of a format matplotlib writes (README: `-o fig6.png`), in a folder
-    this process may create or write."""
-    check_output_file(out, "-o", image=True, create_parents=True)
-
-
 def _save(fig, out: Path) -> Path:
     """The figure written atomically in the format of `out`'s suffix (never a partial file)."""
     buf = io.BytesIO()
@@ -155,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         out = args.out if args.cmd == "curves" else args.out or args.run / "snapshots.png"
-        check_figure_path(out)
+        check_output_file(out, "-o", image=True, create_parents=True)  # an image file name (README: -o fig6.png)
         if args.cmd == "curves":
             path = plot_curves(args.runs, args.out, args.x, args.y, args.title, args.ci)
         else:

@@ -66,7 +66,7 @@ def check_options(ppm: float | None, fps: float | None, max_frame: tuple[int, in
 def _episode_seconds(rec, dt: float) -> float:
     """Simulated seconds an episode's records cover (to its last substep)."""
     last = rec.frames[-1]
-    return float(last["t"]) + len(last.get("substeps", ())) * dt if "substeps" in last else float(last["t"]) + dt
+    return float(last["t"]) + (len(last["substeps"]) if "substeps" in last else 1) * dt
 
 
 class _Created:
