@@ -43,15 +43,24 @@ class LatticeError(UserError):
 
 
 def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
-    """{component: slice} of the observation vector, from obs_spec (`obs_slices`, or the sizes)."""
+    """{component: slice} of the observation vector, from obs_spec (`obs_slices`, or the sizes).
+
+    With `lidar_history` (k scans, newest first) and no `lidar`, "lidar" is the newest scan of it."""
     if "obs_slices" in obs_spec:
         return {k: slice(int(a), int(b)) for k, (a, b) in obs_spec["obs_slices"].items()}
-    sizes = {"lidar": int(obs_spec["lidar_beams"]), "horizon_path": 2 * int(obs_spec["horizon"]),
+    beams = int(obs_spec["lidar_beams"])
+    sizes = {"lidar": beams, "horizon_path": 2 * int(obs_spec["horizon"]),
              "prev_offsets": int(obs_spec["horizon"]), **COMPONENT_SIZES}
+    if "lidar_history" in obs_spec["observation"]:
+        if "lidar_history" not in obs_spec:
+            raise LatticeError("observation lidar_history without its depth in the obs spec (lidar_history: k)")
+        sizes["lidar_history"] = beams * int(obs_spec["lidar_history"])
     out, start = {}, 0
     for name in obs_spec["observation"]:
         out[name] = slice(start, start + sizes[name])
         start += sizes[name]
+    if "lidar" not in out and "lidar_history" in out:
+        out["lidar"] = slice(out["lidar_history"].start, out["lidar_history"].start + beams)
     return out
 
 
@@ -109,7 +118,7 @@ class LatticeAgent(Agent):
     def __init__(self, obs_spec: dict[str, Any], action_dim: int, seed: int = 0, **params: Any):
         super().__init__(obs_spec, action_dim, **params)
         names = list(obs_spec.get("observation", []))
-        missing = [n for n in ("lidar", "horizon_path") if n not in names]
+        missing = [n for n in ("lidar", "horizon_path") if n not in names and not (n == "lidar" and "lidar_history" in names)]
         if missing:
             raise LatticeError(f"agent lattice needs {' and '.join(missing)} in env.observation (has {names})")
         p = self.params

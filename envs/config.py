@@ -21,7 +21,7 @@ from pwl.core.errors import UserError
 from pwl.core.interfaces import StrictModel, VehicleParams
 from pwl.core.paths import SKIR
 
-ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets"]
+ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets", "lidar_history"]
 
 
 class TrackConfig(StrictModel):
@@ -96,6 +96,22 @@ class ObstaclesConfig(StrictModel):
     # random: the drawn count is per this many metres of raceline (a track of length L gets
     # max(1, round(count * L / count_length_m)) boxes): one density on a pool of short and long tracks
     count_length_m: Optional[float] = pydantic.Field(None, gt=0, le=1e6)
+    # random: this share of the layouts puts one box where a wall hides it from the raceline point
+    # occluded_view_m before it (envs/obstacles.py occluded_layout); the eval stage draws without it
+    occluded_share: float = pydantic.Field(0.0, ge=0, le=1)
+    occluded_view_m: float = pydantic.Field(3.0, gt=0, le=100)
+
+    @pydantic.model_validator(mode="after")
+    def _occluded_for_random(self):
+        if self.occluded_share > 0 and self.layout != "random":
+            raise ValueError(f"occluded_share {self.occluded_share:g} is only read by layout 'random' "
+                             f"(layout is {self.layout!r})")
+        return self
+
+    @property
+    def occlusion(self) -> tuple[float, float] | None:
+        """(occluded_share, occluded_view_m) for envs.obstacles.random_layout; None when off."""
+        return (self.occluded_share, self.occluded_view_m) if self.occluded_share > 0 else None
 
     @pydantic.model_validator(mode="after")
     def _count_for_random(self):
@@ -244,6 +260,8 @@ class EnvConfig(StrictModel):
     start_speed: float = pydantic.Field(0.0, ge=0, le=100)
     random_start: bool = True
     observation: list[ObservationPart] = ["lidar", "horizon_path", "pose"]
+    # scans in the observation component lidar_history (newest first; 1: the same values as lidar)
+    lidar_history: int = pydantic.Field(2, ge=1, le=16)
     reward: RewardConfig = RewardConfig()
     vehicle: VehicleConfig = VehicleConfig()
     # sensor and actuation realism, domain randomisation (envs/realism.py); all off by default
@@ -273,6 +291,9 @@ class EnvConfig(StrictModel):
         twice = sorted({o for o in self.observation if self.observation.count(o) > 1})
         if twice:
             raise ValueError(f"observation: {', '.join(twice)} listed twice")
+        if self.lidar_history != 2 and "lidar_history" not in self.observation:  # 2: the default (dumped configs)
+            raise ValueError(f"lidar_history {self.lidar_history} is only read by the observation component "
+                             "lidar_history: add it to env.observation")
         if self.time_limit_s is not None and self.time_limit_s < 1.0 / self.planner_hz - 1e-9:
             raise ValueError(f"time_limit_s {self.time_limit_s:g} s is shorter than one planning step "
                              f"(1 / planner_hz = {1.0 / self.planner_hz:g} s)")

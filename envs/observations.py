@@ -95,7 +95,38 @@ class PrevOffsets(Component):
         return self.env.last_offsets
 
 
-COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets)}
+class LidarHistory(Component):
+    """The last k scans at the planning rate (`env.lidar_history: k`), newest first: [S_t, S_t-1, ...,
+    S_t-k+1], k x lidar_beams ranges [m]; after a reset every slot holds the first scan. k = 1 is `lidar`.
+
+    The history lives here, not in the env: a step is a call at a new `env._steps` (a repeated call in
+    the same step returns the same values, a call at step 0 refills)."""
+
+    name = "lidar_history"
+
+    def __init__(self, env: "PathPlanningEnv"):
+        super().__init__(env)
+        self.k = int(env.cfg.env.lidar_history)
+        self._scans: np.ndarray | None = None  # (k, beams), newest first
+        self._step = -1
+
+    def bounds(self):
+        cfg = self.env.cfg.env
+        return np.zeros(self.k * cfg.lidar_beams), np.full(self.k * cfg.lidar_beams, cfg.lidar_range)
+
+    def value(self):
+        step = self.env._steps
+        if step != self._step or self._scans is None:
+            scan = np.array(self.env.scan(), dtype=float)  # a copy: the lidar may reuse its buffer
+            if step == 0 or self._scans is None:
+                self._scans = np.repeat(scan[None], self.k, axis=0)
+            else:
+                self._scans = np.concatenate([scan[None], self._scans[:-1]])
+            self._step = step
+        return self._scans.ravel()
+
+
+COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory)}
 
 
 class Observation:
@@ -106,6 +137,10 @@ class Observation:
         lows, highs = zip(*(c.bounds() for c in self.components))
         self.low = np.concatenate(lows).astype(np.float32)
         self.high = np.concatenate(highs).astype(np.float32)
+
+    def spec_entry(self) -> dict:
+        """What the obs spec records of the components' own settings (only when used)."""
+        return {"lidar_history": c.k for c in self.components if isinstance(c, LidarHistory)}
 
     def __call__(self) -> np.ndarray:
         return np.concatenate([c.value() for c in self.components], dtype=np.float32)  # cast as astype does

@@ -80,7 +80,7 @@ def random_layout(ref: ReferencePath, count: int, rng: np.random.Generator, star
                   min_spacing: float = 3.0, start_clearance: float = 2.0,
                   lateral_jitter: float = 0.0, walls: list[np.ndarray] | None = None,
                   size: tuple[float, float] = (0.35, 0.35), lane: tuple[float, float] | None = None,
-                  tries: int = 200) -> np.ndarray:
+                  tries: int = 200, occluded: tuple[float, float] | None = None) -> np.ndarray:
     """`count` box centres on the raceline at random arc lengths, passable if `walls` and `lane` are given.
 
     Boxes keep `min_spacing` metres of arc length between each other and stay out of
@@ -88,7 +88,17 @@ def random_layout(ref: ReferencePath, count: int, rng: np.random.Generator, star
     it cannot steer around. `lateral_jitter` moves each box up to that far along the normal.
     With `walls` (polygons) and `lane = (width, length)` (car width + 2 margins, car length), a
     layout is redrawn (same generator) until it is `passable`; TrackError after `tries` draws.
+
+    `occluded = (share, view_m)` (obstacles.occluded_share / occluded_view_m; None: off, no extra
+    draws): with probability `share` per layout one box is drawn where the wall hides it, see
+    `occluded_layout`.
     """
+    if occluded is not None and occluded[0] > 0 and count > 0 and walls is not None \
+            and rng.random() < occluded[0]:
+        centres = occluded_layout(ref, count, rng, start_s, min_spacing, start_clearance, lateral_jitter,
+                                  walls, size, lane, tries, occluded[1])
+        if centres is not None:
+            return centres
     if walls is None or lane is None or count <= 0:
         return _draw_layout(ref, count, rng, start_s, min_spacing, start_clearance, lateral_jitter)
     segments = wall_segments(walls)
@@ -99,6 +109,89 @@ def random_layout(ref: ReferencePath, count: int, rng: np.random.Generator, star
     raise TrackError(f"no passable layout of {count} random obstacles in {tries} draws (a gap of "
                      f"{lane[0]:.2f} m beside every box); lower obstacles.count, lateral_jitter_m or "
                      f"passage_margin_m")
+
+
+# --------------------------------------------------------------------------- boxes behind wall tips
+
+
+# Arc lengths (on a 0.05 m grid) whose raceline point is hidden by a wall from the raceline point
+# view_m before it, per reference path and (view_m, walls).
+_HIDDEN: "weakref.WeakKeyDictionary[ReferencePath, dict[tuple, np.ndarray]]" = weakref.WeakKeyDictionary()
+HIDDEN_GRID_M = 0.05
+
+
+def sight_blocked(segments: np.ndarray, eye: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Per target (k, 2): a wall segment (m, 2, 2) properly crosses the straight line from `eye` (k, 2 or
+    2) to it (touching an end point counts)."""
+    eye = np.broadcast_to(np.asarray(eye, dtype=float), np.shape(targets))
+    targets = np.asarray(targets, dtype=float)
+    if len(segments) == 0 or len(targets) == 0:
+        return np.zeros(len(targets), dtype=bool)
+    p, r = eye[:, None, :], (targets - eye)[:, None, :]  # sight lines p + t r, t in [0, 1]
+    q, w = segments[None, :, 0, :], (segments[:, 1, :] - segments[:, 0, :])[None]  # walls q + u w
+    cross = r[..., 0] * w[..., 1] - r[..., 1] * w[..., 0]
+    qp = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (qp[..., 0] * w[..., 1] - qp[..., 1] * w[..., 0]) / cross
+        u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / cross
+    hit = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    return hit.any(axis=1)
+
+
+def hidden_arc_lengths(ref: ReferencePath, walls: list[np.ndarray], view_m: float) -> np.ndarray:
+    """Arc lengths s (0.05 m grid) where a wall blocks the line of sight from the raceline point at
+    s - view_m to the raceline point at s: a box there is hidden until the car is closer than view_m."""
+    known = _HIDDEN.setdefault(ref, {})
+    key = (float(view_m), len(walls), sum(len(w) for w in walls))
+    if key not in known:
+        segments = wall_segments(walls)
+        s = np.arange(0.0, ref.length, HIDDEN_GRID_M)
+        blocked = np.zeros(len(s), dtype=bool)
+        for i in range(0, len(s), 256):  # memory: lines x segments per block
+            chunk = s[i:i + 256]
+            blocked[i:i + 256] = sight_blocked(segments, ref.sample(chunk - view_m)[:, :2], ref.sample(chunk)[:, :2])
+        known[key] = s[blocked]
+    return known[key]
+
+
+def occluded_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start_s: float,
+                    min_spacing: float, start_clearance: float, lateral_jitter: float, walls: list[np.ndarray],
+                    size: tuple[float, float], lane: tuple[float, float] | None, tries: int,
+                    view_m: float) -> np.ndarray | None:
+    """A layout of `count` boxes of which the first is hidden: seen from the raceline point `view_m`
+    before it (in arc length), a wall blocks the line of sight to its centre (boxes past a wall's tip,
+    around a hairpin's divider, behind an inner corner). Drawn by rejection from the same generator: the
+    hidden box uniformly over the hidden arc lengths outside the start's keep-out (then the jitter),
+    the others as `random_layout` places them, the one nearest the hidden box replaced by it; kept if
+    the boxes are `min_spacing` apart, the hidden one still hidden and (with `lane`) every box passable.
+    None if the track has no hidden arc length or `tries` draws found none (then a plain layout)."""
+    hidden = hidden_arc_lengths(ref, walls, view_m)
+    ahead = np.array([ref.advance(start_s, s) for s in hidden]) if len(hidden) else hidden
+    hidden = hidden[~((ahead >= -1.0) & (ahead <= start_clearance))]
+    if len(hidden) == 0:
+        return None
+    segments = wall_segments(walls)
+    for _ in range(tries):
+        s0 = float(hidden[rng.integers(len(hidden))])
+        pt = ref.sample(np.array([s0]))
+        box = pt[0, :2].copy()
+        if lateral_jitter > 0:
+            box += rng.uniform(-lateral_jitter, lateral_jitter) * left_normals(pt[:, 3])[0]
+        centres = _draw_layout(ref, count, rng, start_s, min_spacing, start_clearance, lateral_jitter)
+        s_all = np.array([ref.project(c)[0] for c in centres])
+        gap = np.abs([ref.advance(s0, s) for s in s_all])
+        k = int(np.argmin(gap))
+        others = np.delete(centres, k, axis=0)
+        centres = np.concatenate([box[None], others])
+        s_others = np.delete(s_all, k)
+        if len(s_others) and np.min(np.abs([ref.advance(s0, s) for s in s_others])) < min_spacing - 1e-9:
+            continue
+        eye = ref.sample(np.array([s0 - view_m]))[0, :2]
+        if not sight_blocked(segments, eye, box[None])[0]:
+            continue
+        if lane is None or passable(ref, segments, centres, size, lane[0], lane[1]).all():
+            return centres
+    return None
 
 
 def _draw_layout(ref: ReferencePath, count: int, rng: np.random.Generator, start_s: float,

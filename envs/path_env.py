@@ -226,7 +226,7 @@ class PathPlanningEnv(gym.Env):
                 "lidar_offset": cfg.lidar_offset, "horizon": cfg.horizon, "predict_time": cfg.predict_time,
                 "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
                 **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
-                **spec_entry(cfg)}
+                **spec_entry(cfg), **self.observe.spec_entry()}
 
     # ------------------------------------------------------------------ gym API
 
@@ -258,7 +258,7 @@ class PathPlanningEnv(gym.Env):
             lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
             obstacles = random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
                                       oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size,
-                                      lane=lane)
+                                      lane=lane, occluded=oc.occlusion)
         elif oc.layout == "none":
             obstacles = np.zeros((0, 2))
         else:
