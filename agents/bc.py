@@ -77,6 +77,8 @@ class CollectParams(StrictModel):
     expert_params: dict[str, Any] = {}
     streams: int = pydantic.Field(1, ge=1, le=64, description="independent streams of steps / streams, run on "
                                   "the free cores (the numbers depend on this, not on the cores)")
+    occluded_share: float = pydantic.Field(0.0, ge=0, le=1, description="share of this stage's random layouts "
+                                           "with one box hidden behind a wall (obstacles.occluded_share)")
     progress_bar: bool = True
 
     @pydantic.model_validator(mode="after")
@@ -139,7 +141,7 @@ def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str,
     env.record_trajectory = True
     H = env.horizon_points
     future = int(round(exp.env.predict_time * exp.env.planner_hz))  # planning steps in predict_time
-    obs_all, lab_all, ok_all, act_all = [], [], [], []
+    obs_all, lab_all, ok_all, act_all, step_all = [], [], [], [], []
     planner = None
     if params.expert is not None:  # the expert plans offsets from the observation (the policy's view)
         from pwl.core import registry
@@ -170,6 +172,7 @@ def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str,
             lab_all.append(labels.astype(np.float32))
             ok_all.append(valid)
             act_all.append(np.asarray(acts, dtype=np.float32))
+            step_all.append(np.arange(len(obs_ep), dtype=np.int32))
             bar.update(len(obs_ep))
             episode += 1
     finally:
@@ -178,7 +181,8 @@ def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str,
         bar.close()
     n = params.steps
     data = {"obs": np.concatenate(obs_all)[:n], "expert_path": np.concatenate(lab_all)[:n],
-            "expert_path_valid": np.concatenate(ok_all)[:n], "episodes": np.array(episode)}
+            "expert_path_valid": np.concatenate(ok_all)[:n], "episode_step": np.concatenate(step_all)[:n],
+            "episodes": np.array(episode)}
     if planner is not None:
         data["expert"] = np.concatenate(act_all)[:n]  # the planner's offsets (its intention; DART noise acts on steering)
     return data
@@ -236,6 +240,63 @@ def load_dataset(path: Path, expect: dict | None = None) -> tuple[dict[str, np.n
 # --------------------------------------------------------------------------- training
 
 
+class WeightParams(StrictModel):
+    """Per-sample loss weights (`train.bc.weight`, `train.dagger.weight`): 1, or 1 + `gain` on the
+    samples where the teacher's plan does what the learned planner gets wrong.
+
+    kind none:   every sample weighs 1 (the plain mean; the default).
+    kind bend:   1 + gain where the label bends, max_i |label_i| > threshold_m.
+    kind replan: 1 + gain where the label changed its plan since the previous planning step of the
+                 same episode, max_i |label_i - previous label shifted along the horizon by one
+                 planning step| > threshold_m (the first step of an episode: 1).
+    The loss of a minibatch is sum(w * per-sample loss) / sum(w); the validation loss stays unweighted."""
+
+    kind: Literal["none", "bend", "replan"] = "none"
+    threshold_m: float = pydantic.Field(0.3, gt=0, le=10)
+    gain: float = pydantic.Field(4.0, ge=0, le=1000)
+
+
+def plan_shift(obs_spec: dict[str, Any]) -> float:
+    """How far (in horizon points) the horizon path moves in one planning step: (H - 1) / (planner_hz x
+    predict_time) (exact at a constant speed, env.speed; approximate with the raceline's speed profile)."""
+    return (int(obs_spec["horizon"]) - 1) / (float(obs_spec["planner_hz"]) * float(obs_spec["predict_time"]))
+
+
+def replan_size(labels: np.ndarray, episode_step: np.ndarray, shift: float) -> np.ndarray:
+    """Per sample: max_i |label_i - previous label at horizon position i + shift| (linear interpolation,
+    held at the last point), the previous label being the sample before it when `episode_step` says it is
+    the same episode's previous step; 0 on an episode's first step."""
+    labels = np.asarray(labels, dtype=float)
+    n, h = labels.shape
+    out = np.zeros(n)
+    if n < 2:
+        return out
+    pos = np.minimum(np.arange(h) + shift, h - 1)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, h - 1)
+    frac = pos - lo
+    prev = labels[:-1]
+    moved = prev[:, lo] * (1 - frac) + prev[:, hi] * frac  # the previous plan seen one step later
+    same = np.asarray(episode_step)[1:] == np.asarray(episode_step)[:-1] + 1
+    out[1:] = np.where(same, np.abs(labels[1:] - moved).max(axis=1), 0.0)
+    return out
+
+
+def sample_weights(labels: np.ndarray, params: WeightParams, episode_step: np.ndarray | None = None,
+                   shift: float = 0.0, what: str = "train.bc.weight") -> np.ndarray | None:
+    """The per-sample weights of `params` (None for kind none: the unweighted loss)."""
+    if params.kind == "none":
+        return None
+    if params.kind == "bend":
+        size = np.abs(np.asarray(labels, dtype=float)).max(axis=1)
+    else:
+        if episode_step is None:
+            raise CheckpointError(f"{what} kind replan needs the episode steps of the demonstrations "
+                                  "(episode_step, written by collect since this option): collect them again")
+        size = replan_size(labels, episode_step, shift)
+    return np.where(size > params.threshold_m, 1.0 + params.gain, 1.0).astype(np.float32)
+
+
 class BCParams(StrictModel):
     """Stage `bc`: supervised training of the actor on demonstrations."""
 
@@ -250,6 +311,7 @@ class BCParams(StrictModel):
     eval_episodes: int = pydantic.Field(3, ge=0)
     dataset: Optional[Path] = None  # default: the preceding collect stage's demos.npz
     init_out_std: float = pydantic.Field(1.0, gt=0, description="output-layer init scale (1: random offsets)")
+    weight: WeightParams = WeightParams()  # per-sample loss weights (kind none: the plain mean)
     progress_bar: bool = True
 
 
@@ -276,20 +338,32 @@ def closed_loop_eval(env, actor: Actor, episodes: int, seed: int) -> dict[str, f
             "eval_mean_cte_m": float(np.mean(ctes))}
 
 
+def weighted_loss(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor, loss: str) -> torch.Tensor:
+    """sum_n w_n x mean_i L(pred_ni, target_ni) / sum_n w_n, L = |.| (l1) or (.)^2 (l2)."""
+    d = pred - target
+    per = (d.abs() if loss == "l1" else d * d).mean(dim=1)
+    return (w * per).sum() / w.sum()
+
+
 def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams, generator: torch.Generator,
-             env=None, eval_seed: int = 0, log: CsvLog | None = None) -> list[dict[str, float]]:
+             env=None, eval_seed: int = 0, log: CsvLog | None = None,
+             weights: np.ndarray | None = None) -> list[dict[str, float]]:
     """Minibatch regression of actor(obs) onto labels for `params.samples` samples (paper eq. 5).
 
     eq. 5a: pi_hat* = argmin_pi E_{s ~ d_pi*} [L(pi*(s), pi(s))], the expert's demonstrations as the
     data; eq. 5b: with the L1 metric, L = sum_t ||pi*(s_t) - pi(s_t)||_1 (`loss: l1`, the default;
     `l2` is the mean squared error). The labels are the expert's offsets (0 when it tracks the
-    waypoints, `expert_path` when they move the horizon path onto the path it drove)."""
+    waypoints, `expert_path` when they move the horizon path onto the path it drove). `weights` (n,):
+    per-sample loss weights (`weighted_loss`; None: the plain mean, `sample_weights`)."""
     n = len(obs)
     perm = torch.randperm(n, generator=generator)
     n_val = int(round(params.val_fraction * n)) if n > 10 else 0
     val_idx, train_idx = perm[:n_val], perm[n_val:]
     X = torch.as_tensor(obs, dtype=torch.float32)
     Y = torch.as_tensor(labels, dtype=torch.float32)
+    W = None if weights is None else torch.as_tensor(np.asarray(weights), dtype=torch.float32)
+    if W is not None and W.shape != (n,):
+        raise ValueError(f"weights: expected {n} per-sample weights, got shape {tuple(W.shape)}")
     mean, std = X[train_idx].mean(0), X[train_idx].std(0)
     actor.norm.set(mean.numpy(), std.numpy())
     opt = adam([p for name, p in actor.named_parameters() if name != "log_std"], params.lr)
@@ -324,7 +398,10 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
         pos += len(idx)
         if params.lr_anneal:  # small residual offsets need a small final step size
             opt.param_groups[0]["lr"] = params.lr * max(1.0 - seen / params.samples, 0.0)
-        loss = loss_fn(actor(X[idx]), Y[idx])
+        if W is None:
+            loss = loss_fn(actor(X[idx]), Y[idx])
+        else:
+            loss = weighted_loss(actor(X[idx]), Y[idx], W[idx], params.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -21,7 +21,8 @@ import numpy as np
 import pydantic
 import torch
 
-from agents.bc import BCParams, check_stream_envs, check_streams, split_steps, train_bc
+from agents.bc import (BCParams, WeightParams, check_stream_envs, check_streams, sample_weights, split_steps,
+                       train_bc)
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -39,8 +40,11 @@ class DaggerParams(StrictModel):
     lr: float = pydantic.Field(1e-4, gt=0)
     batch_size: int = pydantic.Field(256, ge=1)
     eval_episodes: int = pydantic.Field(0, ge=0, description="closed-loop episodes after each round")
+    weight: WeightParams = WeightParams()  # per-sample loss weights on the union (agents/bc.py; none: plain mean)
     streams: int = pydantic.Field(1, ge=1, le=64, description="independent rollout streams per round, run on "
                                   "the free cores (the numbers depend on this, not on the cores)")
+    occluded_share: float = pydantic.Field(0.0, ge=0, le=1, description="share of the rollouts' random layouts "
+                                           "with one box hidden behind a wall (obstacles.occluded_share)")
     progress_bar: bool = True
 
     @pydantic.model_validator(mode="after")
@@ -52,16 +56,18 @@ def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generat
             stop=None) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """`steps` planning steps of the policy (expert with prob. beta); observations, expert labels,
     and the counts of finished episodes, laps and collisions. `stop()` True: leave early (fewer steps)."""
-    obs_l, lab_l = [], []
+    obs_l, lab_l, step_l = [], [], []
     laps = episodes = collisions = 0
     actor.eval()
     with torch.no_grad():
         while len(obs_l) < steps and not (stop is not None and stop()):
             obs, _ = env.reset(seed=int(rng.integers(2**31)))
             expert.reset()
-            done = False
+            done, k = False, 0
             while not done and len(obs_l) < steps:
                 label = expert.act(obs)
+                step_l.append(k)
+                k += 1
                 obs_l.append(np.asarray(obs, dtype=np.float32))
                 lab_l.append(np.asarray(label, dtype=np.float32))
                 action = label if rng.random() < beta else actor(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
@@ -72,7 +78,8 @@ def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generat
                 laps += int(info["episode_stats"]["lap_completed"])
                 collisions += int(info["episode_stats"]["collided"])
     actor.train()
-    return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "laps": laps, "collisions": collisions}
+    return np.asarray(obs_l), np.asarray(lab_l), {"episodes": episodes, "laps": laps, "collisions": collisions,
+                                                  "episode_step": np.asarray(step_l, dtype=np.int32)}
 
 
 def _stream(envs, stop, actor: bytes, expert: Agent, steps: int, seed: int, beta: float):
@@ -94,9 +101,11 @@ def round_rollout(env, actor: Actor, expert: Agent, params: DaggerParams, rng: n
                                                  in zip(split_steps(params.steps, params.streams), seeds)])
         obs, labels = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         counts = {k: sum(p[2][k] for p in parts) for k in ("episodes", "laps", "collisions")}
+        counts["episode_step"] = np.concatenate([p[2]["episode_step"] for p in parts])
     episodes = counts["episodes"]
     return obs, labels, {"episodes": episodes, "lap_rate": counts["laps"] / max(episodes, 1),
-                         "collision_rate": counts["collisions"] / max(episodes, 1)}
+                         "collision_rate": counts["collisions"] / max(episodes, 1),
+                         "episode_step": counts["episode_step"]}
 
 
 class _RoundLog:
@@ -111,24 +120,32 @@ class _RoundLog:
 
 
 def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent, params: DaggerParams,
-           seed: int, eval_seed: int, log=None, stream_envs=None
-           ) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+           seed: int, eval_seed: int, log=None, stream_envs=None, episode_step: np.ndarray | None = None,
+           shift: float = 0.0) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
     """Run the rounds in place on `actor`; returns one summary row per round and the aggregated
     data set (observations, expert labels), which a later `ppo` stage can regularise towards.
-    `stream_envs`: the vector env of `params.streams` envs the streams run in (streams > 1)."""
+    `stream_envs`: the vector env of `params.streams` envs the streams run in (streams > 1).
+    `episode_step` (the demonstrations' steps in their episodes) and `shift` (agents.bc.plan_shift):
+    for `weight.kind: replan`, each round's weights on the union (agents.bc.sample_weights)."""
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
     X, Y = obs, labels  # the union so far
+    if params.weight.kind == "replan" and episode_step is None:
+        sample_weights(labels, params.weight, None, shift, "train.dagger.weight")  # the one-line refusal
+    steps = episode_step
     summary = []
     for r in range(params.rounds):
         new_obs, new_lab, stats = round_rollout(env, actor, expert, params, rng, stream_envs)
         X, Y = np.concatenate([X, new_obs]), np.concatenate([Y, new_lab])
+        if steps is not None:
+            steps = np.concatenate([steps, stats["episode_step"]])
+        weights = sample_weights(Y, params.weight, steps, shift, "train.dagger.weight")
         bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
                       batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,
                       progress_bar=params.progress_bar)
         extra = {"round": r + 1, "rollout_lap_rate": stats["lap_rate"], "rollout_collision_rate": stats["collision_rate"],
                  "rollout_episodes": stats["episodes"], "dataset": len(X)}
         rows = train_bc(actor, X, Y, bc, generator, env if params.eval_episodes else None,
-                        eval_seed=eval_seed, log=_RoundLog(log, extra))
+                        eval_seed=eval_seed, log=_RoundLog(log, extra), weights=weights)
         summary.append({**extra, **rows[-1]})
     return summary, X, Y

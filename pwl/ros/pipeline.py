@@ -7,7 +7,8 @@ The observation is the simulator's (envs/observations.py), built from the messag
 ranges for `lidar` (beams matched to the policy's by angle; inf/NaN or beyond range_max read as
 range_max, what the simulator gives where nothing is hit), the horizon path cut from the raceline at
 the car's projection and moved into the car frame for `horizon_path`, the rear axle's position for
-`pose`, the previous offsets for `prev_offsets`. The raceline is projected as the env does: the
+`pose`, the previous offsets for `prev_offsets`, the last k scans (newest first, the first scan
+repeated until there are k) for `lidar_history`. The raceline is projected as the env does: the
 first scan searches the whole loop, later ones a window around the last match.
 
 `Pipeline.replay` orders a recording the way the simulator ran: messages in time order, and a scan
@@ -92,6 +93,7 @@ class Planner:
         self._idx: int | None = None
         self.last_offsets = np.zeros(self.horizon_points)
         self.horizon: np.ndarray | None = None
+        self.scans: np.ndarray | None = None  # lidar_history: the last k scans, newest first
 
     def observe(self, ranges: np.ndarray, state: State) -> np.ndarray:
         """The observation at `state` with scan `ranges` (the policy's beams); cuts the horizon path."""
@@ -102,8 +104,16 @@ class Planner:
         parts = {"lidar": lambda: ranges,
                  "horizon_path": lambda: world_to_car(self.horizon, (x, y, theta)).ravel(),
                  "pose": lambda: np.array([x, y]),
-                 "prev_offsets": lambda: self.last_offsets}
+                 "prev_offsets": lambda: self.last_offsets,
+                 "lidar_history": lambda: self._history(ranges)}
         return np.concatenate([parts[c]() for c in self.components], dtype=np.float32)
+
+    def _history(self, ranges: np.ndarray) -> np.ndarray:
+        """The last k scans, newest first, as envs/observations.py LidarHistory (the first scan fills it)."""
+        scan = np.array(ranges, dtype=np.float32)[None]
+        k = int(self.spec["lidar_history"])
+        self.scans = np.repeat(scan, k, axis=0) if self.scans is None else np.concatenate([scan, self.scans[:-1]])
+        return self.scans.ravel()
 
     def scan_ranges(self, ranges: np.ndarray, angle_min: float, angle_increment: float) -> np.ndarray:
         r = self.beams.select(np.asarray(ranges, dtype=np.float32), angle_min, angle_increment)

@@ -42,6 +42,10 @@ def observation_layout(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """The observation vector's components in order: [{"name", "start", "size"}, ...] (envs/observations.py)."""
     sizes = {"lidar": int(spec["lidar_beams"]), "horizon_path": 2 * int(spec["horizon"]), "pose": 2,
              "prev_offsets": int(spec["horizon"])}
+    if "lidar_history" in spec["observation"]:  # k scans, newest first
+        if "lidar_history" not in spec:
+            raise PolicyFileError("observation component lidar_history without its depth (lidar_history) in the spec")
+        sizes["lidar_history"] = int(spec["lidar_beams"]) * int(spec["lidar_history"])
     out, start = [], 0
     for name in spec["observation"]:
         if name not in sizes:

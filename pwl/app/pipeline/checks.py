@@ -51,6 +51,11 @@ def check_output(out_dir: Path) -> None:
 
 def check_env(exp: Experiment, ctx) -> None:
     """Build, reset and step the env once; then check the checkpoints the run will load against it."""
+    for stage in ("collect", "dagger"):  # a training stage's boxes behind walls: random layouts only
+        share = exp.stage_params(stage).get("occluded_share", 0.0) if stage in exp.stages else 0.0
+        if share > 0 and exp.obstacles.layout != "random":
+            raise ConfigError(f"train.{stage}.occluded_share {share:g} needs obstacles.layout: random "
+                              f"(layout is {exp.obstacles.layout!r})")
     env = ctx.make_env(exp)
     try:
         obs, _ = env.reset(seed=exp.eval_seed0)

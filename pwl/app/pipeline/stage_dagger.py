@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import logging
 
-from agents.bc import dataset_meta, load_dataset, save_dataset
+from agents.bc import dataset_meta, load_dataset, plan_shift, save_dataset
 from agents.dagger import DaggerParams, dagger  # noqa: F401  (DaggerParams: the stage registry)
 from agents.policy import CheckpointError, load_policy, save_policy
 from pwl.app.pipeline.workers import stream_envs
@@ -27,6 +27,9 @@ COLUMNS = ["round", "rollout_lap_rate", "rollout_collision_rate", "rollout_episo
 
 def dagger_stage(exp, ctx) -> None:
     params = DaggerParams(**exp.stage_params("dagger"))
+    from pwl.app.pipeline.stages import with_occluded_share
+
+    exp = with_occluded_share(exp, params.occluded_share)
     if ctx.dataset is None or ctx.checkpoint is None:
         raise CheckpointError("stage dagger needs the demonstrations and the policy of `collect` and `bc` before it")
     env = ctx.make_env(exp)
@@ -40,7 +43,8 @@ def dagger_stage(exp, ctx) -> None:
     with CsvLog(ctx.out_dir / DAGGER_CSV, COLUMNS) as train_log, \
             stream_envs(exp, ctx, params.streams, "dagger") as envs:
         rows, obs, labels = dagger(actor, data["obs"], data["expert"], env, expert, params, seed=exp.seed + 700_000,
-                                   eval_seed=exp.seed + 500_000, log=train_log, stream_envs=envs)
+                                   eval_seed=exp.seed + 500_000, log=train_log, stream_envs=envs,
+                                   episode_step=data.get("episode_step"), shift=plan_shift(env.obs_spec))
     demos = ctx.out_dir / DAGGER_DEMOS
     save_dataset(demos, {"obs": obs, "expert": labels}, {**meta, "dagger_rounds": params.rounds})
     ctx.dataset = demos

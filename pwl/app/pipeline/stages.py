@@ -26,8 +26,8 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from agents.bc import (BCParams, CollectParams, collect, dataset_meta, load_dataset,
-                       save_dataset, train_bc)
+from agents.bc import (BCParams, CollectParams, collect, dataset_meta, load_dataset, plan_shift,
+                       sample_weights, save_dataset, train_bc)
 from agents.networks import Actor
 from agents.policy import CheckpointError, save_policy
 from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
@@ -114,8 +114,17 @@ def eval_stage(exp, ctx: RunContext) -> None:
 
 
 
+def with_occluded_share(exp, share: float):
+    """The experiment whose random layouts put a box behind a wall in `share` of them (a training stage's
+    `occluded_share`: obstacles.occluded_share for that stage only; 0: `exp` itself)."""
+    if share <= 0:
+        return exp
+    return exp.model_copy(update={"obstacles": exp.obstacles.model_copy(update={"occluded_share": float(share)})})
+
+
 def collect_stage(exp, ctx) -> None:
     params = CollectParams(**exp.stage_params("collect"))
+    exp = with_occluded_share(exp, params.occluded_share)
     env = ctx.make_env(exp)
     t0 = time.perf_counter()
     with stream_envs(exp, ctx, params.streams, "collect") as envs:
@@ -137,6 +146,7 @@ def bc_stage(exp, ctx) -> None:
         raise CheckpointError("stage bc needs demonstrations: run `collect` first or set train.bc.dataset")
     data, meta = load_dataset(dataset, expect=dataset_meta(exp, env))
     obs = data["obs"]
+    keep = None
     if params.target == "zero":
         labels = np.zeros((len(obs), env.action_space.shape[0]), dtype=np.float32)
     elif params.target == "expert":
@@ -147,12 +157,20 @@ def bc_stage(exp, ctx) -> None:
     else:
         keep = data["expert_path_valid"]
         obs, labels = obs[keep], data["expert_path"][keep]
+    weights = None
+    if params.weight.kind != "none":  # on the labels in episode order, then the same samples as obs
+        full = labels if keep is None else data["expert_path"]
+        weights = sample_weights(full, params.weight, data.get("episode_step"), plan_shift(env.obs_spec))
+        weights = weights if keep is None else weights[keep]
+        log.info(f"bc: weight {params.weight.kind}: {float((weights > 1).mean()):.1%} of the samples weigh "
+                 f"{1 + params.weight.gain:g}")
     torch.manual_seed(exp.seed)
     generator = torch.Generator().manual_seed(exp.seed)
     actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
     with CsvLog(ctx.out_dir / BC_CSV, ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
                                            "eval_mean_cte_m", "wall_time_s"]) as train_log:
-        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=train_log)
+        rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=train_log,
+                        weights=weights)
     path = ctx.out_dir / BC_POLICY
     save_policy(path, actor, env.obs_spec, "bc", exp.model_dump(mode="json"),
                 target=params.target, dataset_meta=json.dumps(meta))

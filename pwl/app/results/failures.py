@@ -85,7 +85,8 @@ COLUMNS = ["episode", "seed", "track", "steps", "crash_step", "t_s", "s_m", "x_m
 
 def component_sizes(env_cfg: dict[str, Any]) -> dict[str, int]:
     h = int(env_cfg["horizon"])
-    return {"lidar": int(env_cfg["lidar_beams"]), "horizon_path": 2 * h, "pose": 2, "prev_offsets": h}
+    return {"lidar": int(env_cfg["lidar_beams"]), "horizon_path": 2 * h, "pose": 2, "prev_offsets": h,
+            "lidar_history": int(env_cfg["lidar_beams"]) * int(env_cfg.get("lidar_history", 1))}
 
 
 def obs_spec_of(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -98,7 +99,8 @@ def obs_spec_of(cfg: dict[str, Any]) -> dict[str, Any]:
             "lidar_beams": env.lidar_beams, "lidar_fov_deg": env.lidar_fov_deg, "lidar_range": env.lidar_range,
             "lidar_offset": env.lidar_offset, "horizon": env.horizon, "predict_time": env.predict_time,
             "speed": env.speed, "max_offset": env.max_offset, "planner_hz": env.planner_hz,
-            **({"speed_scale": env.speed_scale} if env.speed_scale != 1.0 else {}), **vehicle_spec(env.vehicle)}
+            **({"speed_scale": env.speed_scale} if env.speed_scale != 1.0 else {}), **vehicle_spec(env.vehicle),
+            **({"lidar_history": env.lidar_history} if "lidar_history" in env.observation else {})}
 
 
 def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any]) -> np.ndarray:
@@ -117,6 +119,9 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
             parts.append(np.array([f["x"], f["y"]], dtype=float))
         elif name == "prev_offsets":
             parts.append(np.asarray(frames[k - 1]["offsets"], dtype=float) if k > 0 else np.zeros(h))
+        elif name == "lidar_history":  # newest first; before the episode's first scan: the first scan
+            parts.extend(np.asarray(frames[max(k - j, 0)]["lidar"], dtype=float)
+                         for j in range(int(obs_spec["lidar_history"])))
         else:
             raise ValueError(f"observation component {name!r} cannot be rebuilt from a steps record")
     return np.concatenate(parts, dtype=np.float32)
