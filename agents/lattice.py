@@ -26,7 +26,7 @@ Everything is numpy over all candidates at once (0.78 ms per step on the 2-core 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pydantic
@@ -34,8 +34,9 @@ import pydantic
 from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
+from agents.tracking import MotionTracker, ego_advance, space_time_points
 
-COMPONENT_SIZES = {"pose": 2}  # lidar: lidar_beams, horizon_path: 2 * horizon
+COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}  # lidar: lidar_beams, horizon_path: 2 * horizon
 
 
 class LatticeError(UserError):
@@ -107,6 +108,15 @@ class LatticeParams(StrictModel):
     w_smooth: float = 20.0
     w_consistency: float = 0.5
     w_switch: float = 5.0  # changing the side of a pass (target sign) costs this
+    # moving objects (agents/tracking.py): track the obstacle clusters across scans, plan against where they
+    # will be (off by default: the planner of the static-box experiments, unchanged)
+    motion: bool = False
+    moving_length_m: float = pydantic.Field(0.6, gt=0, le=20, description="a moving object's length along the "
+                                            "track (its unseen part, e.g. a car seen from behind)")
+    # env.action offsets_speed: the speed levels (of the reference) tried when the full speed's plans collide
+    speed_levels: list[Annotated[float, pydantic.Field(gt=0, le=1)]] = [0.8, 0.6, 0.45, 0.3]
+    w_slow: float = 3.0  # x (1 - speed level): the time a slower plan loses
+    w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
 
 
 @register("agent", "lattice")
@@ -125,8 +135,10 @@ class LatticeAgent(Agent):
         sl = observation_slices(obs_spec)
         self._lidar, self._path = sl["lidar"], sl["horizon_path"]
         self.H = int(obs_spec["horizon"])
-        if self.H != self.action_dim:
-            raise LatticeError(f"horizon {self.H} != action_dim {self.action_dim}")
+        self.with_speed = obs_spec.get("action") == "offsets_speed"  # + a speed ratio (env.action)
+        if self.H + self.with_speed != self.action_dim:
+            raise LatticeError(f"horizon {self.H}{' + 1 speed entry' if self.with_speed else ''} != action_dim "
+                               f"{self.action_dim}")
         beams, fov = int(obs_spec["lidar_beams"]), math.radians(float(obs_spec["lidar_fov_deg"]))
         angles = np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1)
         self._cos, self._sin = np.cos(angles), np.sin(angles)
@@ -165,6 +177,14 @@ class LatticeAgent(Agent):
         self.prev: np.ndarray | None = None
         self.prev_target: float | None = None
         self.last: dict[str, Any] = {}
+        self._dt = 1.0 / hz
+        self._predict_time = float(obs_spec.get("predict_time", 1.0))
+        self.tracker = MotionTracker(self._dt) if p.motion else None
+        self._point_cluster = np.zeros(0, int)
+        self.speed_ratio = 1.0  # the speed entry of the last action (env.action: offsets_speed)
+        self._speed = sl.get("ego_speed")  # observation ego_speed: the tracker's own motion from it
+        self._ego_speed: float | None = None
+        self.last_tracks: list = []
 
     @property
     def candidates(self) -> int:
@@ -173,6 +193,9 @@ class LatticeAgent(Agent):
     def reset(self) -> None:
         self.prev = None
         self.prev_target = None
+        self.speed_ratio = 1.0
+        if self.tracker is not None:
+            self.tracker.reset()
 
     # ---------------------------------------------------------------- perception
 
@@ -214,6 +237,10 @@ class LatticeAgent(Agent):
         a, b = a[joined], b[joined]
         extra = (a[:, None, :] + self._join[None, :, None] * (b - a)[:, None, :]).reshape(-1, 2)
         small_extra = np.repeat((small_beam[:-1] & small_beam[1:])[joined], len(self._join))
+        # the obstacle cluster of every point (-1: wall), for the motion tracker
+        ids = np.where(small_beam, cluster, -1)
+        self._point_cluster = np.concatenate([ids[keep], np.repeat(np.where(small_extra[::len(self._join)],
+                                                                            ids[:-1][joined], -1), len(self._join))])
         return np.vstack([pts[keep], extra]), np.concatenate([small_beam[keep], small_extra])
 
     @staticmethod
@@ -351,6 +378,50 @@ class LatticeAgent(Agent):
         t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
         e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
         slope = float(np.clip(math.tan(-math.atan2(t0[1], t0[0])), -1.0, 1.0))  # d e / d s
+        moving: list = []
+        if self.tracker is not None:  # moving clusters out of the static points, planned against per speed
+            s_pts, l_pts, small, moving = self._track(s_pts, l_pts, small, path, S, e, slope)
+        if not self.with_speed:
+            best, A, cost, clear_w, clear_b = self._choose(s_pts, l_pts, small, moving, S, e, slope, 1.0)
+            ratio = 1.0
+        else:
+            best, A, cost, clear_w, clear_b, ratio = self._choose_speed(s_pts, l_pts, small, moving, S, e, slope)
+        self.prev_target = float(self._d[best])
+        self.speed_ratio = ratio
+        self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
+                     "box_clearance": float(clear_b[best]), "cost": float(cost[best]), "index": best,
+                     "target": float(self._d[best]), "transition": float(self._L[best]),
+                     "hold": float(self._hold[best]), "speed_ratio": ratio}
+        return A[best].copy()
+
+    def _choose_speed(self, s_pts, l_pts, small, moving, S, e, slope):
+        """Follow or overtake: each speed level's best plan, costed with its own plan cost (the moving objects met
+        at that speed) + w_slow (1 - level) + w_speed_change |level - last level|; the cheapest wins. Levels below
+        1 are tried only while every moving object is wholly ahead of the car's front (once beside one, the pass
+        is completed at full speed); without moving objects slowing down changes nothing the planner sees."""
+        p = self.params
+        # slower only behind everything that moves: never brake beside a car being passed (no abort mid-pass)
+        behind = bool(moving) and all(float(ss.min()) > self.front + 0.05 for ss, _, _ in moving)
+        levels = sorted(set(p.speed_levels) | {1.0}, reverse=True) if behind else [1.0]
+        best_total, choice = math.inf, None
+        for ratio in levels:
+            out = self._choose(s_pts, l_pts, small, moving, S, e, slope, ratio)
+            total = out[2][out[0]] + p.w_slow * (1.0 - ratio) + p.w_speed_change * abs(ratio - self.speed_ratio)
+            if total < best_total:
+                best_total, choice = total, (*out, ratio)
+        return choice
+
+    def _choose(self, s_pts, l_pts, small, moving, S, e, slope, ratio):
+        """(best candidate, candidates, costs, wall and box clearances) with the moving objects met at the
+        speed `ratio` x the reference."""
+        p = self.params
+        if moving:
+            v = ratio * S[-1] / self._predict_time
+            extra = [space_time_points(ss, ll, t.vs, t.vl, v, p.moving_length_m, p.ds, self.front, self.rear)
+                     for ss, ll, t in moving]
+            s_pts = np.concatenate([s_pts] + [a for a, _ in extra])
+            l_pts = np.concatenate([l_pts] + [b for _, b in extra])
+            small = np.concatenate([small, np.ones(sum(len(a) for a, _ in extra), bool)])
         A = self.candidate_offsets(S, e, slope)  # (C, H): the actions
         A = np.vstack([A, np.zeros(self.H)])  # the raceline itself: its wall clearance is trusted
         grid = self._cache[3]
@@ -399,15 +470,31 @@ class LatticeAgent(Agent):
         if self.prev_target is not None and abs(self.prev_target) >= 0.15:  # keep the side to pass on
             cost[:-1] += p.w_switch * ((self._d * self.prev_target < 0) & (np.abs(self._d) >= 0.15))
         best = int(np.argmin(cost[:-1]))
-        self.prev_target = float(self._d[best])
-        self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
-                     "box_clearance": float(clear_b[best]), "cost": float(cost[best]), "index": best,
-                     "target": float(self._d[best]), "transition": float(self._L[best]),
-                     "hold": float(self._hold[best])}
-        return A[best].copy()
+        return best, A, cost, clear_w, clear_b
+
+    def _track(self, s_pts, l_pts, small, path, S, e, slope):
+        """Track the obstacle clusters (agents/tracking.py): the static points, and the moving clusters' points
+        with their tracks [(s, l, track)] (planned against in `_choose` at the speed it tries)."""
+        ids = self._point_cluster
+        clusters = np.unique(ids[ids >= 0])
+        centroids = np.array([[s_pts[ids == c].mean(), l_pts[ids == c].mean()] for c in clusters]).reshape(-1, 2)
+        v = (self._ego_speed if self._ego_speed is not None  # the car's own speed (observation ego_speed), else
+             else self.speed_ratio * S[-1] / self._predict_time)  # the speed commanded last (of the reference speed)
+        p0, p1, p2 = path[0], path[1], path[2]  # the path's curvature at the car
+        a, b = p1 - p0, p2 - p1
+        kappa = 2.0 * float(a[0] * b[1] - a[1] * b[0]) / max(np.hypot(*a) * np.hypot(*b) * np.hypot(*(p2 - p0)), 1e-9)
+        tracks = self.tracker.update(centroids, ego_advance(v, self._dt, e, slope, kappa))
+        self.last_tracks = tracks
+        moving_ids = [c for c, t in zip(clusters, tracks) if t.moving]
+        if not moving_ids:
+            return s_pts, l_pts, small, []
+        moving = [(s_pts[ids == c], l_pts[ids == c], t) for c, t in zip(clusters, tracks) if t.moving]
+        keep = ~np.isin(ids, moving_ids)
+        return s_pts[keep], l_pts[keep], small[keep], moving
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         obs = np.asarray(obs, dtype=float)
+        self._ego_speed = float(obs[self._speed][0]) if self._speed is not None else None
         plan = self.plan(obs[self._lidar], obs[self._path].reshape(self.H, 2))
         self.prev = plan
-        return plan
+        return np.append(plan, self.speed_ratio) if self.with_speed else plan

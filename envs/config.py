@@ -14,6 +14,7 @@ from typing import Annotated, Literal, Optional
 
 import pydantic
 
+from envs.opponents import OpponentsConfig
 from envs.realism import LidarNoiseConfig, check_randomize
 from envs.single_track import GRAVITY, Pacejka, SingleTrackParams
 from pwl.core import registry
@@ -21,7 +22,7 @@ from pwl.core.errors import UserError
 from pwl.core.interfaces import StrictModel, VehicleParams
 from pwl.core.paths import SKIR
 
-ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets", "lidar_history"]
+ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets", "lidar_history", "ego_speed"]
 
 
 class TrackConfig(StrictModel):
@@ -269,6 +270,9 @@ class EnvConfig(StrictModel):
     observation_delay_s: float = pydantic.Field(0.0, ge=0, le=10)  # rounded to whole planning periods
     control_delay_s: float = pydantic.Field(0.0, ge=0, le=10)  # rounded to whole substeps (dt)
     randomize: dict[str, tuple[float, float]] = {}  # {dotted env key: [lo, hi]}, drawn per episode
+    # offsets_speed: one more action entry, the speed as a fraction in [min_speed_ratio, 1] of the reference
+    action: Literal["offsets", "offsets_speed"] = "offsets"
+    min_speed_ratio: float = pydantic.Field(0.2, ge=0, le=1)
 
     @pydantic.model_validator(mode="after")
     def _randomize(self):
@@ -300,6 +304,8 @@ class EnvConfig(StrictModel):
         if self.speed_scale != 1.0 and self.speed is not None:
             raise ValueError(f"speed_scale {self.speed_scale:g} scales the raceline's speed profile, which only "
                              f"env.speed: null drives (env.speed is {self.speed:g})")
+        if "min_speed_ratio" in self.model_fields_set and self.action != "offsets_speed":
+            raise ValueError(f"min_speed_ratio {self.min_speed_ratio:g} is only read by action: offsets_speed")
         for key in ("speed", "start_speed"):
             if (getattr(self, key) or 0.0) > self.vehicle.v_max:
                 raise ValueError(f"{key} {getattr(self, key)} exceeds vehicle.v_max {self.vehicle.v_max}")
@@ -326,10 +332,14 @@ class PathEnvConfig(StrictModel):
     obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
     env: EnvConfig = pydantic.Field(default_factory=EnvConfig)
     controller: ControllerConfig = pydantic.Field(default_factory=ControllerConfig)
+    opponents: OpponentsConfig = pydantic.Field(default_factory=OpponentsConfig)  # other cars (envs/opponents.py)
 
     @pydantic.model_validator(mode="after")
     def _controller_speed(self):
         speed, v_max = self.controller.params.get("speed"), self.env.vehicle.v_max
+        if speed is not None and self.env.action == "offsets_speed":
+            raise ValueError(f"controller.speed {speed:g} fixes the speed that env.action offsets_speed decides: "
+                             "drop controller.speed (env.speed is the reference)")
         if speed is not None and speed > v_max:  # as env.speed (EnvConfig): the car would never reach it
             raise ValueError(f"controller.speed {speed} exceeds env.vehicle.v_max {v_max}")
         return self

@@ -126,7 +126,22 @@ class LidarHistory(Component):
         return self._scans.ravel()
 
 
-COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory)}
+class EgoSpeed(Component):
+    """The car's own speed [m/s] (what its wheel odometry measures): a planner that decides its speed
+    (env.action: offsets_speed) or follows moving objects needs it (agents/tracking.py)."""
+
+    name = "ego_speed"
+
+    def bounds(self):
+        veh = self.env.cfg.env.vehicle
+        return np.array([veh.v_min]), np.array([veh.v_max])
+
+    def value(self):
+        return np.array([self.env.model.v])
+
+
+COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory,
+                                                               EgoSpeed)}
 
 
 class Observation:

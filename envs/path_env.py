@@ -18,6 +18,7 @@ import numpy as np
 
 from envs.config import PathEnvConfig, parse_env_config, vehicle_spec
 from envs.observations import Observation
+from envs.opponents import Opponents
 from envs.realism import SINGLE_TRACK_ONLY, Realism, draw, spec_entry
 from envs.obstacles import check_layouts, load_layouts, random_layout, start_is_clear
 from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
@@ -123,7 +124,14 @@ class PathPlanningEnv(gym.Env):
                                                  f"{round(v / period) * period:g} s")
 
         self._layouts, self._obstacle_size = self._load_obstacles()
+        # other cars (envs/opponents.py): None without any, the plain path
+        self.opponents = Opponents(self.cfg.opponents, self) if self.cfg.opponents.enabled else None
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
+        if cfg.action == "offsets_speed":  # + the speed ratio
+            self.action_space = gym.spaces.Box(
+                np.append(np.full(cfg.horizon, -cfg.max_offset), cfg.min_speed_ratio).astype(np.float32),
+                np.append(np.full(cfg.horizon, cfg.max_offset), 1.0).astype(np.float32), dtype=np.float32)
+        self.speed_ratio = 1.0  # the last action's speed entry (1 without one)
         self._scan: np.ndarray | None = None
         self._ended = False  # the last step ended the episode (step() then needs a reset())
         self.last_offsets = np.zeros(cfg.horizon)  # the offsets applied last (observation prev_offsets)
@@ -144,7 +152,8 @@ class PathPlanningEnv(gym.Env):
         cfg, ctrl = self.cfg.env, self.cfg.controller
         params = dict(ctrl.params)
         model = registry.params_model("controller", ctrl.name)
-        if params.get("speed") is None and cfg.speed is not None and "speed" in getattr(model, "model_fields", {}):
+        if params.get("speed") is None and cfg.speed is not None and "speed" in getattr(model, "model_fields", {}) \
+                and cfg.action == "offsets":  # offsets_speed: the controller drives the path's (scaled) speed
             params["speed"] = cfg.speed
         return registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **params)
 
@@ -226,6 +235,7 @@ class PathPlanningEnv(gym.Env):
                 "lidar_offset": cfg.lidar_offset, "horizon": cfg.horizon, "predict_time": cfg.predict_time,
                 "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
                 **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
+                **({"action": cfg.action, "min_speed_ratio": cfg.min_speed_ratio} if cfg.action != "offsets" else {}),
                 **spec_entry(cfg), **self.observe.spec_entry()}
 
     # ------------------------------------------------------------------ gym API
@@ -282,6 +292,8 @@ class PathPlanningEnv(gym.Env):
         self.model.reset(x, y, theta, v=cfg.start_speed)
         self.world.set_car_pose(x, y, theta)
         self.controller.reset()
+        if self.opponents is not None:  # drawn after everything else: the same episodes as without them
+            self.opponents.reset(rng, start_s, obstacles, self._obstacle_size)
         if self._realism is not None:
             self._realism.reset(self.world.lidar, self.model, rng, cfg.lidar_range)
 
@@ -297,6 +309,7 @@ class PathPlanningEnv(gym.Env):
         # every pose of the episode, flat [x, y, theta, ...], for the wall clearance (a map's walls only)
         self._wall_poses = [x, y, theta] if self.track.occupancy is not None else None
         self.last_offsets = np.zeros(cfg.horizon)
+        self.speed_ratio = 1.0
         obs = self._observe()
         self._frame = self._snapshot(np.zeros(cfg.horizon), self._horizon) if self.record_frames else {}
         # Layouts of different sizes (a count drawn per episode) batch in the vector envs (agents/vector.py)
@@ -310,13 +323,20 @@ class PathPlanningEnv(gym.Env):
             raise RuntimeError("step() after the episode ended (terminated or truncated): call reset() first")
         cfg, rew = self.cfg.env, self.cfg.env.reward
         o = np.asarray(action, dtype=np.float64).reshape(-1)
-        if o.shape != (cfg.horizon,):
-            raise ValueError(f"action must have {cfg.horizon} offsets, got shape {np.shape(action)}")
+        with_speed = cfg.action == "offsets_speed"
+        if o.shape != (cfg.horizon + with_speed,):
+            raise ValueError(f"action must have {cfg.horizon} offsets{' and a speed ratio' if with_speed else ''}, "
+                             f"got shape {np.shape(action)}")
         if not np.isfinite(o).all():
-            raise ValueError(f"action contains non-finite offsets: {o.tolist()}")
+            raise ValueError(f"action contains non-finite entries: {o.tolist()}")
+        if with_speed:
+            self.speed_ratio = min(max(float(o[-1]), cfg.min_speed_ratio), 1.0)
+            o = o[:-1]
         o = np.minimum(np.maximum(o, -cfg.max_offset), cfg.max_offset)  # np.clip (finite o), 2x cheaper
         self.last_offsets = o
         modified = modified_path(self._horizon, o)
+        if with_speed:
+            modified[:, 2] *= self.speed_ratio
         self.controller.set_path(modified)
 
         model, world, controller = self.model, self.world, self.controller
@@ -328,12 +348,17 @@ class PathPlanningEnv(gym.Env):
         wall_poses = self._wall_poses
         control, drive, move = controller.control, model.step, world.drive_car  # bound once per step
         actuate = self._realism.actuate if self._realism is not None and self._realism.actuates else None
+        opponents = self.opponents
+        if opponents is not None:
+            opponents.plan()
         for k in range(self.substeps):
             steer, speed = control(model.state)
             if k == 0 and poses is not None:  # poses is a list exactly when record_frames
                 self._frame = self._snapshot(o, modified)
             if actuate is not None:  # the command on its way to the car: delayed, through the gains
                 steer, speed = actuate(steer, speed)
+            if opponents is not None:  # the other cars move first: the ego's query meets them where they are
+                opponents.substep()
             drive(steer, speed)
             x, y, theta = model.x, model.y, model.theta
             touching = move(x, y, theta)  # pose set, then the shape query (and the sweep's, World.drive_car)
@@ -349,6 +374,8 @@ class PathPlanningEnv(gym.Env):
                 collided = True
                 break
             survived += 1
+            if opponents is not None:
+                opponents.observe_clearance()
             if visited is not None:
                 visited.append((x, y, theta))
         if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
@@ -360,6 +387,8 @@ class PathPlanningEnv(gym.Env):
         step_time = (survived + (1 if collided else 0)) * cfg.dt
         self._time += step_time
         self._steps += 1
+        if opponents is not None:
+            opponents.after_step(step_time, collided)
 
         s_new, self._idx, lateral = self.ref.project((model.x, model.y), hint=self._idx)
         ds = self.ref.advance(self._s, s_new)
@@ -421,6 +450,8 @@ class PathPlanningEnv(gym.Env):
             # the single-track model's largest |slip angle| at the centre of gravity (no column for the kinematic one)
             **({"max_slip_angle_deg": math.degrees(self.model.max_slip_angle)}
                if isinstance(self.model, SingleTrackModel) else {}),
+            # overtakes, opponents_caught, opponent_collisions, ... (no columns without opponents)
+            **(self.opponents.stats(lap_completed) if self.opponents is not None else {}),
         }
 
     def min_wall_clearance(self) -> float:
@@ -503,6 +534,8 @@ class PathPlanningEnv(gym.Env):
         }
         for key, value in self.controller.debug.items():  # lookahead_point, predicted_path, reference_path, ...
             frame[key] = np.array(value, dtype=float)
+        if self.opponents is not None:  # (k, 7) [x, y, theta, v, front, rear, half_width] and their trails
+            frame["opponents"] = self.opponents.frame()
         return frame
 
     def frame_data(self) -> dict[str, Any]:

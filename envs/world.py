@@ -21,12 +21,14 @@ try:  # the C library behind pymunk's queries (see Lidar.scan); the public API i
 except ImportError:  # pragma: no cover
     _ffi = _cp = None
 
-# Collision categories: the lidar and the car see the world, never the car itself.
-CAT_WORLD = 0b01
-CAT_CAR = 0b10
+# Collision categories: the lidar and the car see the world and the opponent cars (envs/opponents.py), never
+# the car itself.
+CAT_WORLD = 0b001
+CAT_CAR = 0b010
+CAT_OPPONENT = 0b100
 WORLD_FILTER = pymunk.ShapeFilter(categories=CAT_WORLD, mask=CAT_CAR)
-CAR_FILTER = pymunk.ShapeFilter(categories=CAT_CAR, mask=CAT_WORLD)
-LIDAR_FILTER = pymunk.ShapeFilter(mask=CAT_WORLD)
+CAR_FILTER = pymunk.ShapeFilter(categories=CAT_CAR, mask=CAT_WORLD | CAT_OPPONENT)
+LIDAR_FILTER = pymunk.ShapeFilter(mask=CAT_WORLD | CAT_OPPONENT)
 
 # The footprints at two consecutive substep poses cover the footprint's sweep between them except for
 # slivers at the corners while the car turns (and a gap once it moves more than half its length). A

@@ -20,6 +20,7 @@ import pydantic
 import yaml
 
 from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvConfig, TrackConfig
+from envs.opponents import OpponentsConfig
 from pwl.app.pipeline.tracks import GenerateParams
 from pwl.core import registry
 from pwl.core.errors import ConfigError
@@ -91,6 +92,8 @@ class EvalConfig(StrictModel):
     # The obstacles of the eval episodes (every track set); default: the experiment's `obstacles`
     # (e.g. train with 6-9 random boxes, evaluate with 2).
     obstacles: Optional[ObstaclesConfig] = None
+    # The opponents of the eval episodes; default: the experiment's `opponents`.
+    opponents: Optional[OpponentsConfig] = None
 
     @pydantic.field_validator("tracks")
     @classmethod
@@ -116,6 +119,7 @@ class Experiment(StrictModel):
     obstacles: ObstaclesConfig = pydantic.Field(default_factory=ObstaclesConfig)
     env: EnvConfig = pydantic.Field(default_factory=EnvConfig)
     controller: ControllerConfig = pydantic.Field(default_factory=ControllerConfig)
+    opponents: OpponentsConfig = pydantic.Field(default_factory=OpponentsConfig)
     agent: AgentConfig = pydantic.Field(default_factory=AgentConfig)
     train: dict[str, dict[str, Any]] = {}
     eval: EvalConfig = pydantic.Field(default_factory=EvalConfig)
@@ -173,17 +177,20 @@ class Experiment(StrictModel):
         return registry.validate_params("stage", stage, self.train.get(stage, {}))
 
     def for_eval(self) -> "Experiment":
-        """The experiment as stage eval runs it: `eval.obstacles`, if set, replaces `obstacles`."""
-        return self if self.eval.obstacles is None else self.model_copy(update={"obstacles": self.eval.obstacles})
+        """The experiment as stage eval runs it: `eval.obstacles` and `eval.opponents`, if set, replace
+        `obstacles` and `opponents`."""
+        update = {k: getattr(self.eval, k) for k in ("obstacles", "opponents") if getattr(self.eval, k) is not None}
+        return self.model_copy(update=update) if update else self
 
     def env_config(self, raceline: Path | None = None) -> PathEnvConfig:
         """The env-facing sections (`raceline` replaces `optimize` once it is computed)."""
         return PathEnvConfig(track=self.track.env_track(raceline), obstacles=self.obstacles, env=self.env,
-                             controller=self.controller.model_dump())
+                             controller=self.controller.model_dump(), opponents=self.opponents)
 
 
 # Keys holding paths, resolved against the YAML's folder.
 PATH_KEYS = [("track", "map"), ("track", "raceline"), ("track", "centerline"), ("obstacles", "file"),
+             ("opponents", "line_file"), ("eval", "opponents", "line_file"),
              ("agent", "checkpoint"), ("agent", "init"), ("output",), ("eval", "obstacles", "file")]
 
 

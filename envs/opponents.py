@@ -1,0 +1,573 @@
+"""Opponent cars: other cars on the track, each driven along a line by its own controller (issue 23).
+
+`opponents: {count: 1, speed: {ratio: [0.5, 0.7]}, gap_m: [3, 8], behaviour: line}` puts `count` cars
+`gap_m` ahead of the ego (along the raceline; the k-th a further gap ahead of the (k-1)-th), each a
+kinematic bicycle (envs/vehicle.py) with a registered controller (default Pure Pursuit) tracking a
+horizon path cut from its line (`line: raceline | centerline | lane`, a lane being the raceline moved
+`lane_offset_m` to the left) at its own speed. Each is a pymunk kinematic body in the ego's space
+(category CAT_OPPONENT): the ego's lidar sees it, and the ego's footprint touching it ends the episode as
+a collision (`opponent_collisions` in episodes.csv). Opponents never touch walls or boxes: their line is
+bent around the boxes of the layout (on the side with room), and every lateral move (a lane, a block) is
+kept inside the room the walls leave (`Room`).
+
+Behaviours: `line` ignores the ego; `block` moves towards the ego's lateral side while the ego is within
+`block_range_m` behind, at most `block_lateral_speed_mps` sideways and `block_max_offset_m` off its line.
+`brake: {rate_per_s, to_ratio, duration_s}` adds random braking events (a Poisson process per car).
+Every draw comes from the env's seeded generator at reset, after the start and the boxes: an experiment
+without opponents draws exactly what it drew before.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal, Optional
+
+import numpy as np
+import pydantic
+import pymunk
+
+from pwl.core import registry
+from pwl.core.errors import UserError
+from pwl.core.interfaces import StrictModel, VehicleParams
+from pwl.core.planning import ReferencePath, modified_path
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pwl.core.track import Track
+    from envs.world import World
+
+try:  # the C calls behind Body.position/angle and Space.reindex_shapes_for_body (see World.set_car_pose)
+    from pymunk._chipmunk import lib as _cp
+except ImportError:  # pragma: no cover
+    _cp = None
+
+Range = tuple[float, float]
+
+
+class OpponentError(UserError):
+    """Opponents that cannot be placed or driven on this track."""
+
+
+def _range(lo_name: str):
+    def check(v: Range) -> Range:
+        if v[0] > v[1]:
+            raise ValueError(f"{lo_name}: [lo, hi] needs lo <= hi, got {list(v)}")
+        return v
+    return check
+
+
+class OpponentSpeed(StrictModel):
+    """The opponent's speed, drawn per episode and car: `ratio` x the ego's reference speed at the opponent's
+    place (env.speed, or the raceline's vx there with env.speed: null: the profile scaled), or `mps`."""
+
+    ratio: Optional[tuple[float, float]] = None
+    mps: Optional[tuple[float, float]] = None
+
+    @pydantic.model_validator(mode="after")
+    def _one(self):
+        given = [k for k in ("ratio", "mps") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(f"opponents.speed needs exactly one of ratio, mps (got {', '.join(given) or 'none'})")
+        lo, hi = getattr(self, given[0])
+        if not 0 < lo <= hi or hi > (5.0 if given[0] == "ratio" else 100.0):
+            raise ValueError(f"opponents.speed.{given[0]}: [lo, hi] with 0 < lo <= hi <= "
+                             f"{5 if given[0] == 'ratio' else 100}, got {[lo, hi]}")
+        return self
+
+
+class BrakeConfig(StrictModel):
+    """Random braking: events start at `rate_per_s` (Poisson), each `duration_s` at `to_ratio` of the speed."""
+
+    rate_per_s: float = pydantic.Field(0.1, ge=0, le=100)
+    to_ratio: float = pydantic.Field(0.3, ge=0, le=1)
+    duration_s: float = pydantic.Field(1.0, gt=0, le=100)
+
+
+class OpponentsConfig(StrictModel):
+    """Other cars on the track (module docstring); `count: 0` (the default) is an empty track."""
+
+    count: int | list[int] | dict[Literal["choices"], list[int]] = 0
+    line: Literal["raceline", "centerline", "lane"] = "raceline"
+    lane_offset_m: float = pydantic.Field(0.0, ge=-10, le=10)  # line: lane, to the left of the raceline
+    line_file: Optional[Path] = None  # line: centerline; default: the *_centerline.csv beside the raceline
+    speed: OpponentSpeed = OpponentSpeed(ratio=(0.5, 0.7))
+    gap_m: tuple[float, float] = (3.0, 8.0)
+    behaviour: Literal["line", "block"] = "line"
+    block_range_m: float = pydantic.Field(2.0, gt=0, le=100)  # also what "caught" means (episodes.csv)
+    block_lateral_speed_mps: float = pydantic.Field(0.5, gt=0, le=100)
+    block_max_offset_m: float = pydantic.Field(0.5, ge=0, le=10)
+    brake: Optional[BrakeConfig] = None
+    lookahead_m: float = pydantic.Field(0.8, gt=0, le=100)  # of the opponents' Pure Pursuit
+    controller: str = "pure_pursuit"
+    wall_margin_m: float = pydantic.Field(0.05, ge=0, le=10)  # opponents' footprint to walls and boxes, at least
+    # the opponents' footprint and limits; default: the ego's (env.vehicle)
+    length: Optional[float] = pydantic.Field(None, gt=0, le=20)
+    width: Optional[float] = pydantic.Field(None, gt=0, le=10)
+
+    _gap = pydantic.field_validator("gap_m")(_range("opponents.gap_m"))
+
+    @pydantic.model_validator(mode="after")
+    def _checks(self):
+        choices = self.count_choices
+        if not choices or any(not 0 <= c <= 20 for c in choices):
+            raise ValueError(f"opponents.count: every count must be in 0..20, got {self.count!r}")
+        if self.gap_m[0] <= 0:
+            raise ValueError(f"opponents.gap_m: the gaps must be > 0 m, got {list(self.gap_m)}")
+        if self.line != "lane" and "lane_offset_m" in self.model_fields_set:
+            raise ValueError(f"opponents.lane_offset_m is only read by line: lane (line is {self.line})")
+        if self.line != "centerline" and self.line_file is not None:
+            raise ValueError(f"opponents.line_file is only read by line: centerline (line is {self.line})")
+        return self
+
+    @property
+    def count_choices(self) -> list[int]:
+        c = self.count
+        if isinstance(c, int):
+            return [c]
+        if isinstance(c, dict):
+            return list(c["choices"])
+        return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
+
+    @property
+    def enabled(self) -> bool:
+        return max(self.count_choices) > 0
+
+    def vehicle(self, ego: VehicleParams) -> VehicleParams:
+        """The opponents' car: the ego's, with `length` / `width` if given."""
+        import dataclasses
+
+        out = dataclasses.replace(ego, **{k: getattr(self, k) for k in ("length", "width") if getattr(self, k)})
+        if out.length < out.wheelbase:
+            raise OpponentError(f"opponents.length {out.length:g} is shorter than the wheelbase {out.wheelbase:g}")
+        return out
+
+
+# --------------------------------------------------------------------------- the room beside a line
+
+
+class Room:
+    """How far a car may move off a line to each side with its footprint clear of the walls by `margin`.
+
+    Tabled every `ds` m of the line at lateral steps of `dl` m (the footprint headed along the line, the
+    map's signed distance; `pwl.core.trackcheck.FootprintChecker`); `left(s)` / `right(s)` >= 0 are the
+    largest clear offsets, 0 where the line itself is not clear."""
+
+    def __init__(self, ref: ReferencePath, checker, margin: float, reach: float = 1.5, ds: float = 0.2,
+                 dl: float = 0.02):
+        self.ref, self.ds = ref, ds
+        n = max(int(math.ceil(ref.length / ds)), 4)
+        s = np.arange(n) * (ref.length / n)
+        self.s = s
+        pts = ref.sample(s)
+        steps = np.arange(0.0, reach + 1e-9, dl)
+        out = []
+        for sign in (1.0, -1.0):
+            off = sign * steps
+            x = pts[:, None, 0] - off[None, :] * np.sin(pts[:, None, 3])
+            y = pts[:, None, 1] + off[None, :] * np.cos(pts[:, None, 3])
+            th = np.broadcast_to(pts[:, None, 3], x.shape)
+            if checker is None:
+                clear = np.ones(x.shape, bool)
+            else:
+                clear = (checker.clearance(np.column_stack([x.ravel(), y.ravel(), th.ravel()])) >= margin
+                         ).reshape(x.shape)
+            first_blocked = np.where(clear.all(axis=1), len(steps), np.argmin(clear, axis=1))
+            out.append(np.where(first_blocked > 0, steps[np.maximum(first_blocked - 1, 0)], 0.0))
+        self._left, self._right = out
+
+    def _at(self, table: np.ndarray, s: np.ndarray) -> np.ndarray:
+        i = np.floor(np.mod(s, self.ref.length) / (self.ref.length / len(self.s))).astype(int) % len(self.s)
+        return np.minimum(table[i], table[(i + 1) % len(self.s)])
+
+    def left(self, s) -> np.ndarray:
+        return self._at(self._left, np.asarray(s, float))
+
+    def right(self, s) -> np.ndarray:
+        return self._at(self._right, np.asarray(s, float))
+
+
+# --------------------------------------------------------------------------- one opponent
+
+
+class Opponent:
+    """One opponent car: model, controller, pymunk body, its line and its offset profile along it."""
+
+    def __init__(self, index: int, space: pymunk.Space, vehicle: VehicleParams, controller, model, line: ReferencePath,
+                 shape_filter: pymunk.ShapeFilter):
+        from envs.world import box_corners
+
+        self.index = index
+        self.vehicle, self.controller, self.model, self.line = vehicle, controller, model, line
+        self.front, self.rear = vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang
+        self.half_width = vehicle.width / 2
+        self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        self.shape = pymunk.Poly(self.body, [tuple(v) for v in box_corners(0.0, 0.0, 0.0, self.front, self.rear,
+                                                                            self.half_width)])
+        self.shape.filter = shape_filter
+        space.add(self.body, self.shape)
+        self.space = space
+        self.speed = 1.0
+        self.base_speed = 1.0
+        self.s_line = 0.0  # arc length on its own line
+        self.hint: int | None = None
+        self.bumps = np.zeros((0, 3))  # (s on its line, offset, half-length of the plateau) around boxes
+        self.block = 0.0  # the block behaviour's lateral offset now
+        self.ratio: float | None = None  # speed: x the ego's reference speed, or
+        self.mps: float | None = None  # in m/s
+        self.brake_until = -1.0
+        self.next_brake = math.inf
+        # metrics (relative to the raceline the ego drives)
+        self.progress = 0.0
+        self.s_ref = 0.0
+        self.ref_hint: int | None = None
+
+    def place(self, pose: tuple[float, float, float], v: float) -> None:
+        self.model.reset(*pose, v=v)
+        self.controller.reset()
+        self.set_pose(*pose)
+
+    def set_pose(self, x: float, y: float, theta: float) -> None:
+        if _cp is not None:
+            b = self.body._body
+            _cp.cpBodySetPosition(b, (x, y))
+            _cp.cpBodySetAngle(b, theta)
+            _cp.cpSpaceReindexShapesForBody(self.space._space, b)
+        else:  # pragma: no cover
+            self.body.position = (x, y)
+            self.body.angle = theta
+            self.space.reindex_shapes_for_body(self.body)
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        m = self.model
+        return m.x, m.y, m.theta
+
+    def offsets_at(self, s: np.ndarray) -> np.ndarray:
+        """Its lateral offset off its line at line stations s: the box bumps, plus the block offset."""
+        out = np.full(len(s), self.block)
+        L = self.line.length
+        for sb, off, half in self.bumps:
+            d = np.abs((s - sb + 0.5 * L) % L - 0.5 * L)  # distance along the loop
+            ramp = 1.5
+            w = np.clip((half + ramp - d) / ramp, 0.0, 1.0)
+            w = w * w * (3 - 2 * w)  # smoothstep: no kink for the controller
+            out = out + w * off
+        return out
+
+
+# --------------------------------------------------------------------------- all of them
+
+
+class Opponents:
+    """The opponents of an env: built once per track, drawn at reset, moved every substep."""
+
+    def __init__(self, cfg: OpponentsConfig, env):
+        self.cfg, self.env = cfg, env
+        self.vehicle = cfg.vehicle(env.vehicle)
+        self.cars: list[Opponent] = []
+        self._per_track: dict[int, dict] = {}
+        self.H = 10
+        self._stats: dict = {}
+        self.trails: list[list[tuple[float, float]]] = []
+
+    # ---------------------------------------------------------------- per track
+
+    def _track_data(self) -> dict:
+        env = self.env
+        k = env._track_index
+        if k in self._per_track:
+            return self._per_track[k]
+        cfg, track = self.cfg, env.track
+        from pwl.core.trackcheck import FootprintChecker
+
+        checker = env._checkers[k]
+        opp_checker = (FootprintChecker(track.occupancy, self.vehicle) if track.occupancy is not None else None)
+        line = self._line(track)
+        room = Room(line, opp_checker, cfg.wall_margin_m)
+        if opp_checker is not None:  # the line itself must be clear for the opponent's footprint
+            blocked = room.left(room.s) <= 0.0
+            blocked &= room.right(room.s) <= 0.0
+            if blocked.any():
+                at = float(room.s[np.argmax(blocked)])
+                raise OpponentError(f"track {track.name}: the opponents' line ({cfg.line}"
+                                    + (f", lane_offset_m {cfg.lane_offset_m:g}" if cfg.line == "lane" else "")
+                                    + f") runs into a wall at s = {at:.1f} m (the opponent's footprint, margin "
+                                    f"{cfg.wall_margin_m:g} m)")
+        space = env.world.space
+        cars = []
+        for i in range(max(cfg.count_choices)):
+            ctrl = registry.make("controller", cfg.controller, vehicle=self.vehicle, dt=env.cfg.env.dt,
+                                 **({"lookahead": cfg.lookahead_m} if cfg.controller == "pure_pursuit" else {}))
+            from envs.vehicle import BicycleModel
+
+            model = BicycleModel(self.vehicle, env.cfg.env.dt)
+            car = Opponent(i, space, self.vehicle, ctrl, model, line, _opponent_filter())
+            car.set_pose(1e6 + 10.0 * i, 1e6, 0.0)  # parked far away until drawn
+            cars.append(car)
+        data = {"line": line, "room": room, "cars": cars, "checker": checker}
+        self._per_track[k] = data
+        return data
+
+    def _line(self, track: "Track") -> ReferencePath:
+        cfg = self.cfg
+        if cfg.line == "raceline":
+            return ReferencePath(track.waypoints)
+        if cfg.line == "lane":
+            wp = track.waypoints.copy()
+            wp[:, 0] -= cfg.lane_offset_m * np.sin(wp[:, 3])
+            wp[:, 1] += cfg.lane_offset_m * np.cos(wp[:, 3])
+            return ReferencePath(_dedupe(wp))
+        from pwl.core.track import load_waypoints
+
+        file = cfg.line_file
+        if file is None:
+            src = track.meta.get("path")
+            found = sorted(Path(src).parent.glob("*_centerline.csv")) if src else []
+            if not found:
+                raise OpponentError(f"track {track.name}: opponents.line centerline needs a *_centerline.csv beside "
+                                    "the raceline, or opponents.line_file")
+            file = found[0]
+        wp, _ = load_waypoints(file)
+        return ReferencePath(wp)
+
+    # ---------------------------------------------------------------- reset
+
+    def reset(self, rng: np.random.Generator, start_s: float, boxes: np.ndarray, box_size) -> None:
+        """Draw this episode's opponents (count, speeds, gaps) and place them; nothing drawn for count 0."""
+        cfg, env = self.cfg, self.env
+        data = self._track_data()
+        for car in self.cars:  # the previous track's (or episode's) cars leave the track
+            car.set_pose(1e6 + 10.0 * car.index, 1e6, 0.0)
+        choices = cfg.count_choices
+        count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+        line: ReferencePath = data["line"]
+        ref: ReferencePath = env.ref
+        self.cars = data["cars"][:count]
+        self.trails = [[] for _ in self.cars]
+        ahead = 0.0
+        ego_front = env.vehicle.length - env.vehicle.rear_overhang
+        min_gap = ego_front + self.vehicle.rear_overhang + 0.3
+        for car in self.cars:
+            gap = float(rng.uniform(*cfg.gap_m))
+            ahead += max(gap, min_gap if car.index == 0 else self.vehicle.length + 0.5)
+            s_ref = start_s + ahead
+            xy = ref.sample(np.array([s_ref]))[0, :2]
+            s_line, car.hint, _ = line.project(xy)
+            car.s_line = s_line
+            if cfg.speed.ratio is not None:
+                car.ratio = float(rng.uniform(*cfg.speed.ratio))
+                car.mps = None
+            else:
+                car.ratio = None
+                car.mps = float(rng.uniform(*cfg.speed.mps))
+            car.brake_until = -1.0
+            car.next_brake = (float(rng.exponential(1.0 / cfg.brake.rate_per_s))
+                              if cfg.brake is not None and cfg.brake.rate_per_s > 0 else math.inf)
+            car.block = 0.0
+            car.bumps = self._bumps(car, boxes, box_size, data["room"])
+            s0 = np.array([car.s_line])
+            x, y, _, th = line.sample(s0)[0]
+            off = float(car.offsets_at(s0)[0])
+            x, y = x - off * math.sin(th), y + off * math.cos(th)
+            v = self._speed_command(car, 0.0)
+            car.place((x, y, th), v)
+            car.s_ref, car.ref_hint, _ = ref.project((x, y))
+            car.progress = ref.advance(start_s, car.s_ref)  # ahead of the ego (a gap < half the lap)
+            self.trails[car.index].append((x, y))
+        self._stats = {"caught": [False] * len(self.cars), "passed_at": [None] * len(self.cars),
+                       "overtaken": [False] * len(self.cars), "time_behind": 0.0, "min_clearance": math.inf,
+                       "collisions": 0}
+        self._min_gate = 1.5 + math.hypot(ego_front, env.vehicle.width) + math.hypot(self.vehicle.length,
+                                                                                     self.vehicle.width)
+
+    def _bumps(self, car: Opponent, boxes: np.ndarray, box_size, room: Room) -> np.ndarray:
+        """Offsets that take the opponent's line round each box near it, on the side with room."""
+        line, cfg = car.line, self.cfg
+        out = []
+        half_box = 0.5 * math.hypot(*box_size)
+        need = half_box + car.half_width + cfg.wall_margin_m + 0.05
+        for b in np.asarray(boxes, float).reshape(-1, 2):
+            s, _, lat = line.project(b)
+            if abs(lat) >= need:
+                continue
+            left_target, right_target = lat + need, lat - need  # offsets passing left / right of the box
+            span = np.linspace(s - 1.0, s + 1.0, 9)
+            ok_left = left_target <= float(room.left(span).min())
+            ok_right = -right_target <= float(room.right(span).min())
+            if not (ok_left or ok_right):
+                raise OpponentError(f"track {self.env.track.name}: an opponent cannot pass the box at "
+                                    f"({b[0]:.2f}, {b[1]:.2f}) (no room on either side of its line)")
+            if ok_left and ok_right:
+                off = left_target if abs(left_target) <= abs(right_target) else right_target
+            else:
+                off = left_target if ok_left else right_target
+            out.append((s, off, 0.5 * box_size[0] + car.front + 0.2))
+        return np.array(out, float).reshape(-1, 3)
+
+    # ---------------------------------------------------------------- driving
+
+    def _speed_command(self, car: Opponent, t: float) -> float:
+        env = self.env
+        if car.mps is not None:
+            v = car.mps
+        else:
+            ref_v = env.cfg.env.speed if env.cfg.env.speed is not None else float(
+                env.ref.sample(np.array([car.s_ref]))[0, 2])
+            v = car.ratio * ref_v
+        brake = self.cfg.brake
+        if brake is not None:
+            if t >= car.next_brake:
+                car.brake_until = car.next_brake + brake.duration_s
+                car.next_brake = car.brake_until + float(self.env.np_random.exponential(1.0 / brake.rate_per_s))
+            if t < car.brake_until:
+                v *= brake.to_ratio
+        return min(v, self.vehicle.v_max)
+
+    def plan(self) -> None:
+        """Once per planning step: each car's horizon path (its line + offsets) and speed command."""
+        env, cfg = self.env, self.cfg
+        t = env._time
+        dt_plan = 1.0 / env.cfg.env.planner_hz
+        for car in self.cars:
+            m = car.model
+            car.s_line, car.hint, _ = car.line.project((m.x, m.y), hint=car.hint)
+            v = self._speed_command(car, t)
+            if cfg.behaviour == "block":
+                self._block(car, dt_plan)
+            reach = max(2.0 * cfg.lookahead_m, v * 1.0) + 1.0
+            S = car.s_line + np.linspace(0.0, reach, self.H)
+            path = car.line.sample(S)
+            path[:, 2] = v
+            car.controller.set_path(modified_path(path, car.offsets_at(S)))
+
+    def _block(self, car: Opponent, dt_plan: float) -> None:
+        """Towards the ego's lateral side while it is within block_range_m behind, else back to the line."""
+        env, cfg = self.env, self.cfg
+        gap = car.progress - env._progress - (car.rear + env.vehicle.length - env.vehicle.rear_overhang)
+        target = 0.0
+        if 0.0 <= gap <= cfg.block_range_m:
+            m = env.model
+            _, _, lat_ego = car.line.project((m.x, m.y), hint=car.hint)
+            target = min(max(lat_ego, -cfg.block_max_offset_m), cfg.block_max_offset_m)
+        room = self._per_track[env._track_index]["room"]
+        S = car.s_line + np.linspace(-car.rear - 0.3, car.front + 1.5, 6)
+        base = car.offsets_at(S) - car.block  # the bumps alone
+        hi = float((room.left(S) - base).min())  # block + bumps within [-right, left] of the room
+        lo = float((-room.right(S) - base).max())
+        target = min(max(target, lo), max(hi, lo))
+        step = cfg.block_lateral_speed_mps * dt_plan
+        car.block += min(max(target - car.block, -step), step)
+
+    def substep(self) -> None:
+        """Every substep, before the ego moves: each car's controller and model, then its body."""
+        for car in self.cars:
+            m = car.model
+            steer, speed = car.controller.control((m.x, m.y, m.v, m.theta))
+            m.step(steer, speed)
+            car.set_pose(m.x, m.y, m.theta)
+
+    def observe_clearance(self) -> None:
+        """After each substep the ego survived: the running minimum of `clearance`."""
+        d = self.clearance()
+        if d < self._stats["min_clearance"]:
+            self._stats["min_clearance"] = d
+
+    def after_step(self, step_time: float, collided: bool) -> None:
+        """Once per planning step, after the substeps: progress along the raceline and the metrics."""
+        env = self.env
+        ref = env.ref
+        st = self._stats
+        if collided and self.touching():  # the ego's collision was with an opponent (also walls at once: both)
+            st["collisions"] = 1
+            st["min_clearance"] = 0.0
+        ego_front = env.vehicle.length - env.vehicle.rear_overhang
+        length = env.vehicle.length
+        for car in self.cars:
+            m = car.model
+            s_new, car.ref_hint, _ = ref.project((m.x, m.y), hint=car.ref_hint)
+            car.progress += ref.advance(car.s_ref, s_new)
+            car.s_ref = s_new
+            self.trails[car.index].append((m.x, m.y))
+            rel = car.progress - env._progress  # rear axle to rear axle, + ahead of the ego
+            gap = rel - car.rear - ego_front  # ego front to opponent rear
+            i = car.index
+            if 0.0 <= gap <= self.cfg.block_range_m:
+                st["caught"][i] = True
+                st["time_behind"] += step_time
+            passed = -rel - car.front >= length  # its front a car length behind the ego's rear axle
+            if passed:
+                if st["passed_at"][i] is None:
+                    st["passed_at"][i] = env._time
+                if env._time - st["passed_at"][i] >= 2.0 - 1e-9:
+                    st["overtaken"][i] = True
+            else:
+                st["passed_at"][i] = None
+
+    def clearance(self) -> float:
+        """The smallest distance (m) between the ego's footprint and an opponent's now (inf if none is near)."""
+        env = self.env
+        ex, ey, eth = env.world.pose
+        best = math.inf
+        for car in self.cars:
+            m = car.model
+            if (m.x - ex) ** 2 + (m.y - ey) ** 2 > self._min_gate ** 2:
+                continue
+            best = min(best, footprint_distance((ex, ey, eth), env.world._front, env.world._rear, env.world._half_w,
+                                                (m.x, m.y, m.theta), car.front, car.rear, car.half_width))
+        return best
+
+    def touching(self) -> bool:
+        """Whether the ego's footprint touches an opponent (pymunk, the same query as collisions)."""
+        world = self.env.world
+        mine = {id(car.shape) for car in self.cars}
+        return any(id(hit.shape) in mine for hit in world.space.shape_query(world.car_shape)) or self.clearance() < 2e-3
+
+    def stats(self, lap_completed: bool) -> dict:
+        st = self._stats
+        overtaken = list(st["overtaken"])
+        if lap_completed:  # a pass still held when the lap ends counts (there are no 2 s left to hold it)
+            overtaken = [o or p is not None for o, p in zip(overtaken, st["passed_at"])]
+        return {"opponents": len(self.cars), "overtakes": int(sum(overtaken)), "opponents_caught": int(sum(st["caught"])),
+                "opponent_collisions": int(st["collisions"]), "time_behind_s": float(st["time_behind"]),
+                "min_opponent_clearance_m": st["min_clearance"] if math.isfinite(st["min_clearance"]) else math.nan}
+
+    def frame(self) -> np.ndarray:
+        """What the renderer and the step records keep of each opponent: (k, 7) [x, y, theta, v, front, rear,
+        half_width]."""
+        return np.array([[c.model.x, c.model.y, c.model.theta, c.model.v, c.front, c.rear, c.half_width]
+                         for c in self.cars], dtype=float).reshape(-1, 7)
+
+
+def _opponent_filter() -> pymunk.ShapeFilter:
+    from envs.world import CAT_CAR, CAT_OPPONENT
+
+    return pymunk.ShapeFilter(categories=CAT_OPPONENT, mask=CAT_CAR)
+
+
+def _dedupe(wp: np.ndarray) -> np.ndarray:
+    """Waypoints without consecutive duplicates (a lane on the inside of a tight bend can fold)."""
+    keep = np.ones(len(wp), bool)
+    d = np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)
+    keep[1:] = d[:-1] > 1e-6
+    return wp[keep]
+
+
+def footprint_distance(a, a_front: float, a_rear: float, a_half: float, b, b_front: float, b_rear: float,
+                       b_half: float) -> float:
+    """Distance (m) between two car footprints (rectangles about their rear axles at poses a, b): the
+    smallest distance of a corner of one to the other, exact while they do not overlap (the distance of
+    two convex polygons is attained at a vertex of one), 0 if a corner lies inside the other. Overlaps are
+    the collision query's business (`Opponents.touching`)."""
+    best = math.inf
+    for (px, py, pth, pf, pr, ph), (qx, qy, qth, qf, qr, qh) in (
+            ((*a, a_front, a_rear, a_half), (*b, b_front, b_rear, b_half)),
+            ((*b, b_front, b_rear, b_half), (*a, a_front, a_rear, a_half))):
+        c, s = math.cos(qth), math.sin(qth)
+        cp, sp = math.cos(pth), math.sin(pth)
+        mid = 0.5 * (qf - qr)
+        for u, v in ((pf, ph), (-pr, ph), (-pr, -ph), (pf, -ph)):
+            x, y = px + cp * u - sp * v - qx, py + sp * u + cp * v - qy
+            lx, ly = c * x + s * y - mid, -s * x + c * y
+            ex, ey = abs(lx) - 0.5 * (qf + qr), abs(ly) - qh
+            d = math.hypot(max(ex, 0.0), max(ey, 0.0))
+            best = min(best, d)
+    return best
