@@ -115,7 +115,7 @@ class LatticeParams(StrictModel):
                                             "track (its unseen part, e.g. a car seen from behind)")
     # env.action offsets_speed: the speed levels (of the reference) tried when the full speed's plans collide
     speed_levels: list[Annotated[float, pydantic.Field(gt=0, le=1)]] = [0.8, 0.6, 0.45, 0.3]
-    w_slow: float = 3.0  # x (1 - speed level): the time a slower plan loses
+    w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
     w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
 
 

@@ -97,6 +97,7 @@ class OpponentsConfig(StrictModel):
     block_max_offset_m: float = pydantic.Field(0.5, ge=0, le=10)
     brake: Optional[BrakeConfig] = None
     lookahead_m: float = pydantic.Field(0.8, gt=0, le=100)  # of the opponents' Pure Pursuit
+    control_hz: float = pydantic.Field(20.0, gt=0, le=10_000)  # the opponents' controller and model rate
     controller: str = "pure_pursuit"
     wall_margin_m: float = pydantic.Field(0.05, ge=0, le=10)  # opponents' footprint to walls and boxes, at least
     # the opponents' footprint and limits; default: the ego's (env.vehicle)
@@ -223,9 +224,12 @@ class Opponent:
     def place(self, pose: tuple[float, float, float], v: float) -> None:
         self.model.reset(*pose, v=v)
         self.controller.reset()
+        self.path_s0, self.path_reach, self.path_v, self.path_block = 0.0, 0.0, math.nan, math.nan  # no path yet
         self.set_pose(*pose)
+        self.from_pose = tuple(pose)
 
     def set_pose(self, x: float, y: float, theta: float) -> None:
+        self.x, self.y, self.theta = x, y, theta  # the body's pose (the model's may be a substep ahead)
         if _cp is not None:
             b = self.body._body
             _cp.cpBodySetPosition(b, (x, y))
@@ -266,6 +270,13 @@ class Opponents:
         self.cars: list[Opponent] = []
         self._per_track: dict[int, dict] = {}
         self.H = 10
+        # the opponents' controller and model run every `every` substeps (at about control_hz), their bodies
+        # move every substep along the straight line between (what the ego's queries and lidar meet)
+        n = env.cfg.env.substeps
+        self.every = max(1, min(n, round(1.0 / (cfg.control_hz * env.cfg.env.dt))))
+        while n % self.every:
+            self.every -= 1
+        self._k = 0
         self._stats: dict = {}
         self.trails: list[list[tuple[float, float]]] = []
 
@@ -299,7 +310,7 @@ class Opponents:
                                  **({"lookahead": cfg.lookahead_m} if cfg.controller == "pure_pursuit" else {}))
             from envs.vehicle import BicycleModel
 
-            model = BicycleModel(self.vehicle, env.cfg.env.dt)
+            model = BicycleModel(self.vehicle, env.cfg.env.dt * self.every)
             car = Opponent(i, space, self.vehicle, ctrl, model, line, _opponent_filter())
             car.set_pose(1e6 + 10.0 * i, 1e6, 0.0)  # parked far away until drawn
             cars.append(car)
@@ -310,7 +321,7 @@ class Opponents:
     def _line(self, track: "Track") -> ReferencePath:
         cfg = self.cfg
         if cfg.line == "raceline":
-            return ReferencePath(track.waypoints)
+            return self.env.ref  # the same loop: its projection is the raceline progress too
         if cfg.line == "lane":
             wp = track.waypoints.copy()
             wp[:, 0] -= cfg.lane_offset_m * np.sin(wp[:, 3])
@@ -373,6 +384,7 @@ class Opponents:
             car.s_ref, car.ref_hint, _ = ref.project((x, y))
             car.progress = ref.advance(start_s, car.s_ref)  # ahead of the ego (a gap < half the lap)
             self.trails[car.index].append((x, y))
+        self._k = 0
         self._stats = {"caught": [False] * len(self.cars), "passed_at": [None] * len(self.cars),
                        "overtaken": [False] * len(self.cars), "time_behind": 0.0, "min_clearance": math.inf,
                        "collisions": 0}
@@ -429,15 +441,23 @@ class Opponents:
         dt_plan = 1.0 / env.cfg.env.planner_hz
         for car in self.cars:
             m = car.model
-            car.s_line, car.hint, _ = car.line.project((m.x, m.y), hint=car.hint)
+            if car.line is env.ref:  # projected at the end of the last step (after_step, reset)
+                car.s_line = car.s_ref
+            else:
+                car.s_line, car.hint, _ = car.line.project((m.x, m.y), hint=car.hint)
             v = self._speed_command(car, t)
             if cfg.behaviour == "block":
                 self._block(car, dt_plan)
-            reach = max(2.0 * cfg.lookahead_m, v * 1.0) + 1.0
-            S = car.s_line + np.linspace(0.0, reach, self.H)
-            path = car.line.sample(S)
-            path[:, 2] = v
-            car.controller.set_path(modified_path(path, car.offsets_at(S)))
+            # the path is cut 2 x as long as the controller needs and kept until the car is halfway along it,
+            # unless its speed or the block offset changed
+            ahead = car.line.advance(car.path_s0, car.s_line)
+            if ahead > 0.5 * car.path_reach or ahead < 0.0 or v != car.path_v or car.block != car.path_block:
+                reach = 2.0 * (max(2.0 * cfg.lookahead_m, v * 1.0) + 1.0)
+                S = car.s_line + np.linspace(0.0, reach, 2 * self.H)
+                path = car.line.sample(S)
+                path[:, 2] = v
+                car.controller.set_path(modified_path(path, car.offsets_at(S)))
+                car.path_s0, car.path_reach, car.path_v, car.path_block = car.s_line, reach, v, car.block
 
     def _block(self, car: Opponent, dt_plan: float) -> None:
         """Towards the ego's lateral side while it is within block_range_m behind, else back to the line."""
@@ -458,15 +478,38 @@ class Opponents:
         car.block += min(max(target - car.block, -step), step)
 
     def substep(self) -> None:
-        """Every substep, before the ego moves: each car's controller and model, then its body."""
+        """Every substep, before the ego moves: every `every` substeps each car's controller and model advance
+        (one step of `every` x dt); its body follows, interpolated between the model's poses, every substep
+        while it is within `_min_gate` of the ego (a contact or a clearance below 1.5 m is possible), else at
+        the model's poses (the lidar casts at the planning steps, which end on one)."""
+        j = self._k % self.every
+        self._k += 1
+        every = self.every
+        ex, ey, _ = self.env.world.pose
+        gate2 = self._min_gate * self._min_gate
+        near = False
+        for car in self.cars:  # the clearance of where the last substep left the ego and the cars
+            if (car.x - ex) ** 2 + (car.y - ey) ** 2 <= gate2:
+                near = True
+        if near:
+            self.observe_clearance()
         for car in self.cars:
             m = car.model
-            steer, speed = car.controller.control((m.x, m.y, m.v, m.theta))
-            m.step(steer, speed)
-            car.set_pose(m.x, m.y, m.theta)
+            if j == 0:
+                car.from_pose = (m.x, m.y, m.theta)
+                steer, speed = car.controller.control((m.x, m.y, m.v, m.theta))
+                m.step(steer, speed)
+            if every == 1 or j == every - 1:
+                car.set_pose(m.x, m.y, m.theta)
+            elif (car.x - ex) ** 2 + (car.y - ey) ** 2 < gate2:  # in between only where the ego could meet it
+                x0, y0, th0 = car.from_pose
+                f = (j + 1) / every
+                turn = math.pi - (math.pi - (m.theta - th0)) % (2.0 * math.pi)
+                car.set_pose(x0 + f * (m.x - x0), y0 + f * (m.y - y0), th0 + f * turn)
 
     def observe_clearance(self) -> None:
-        """After each substep the ego survived: the running minimum of `clearance`."""
+        """The running minimum of `clearance`, over the reset and every substep the ego survived (`substep` takes
+        the one the previous substep left, `after_step` the last one of a step)."""
         d = self.clearance()
         if d < self._stats["min_clearance"]:
             self._stats["min_clearance"] = d
@@ -479,6 +522,8 @@ class Opponents:
         if collided and self.touching():  # the ego's collision was with an opponent (also walls at once: both)
             st["collisions"] = 1
             st["min_clearance"] = 0.0
+        elif not collided:
+            self.observe_clearance()
         ego_front = env.vehicle.length - env.vehicle.rear_overhang
         length = env.vehicle.length
         for car in self.cars:
@@ -508,11 +553,10 @@ class Opponents:
         ex, ey, eth = env.world.pose
         best = math.inf
         for car in self.cars:
-            m = car.model
-            if (m.x - ex) ** 2 + (m.y - ey) ** 2 > self._min_gate ** 2:
+            if (car.x - ex) ** 2 + (car.y - ey) ** 2 > self._min_gate ** 2:
                 continue
             best = min(best, footprint_distance((ex, ey, eth), env.world._front, env.world._rear, env.world._half_w,
-                                                (m.x, m.y, m.theta), car.front, car.rear, car.half_width))
+                                                (car.x, car.y, car.theta), car.front, car.rear, car.half_width))
         return best
 
     def touching(self) -> bool:
@@ -533,7 +577,7 @@ class Opponents:
     def frame(self) -> np.ndarray:
         """What the renderer and the step records keep of each opponent: (k, 7) [x, y, theta, v, front, rear,
         half_width]."""
-        return np.array([[c.model.x, c.model.y, c.model.theta, c.model.v, c.front, c.rear, c.half_width]
+        return np.array([[c.x, c.y, c.theta, c.model.v, c.front, c.rear, c.half_width]
                          for c in self.cars], dtype=float).reshape(-1, 7)
 
 

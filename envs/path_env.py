@@ -344,6 +344,7 @@ class PathPlanningEnv(gym.Env):
         survived, collided = 0, False
         trajectory = self.trajectory = [] if self.record_trajectory else None
         poses = [] if self.record_frames else None  # substep poses, for smooth videos
+        opp_poses: list = []  # the opponents' at each substep (when recording)
         visited = [] if have_obstacles else None  # surviving substep poses, for the clearance stat
         wall_poses = self._wall_poses
         control, drive, move = controller.control, model.step, world.drive_car  # bound once per step
@@ -370,18 +371,20 @@ class PathPlanningEnv(gym.Env):
                 trajectory.append((x, y))
             if poses is not None:
                 poses.append((x, y, theta, model.v))
+                if opponents is not None:
+                    opp_poses.append([(c.x, c.y, c.theta, c.model.v) for c in opponents.cars])
             if touching or (k == 0 and world.car_in_solid()):  # see World.car_touches
                 collided = True
                 break
             survived += 1
-            if opponents is not None:
-                opponents.observe_clearance()
             if visited is not None:
                 visited.append((x, y, theta))
         if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
             self._stats["min_clearance"] = world.min_clearance_along(visited, self._stats["min_clearance"])
         if poses is not None:
             self._frame["substeps"] = np.array(poses, dtype=float).reshape(-1, 4)  # x, y, theta, v after each
+            if opponents is not None:  # (n, k, 4) the opponents' x, y, theta, v after each
+                self._frame["opponent_substeps"] = np.array(opp_poses, dtype=float).reshape(len(poses), -1, 4)
         if collided and have_obstacles:
             self._stats["min_clearance"] = min(self._stats["min_clearance"], max(world.obstacle_clearance(), 0.0))
         step_time = (survived + (1 if collided else 0)) * cfg.dt

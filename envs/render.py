@@ -50,6 +50,7 @@ LIDAR = (115, 158, 0)  # bluish green
 TRAIL = (178, 114, 0)
 WINDOW = (0, 0, 0)  # the follow window in the inset
 TEXT_PLATE = (255, 255, 255)
+OPPONENT = (0, 159, 230)  # orange, outlined in black: the other cars (envs/opponents.py)
 INSET_SHARE = 0.22  # the inset's share of the frame's width and height, at most
 SHIFT = 2  # sub-pixel bits for cv2 drawing
 SCALE = 1 << SHIFT
@@ -200,12 +201,15 @@ class Renderer:
 
     def draw(self, frame: dict, obstacle_corners: np.ndarray, vehicle: VehicleParams = VehicleParams(),
              rgb: bool = True, pose: tuple[float, float, float] | None = None,
-             trail: np.ndarray | None = None, t: float | None = None, v: float | None = None) -> np.ndarray:
+             trail: np.ndarray | None = None, t: float | None = None, v: float | None = None,
+             opponents: np.ndarray | None = None, opponent_trails: list | None = None) -> np.ndarray:
         """One frame as an (h, w, 3) uint8 image (RGB unless `rgb=False`, then BGR for video).
 
         The planning step's layers (paths, lidar, controller aims) come from `frame`; the car is drawn
         at `pose` (x, y, theta) if given (a substep between planning steps), else at the frame's pose.
-        `trail` (k, 2): the driven positions so far, drawn in the follow view's inset.
+        `trail` (k, 2): the driven positions so far, drawn in the follow view's inset. Opponent cars:
+        `opponents` (k, 7) [x, y, theta, v, front, rear, half_width] (default: the frame's), their trails
+        (a list of (n, 2)) in the inset.
         """
         x, y, th = pose if pose is not None else (frame["x"], frame["y"], frame["theta"])
         off = self.crop_offset(x, y) if self.view == "follow" else (0, 0)
@@ -233,6 +237,12 @@ class Renderer:
             pts = self.to_px(box, off)
             cv2.fillPoly(img, [pts], OBSTACLE, cv2.LINE_AA, SHIFT)
             cv2.polylines(img, [pts], True, OBSTACLE_EDGE, 1, cv2.LINE_AA, SHIFT)
+        opponents = frame.get("opponents") if opponents is None else opponents
+        for ox, oy, oth, _, front, rear, half in (np.asarray(opponents, float).reshape(-1, 7) if opponents is not None
+                                                   else ()):
+            pts = self.to_px(box_corners(ox, oy, oth, front, rear, half), off)
+            cv2.fillPoly(img, [pts], OPPONENT, cv2.LINE_AA, SHIFT)
+            cv2.polylines(img, [pts], True, (0, 0, 0), 1, cv2.LINE_AA, SHIFT)
         corners = box_corners(x, y, th, vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang,
                               vehicle.width / 2)
         cv2.fillPoly(img, [self.to_px(corners, off)], CAR, cv2.LINE_AA, SHIFT)
@@ -245,7 +255,7 @@ class Renderer:
         v = frame.get("v", 0.0) if v is None else v
         label(img, f"t {t:5.1f} s  v {v:4.2f} m/s", (8, 20))
         if self.inset is not None:
-            self._draw_inset(img, boxes, (x, y), trail, off)
+            self._draw_inset(img, boxes, (x, y), trail, off, opponents, opponent_trails)
         return img[..., ::-1].copy() if rgb else img
 
     def collision_marker(self, img: np.ndarray, frame: dict, pose: tuple[float, float, float] | None = None,
@@ -263,10 +273,17 @@ class Renderer:
               scale=0.7, thickness=2)
         return out[..., ::-1].copy() if rgb else out
 
-    def _draw_inset(self, img: np.ndarray, boxes: np.ndarray, xy, trail: np.ndarray | None, off) -> None:
+    def _draw_inset(self, img: np.ndarray, boxes: np.ndarray, xy, trail: np.ndarray | None, off,
+                    opponents=None, opponent_trails=None) -> None:
         ins = self.inset
         small = ins["image"].copy()
         ppm, origin = ins["ppm"], ins["origin"]
+        for tr in opponent_trails or ():
+            if len(tr) > 1:
+                cv2.polylines(small, [self._px(np.asarray(tr, float), ppm, origin)], False, OPPONENT, 1, cv2.LINE_8, SHIFT)
+        if opponents is not None and len(opponents):
+            for c in self._px(np.asarray(opponents, float).reshape(-1, 7)[:, :2], ppm, origin):
+                cv2.circle(small, (int(c[0]), int(c[1])), 3 * SCALE, OPPONENT, -1, cv2.LINE_AA, SHIFT)
         for c in self._px(boxes.mean(axis=1), ppm, origin) if len(boxes) else ():  # a dot: visible at any scale
             cv2.circle(small, (int(c[0]), int(c[1])), 2 * SCALE, OBSTACLE, -1, cv2.LINE_AA, SHIFT)
         if trail is not None and len(trail) > 1:

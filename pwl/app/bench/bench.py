@@ -1,6 +1,7 @@
 """`python -m pwl.bench [--json] [--quick]`: simulator, controller and optimiser speed on this machine.
 
-Prints env planning steps/s (default config, one process; `env_steps_per_s_single_track`: the same env on
+Prints env planning steps/s (default config, one process; `env_steps_per_s_opponent`: with one opponent car
+(envs/opponents.py) at the ego's speed; `env_steps_per_s_single_track`: the same env on
 the single-track model, the two measured in interleaved windows, medians), lidar µs per scan at 108 and 1080
 beams, the cost split of one planning step, MPC solve and controller step times, and the
 raceline optimiser's runtime, and video frames/s (drawing + H.264 encoding, follow view, 1280x720,
@@ -60,11 +61,14 @@ def bench_env(seconds: float = 3.0, windows: int = 3) -> dict:
 
     env = PathPlanningEnv()
     single = PathPlanningEnv({"env": {"vehicle": {"model": "single_track"}}})
-    kin, st = [], []
-    for _ in range(windows):  # interleaved: the machine's load weighs on both alike
+    # one opponent car 5 m ahead at the ego's own speed (never caught: whole laps, as the plain env drives)
+    opponent = PathPlanningEnv({"opponents": {"count": 1, "gap_m": [5.0, 5.0], "speed": {"ratio": [1.0, 1.0]}}})
+    kin, st, opp = [], [], []
+    for _ in range(windows):  # interleaved: the machine's load weighs on all alike
         kin.append(_env_sps(env, seconds / windows))
         st.append(_env_sps(single, seconds / windows))
-    sps, sps_st = statistics.median(kin), statistics.median(st)
+        opp.append(_env_sps(opponent, seconds / windows))
+    sps, sps_st, sps_opp = statistics.median(kin), statistics.median(st), statistics.median(opp)
     m = env.model
     split = {
         "lidar_us": _lidar_us(env.world, env),
@@ -76,7 +80,7 @@ def bench_env(seconds: float = 3.0, windows: int = 3) -> dict:
         "planning_us": time_us(lambda: (env.ref.project((m.x, m.y), hint=env._idx),
                                          env.ref.horizon(env._s, 2.0, env.horizon_points, 2.0)), 2000),
     }
-    return {"env_steps_per_s": sps, "env_steps_per_s_single_track": sps_st,
+    return {"env_steps_per_s": sps, "env_steps_per_s_single_track": sps_st, "env_steps_per_s_opponent": sps_opp,
             "sim_seconds_per_wall_second": sps / env.cfg.env.planner_hz, "step_split_us": split, "step_us": 1e6 / sps}
 
 

@@ -14,6 +14,7 @@ import logging
 import math
 import os
 from fractions import Fraction
+from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -140,6 +141,17 @@ def pose_at(frame: dict[str, Any], k: int) -> tuple[float, float, float, float]:
     return tuple(float(a) for a in sub[min(k, len(sub)) - 1])
 
 
+def opponents_at(frame: dict[str, Any], k: int) -> np.ndarray | None:
+    """The opponents (k, 7) `k` substeps into a planning step (None without opponents)."""
+    opp = frame.get("opponents")
+    sub = frame.get("opponent_substeps")
+    if opp is None or k <= 0 or sub is None or not len(sub):
+        return opp
+    out = np.array(opp, dtype=float).reshape(-1, 7)
+    out[:, :4] = np.asarray(sub, float)[min(k, len(sub)) - 1].reshape(-1, 4)
+    return out
+
+
 HOLD_S = 1.5  # a crash video ends on the marked collision for this long
 HOLD_FRAMES_PER_STEP = 10  # the same, in frames of a video drawn one frame per planning step
 
@@ -159,6 +171,7 @@ class EpisodeVideo:
         self.dt, self.fps = dt, fps
         renderer.new_episode()
         self.trail: list[tuple[float, float]] = []
+        self.opponent_trails: list[list[tuple[float, float]]] = []
         self.frames = 0
 
     def _emit(self, img: np.ndarray) -> None:
@@ -170,7 +183,15 @@ class EpisodeVideo:
         """The video frames of one planning step; a step that ended in a collision (`frame["collided"]`,
         as the step records hold it) ends on the car ringed and labelled, held for HOLD_S seconds."""
         self.trail.append((frame["x"], frame["y"]))
-        draw = self.renderer.draw
+        opp = frame.get("opponents")
+        if opp is not None:
+            opp = np.asarray(opp, float).reshape(-1, 7)
+            while len(self.opponent_trails) < len(opp):
+                self.opponent_trails.append([])
+            for tr, row in zip(self.opponent_trails, opp):
+                tr.append((row[0], row[1]))
+        trails = self.opponent_trails or None
+        draw = partial(self.renderer.draw, opponent_trails=trails)
         if self.fps is None or "substeps" not in frame:
             img = draw(frame, self.corners, self.vehicle, rgb=False, trail=np.array(self.trail))
             self._emit(img)
@@ -185,11 +206,12 @@ class EpisodeVideo:
             k = int(math.floor((tau - t0) / self.dt + 1e-9))
             x, y, th, v = pose_at(frame, k)
             here = np.vstack([trail, [(x, y)]])
-            self._emit(draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th), trail=here, t=tau, v=v))
+            self._emit(draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th), trail=here, t=tau, v=v,
+                            opponents=opponents_at(frame, k)))
         if frame.get("collided"):  # the pose of contact: the last substep
             x, y, th, v = (float(a) for a in frame["substeps"][-1])
             img = draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th),
-                       trail=np.vstack([trail, [(x, y)]]), t=t_end, v=v)
+                       trail=np.vstack([trail, [(x, y)]]), t=t_end, v=v, opponents=opponents_at(frame, n))
             self._hold(self.renderer.collision_marker(img, frame, pose=(x, y, th)), math.ceil(HOLD_S * self.fps))
 
     def _hold(self, img: np.ndarray, count: int) -> None:
