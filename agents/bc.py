@@ -15,7 +15,7 @@ import io
 import json
 import time
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
 import numpy as np
 import pydantic
@@ -297,6 +297,17 @@ def sample_weights(labels: np.ndarray, params: WeightParams, episode_step: np.nd
     return np.where(size > params.threshold_m, 1.0 + params.gain, 1.0).astype(np.float32)
 
 
+class NetworkParams(StrictModel):
+    """The actor stage `bc` trains (`train.bc.network`): the tanh MLP (`mlp`, 4 x 256, the default) or the
+    MLP after a 1-D convolution over the lidar beams (`conv1d`, agents.networks.ConvActor; torch only:
+    no PPO fine-tuning, no ONNX export)."""
+
+    kind: Literal["mlp", "conv1d"] = "mlp"
+    channels: list[Annotated[int, pydantic.Field(ge=1, le=256)]] = pydantic.Field([8, 16], min_length=1, max_length=6)
+    kernel: int = pydantic.Field(5, ge=1, le=31)
+    stride: int = pydantic.Field(2, ge=1, le=8)
+
+
 class BCParams(StrictModel):
     """Stage `bc`: supervised training of the actor on demonstrations."""
 
@@ -312,6 +323,7 @@ class BCParams(StrictModel):
     dataset: Optional[Path] = None  # default: the preceding collect stage's demos.npz
     init_out_std: float = pydantic.Field(1.0, gt=0, description="output-layer init scale (1: random offsets)")
     weight: WeightParams = WeightParams()  # per-sample loss weights (kind none: the plain mean)
+    network: NetworkParams = NetworkParams()  # the actor (mlp, or conv1d over the beams first)
     progress_bar: bool = True
 
 

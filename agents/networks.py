@@ -125,6 +125,64 @@ class Actor(nn.Module):
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
 
 
+class ConvActor(Actor):
+    """An Actor whose lidar part goes through a 1-D convolution over the beams first (`train.bc.network:
+    {kind: conv1d}`): the ranges (normalised as every input) as `scans` channels of `beams` samples (one
+    channel per scan of `lidar_history`, newest first; one for `lidar`), `len(channels)` Conv1d layers
+    (kernel `kernel`, stride `stride`, zero padding kernel // 2, tanh), flattened and concatenated with
+    the other inputs (in their order, the lidar removed), then the tanh MLP. The same filters at every
+    beam: "a cluster of hits beside a wall's end" is one pattern wherever it shows in the scan.
+    Torch only: NumpyMLP, PPO and the ONNX export take the plain MLP actor and refuse this one."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layers: int = 4, log_std: float = -1.0,
+                 out_std: float = 0.01, conv: dict | None = None):
+        nn.Module.__init__(self)
+        conv = dict(conv or {})
+        self.conv = {"start": int(conv["start"]), "beams": int(conv["beams"]), "scans": int(conv.get("scans", 1)),
+                     "channels": [int(c) for c in conv.get("channels", [8, 16])],
+                     "kernel": int(conv.get("kernel", 5)), "stride": int(conv.get("stride", 2))}
+        c = self.conv
+        self.obs_dim, self.act_dim, self.hidden, self.layers = obs_dim, act_dim, hidden, layers
+        self._lo, self._hi = c["start"], c["start"] + c["scans"] * c["beams"]
+        if not 0 <= self._lo < self._hi <= obs_dim:
+            raise ValueError(f"conv: the lidar [{self._lo}, {self._hi}) is not inside the {obs_dim} inputs")
+        self.norm = ObsNorm(obs_dim)
+        mods: list[nn.Module] = []
+        size, length = c["scans"], c["beams"]
+        for ch in c["channels"]:
+            mods += [nn.Conv1d(size, ch, c["kernel"], stride=c["stride"], padding=c["kernel"] // 2), Tanh()]
+            size, length = ch, (length + 2 * (c["kernel"] // 2) - c["kernel"]) // c["stride"] + 1
+        self.convs = nn.Sequential(*mods)
+        self.net = mlp(obs_dim - (self._hi - self._lo) + size * length, act_dim, hidden, layers, out_std=out_std)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)))
+
+    def forward(self, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        x = self.norm(obs)
+        c = self.conv
+        scans = x[..., self._lo:self._hi].reshape(*x.shape[:-1], c["scans"], c["beams"])
+        lead = scans.shape[:-2]
+        feat = self.convs(scans.reshape(-1, c["scans"], c["beams"])).flatten(1).reshape(*lead, -1)
+        return self.net(torch.cat([x[..., :self._lo], x[..., self._hi:], feat], dim=-1))
+
+    def arch(self) -> dict:
+        return {**super().arch(), "conv": dict(self.conv)}
+
+
+def conv_spec(obs_spec: dict, channels: list[int], kernel: int, stride: int) -> dict:
+    """The ConvActor's `conv` entry for an env's obs spec: where its lidar is (`lidar_history` if present,
+    else `lidar`); ValueError if it has none."""
+    from agents.lattice import observation_slices
+
+    names = list(obs_spec.get("observation", []))
+    key = "lidar_history" if "lidar_history" in names else "lidar" if "lidar" in names else None
+    if key is None:
+        raise ValueError(f"a conv1d actor needs lidar or lidar_history in env.observation (has {names})")
+    sl = observation_slices(obs_spec)[key]
+    beams = int(obs_spec["lidar_beams"])
+    return {"start": sl.start, "beams": beams, "scans": (sl.stop - sl.start) // beams, "channels": list(channels),
+            "kernel": int(kernel), "stride": int(stride)}
+
+
 class NumpyMLP:
     """A frozen numpy float32 copy of an Actor's mean or a Critic's value (ObsNorm + tanh MLP).
 
@@ -134,6 +192,8 @@ class NumpyMLP:
     (tests/test_bc.py, tests/test_ppo.py). Rebuild it after the weights change."""
 
     def __init__(self, module: "Actor | Critic"):
+        if isinstance(module, ConvActor):
+            raise TypeError("a conv1d actor has no numpy forward pass (it runs through torch)")
         linears = [m for m in module.net if isinstance(m, nn.Linear)]
         if len(linears) != module.layers + 1 or not all(isinstance(m, (nn.Linear, nn.Tanh)) for m in module.net):
             raise TypeError(f"{type(self).__name__} expects the tanh MLP of agents.networks.mlp")

@@ -15,7 +15,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from agents.networks import Actor, Critic, NumpyMLP
+from agents.networks import Actor, ConvActor, Critic, NumpyMLP
 from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
@@ -114,8 +114,11 @@ def network_from_blob(blob: dict, key: str, source: str, kind: str = "policy che
     act or train on NaN without a word)."""
     try:
         arch = blob["arch"]
-        net = (Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"]) if key == "actor"
-               else Critic(arch["obs_dim"], arch["hidden"], arch["layers"]))
+        if key == "actor" and "conv" in arch:  # a 1-D convolution over the beams first (ConvActor)
+            net = ConvActor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"], conv=arch["conv"])
+        else:
+            net = (Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"]) if key == "actor"
+                   else Critic(arch["obs_dim"], arch["hidden"], arch["layers"]))
         net.load_state_dict(blob[key])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{source}: damaged {kind} ({e.__class__.__name__}: "
@@ -126,6 +129,17 @@ def network_from_blob(blob: dict, key: str, source: str, kind: str = "policy che
     if not all(torch.isfinite(v).all() for v in net.state_dict().values()):
         raise CheckpointError(f"{source}: the {key}'s weights contain NaN or inf")
     return net
+
+
+class _TorchForward:
+    """The actor's mean in float32 through torch, for one observation or a batch (as NumpyMLP is called)."""
+
+    def __init__(self, actor: Actor):
+        self.actor = actor
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.actor(torch.as_tensor(np.asarray(obs, dtype=np.float32))).numpy()
 
 
 class PolicyParams(StrictModel):
@@ -144,7 +158,8 @@ class PolicyAgent(Agent):
         if self.params.checkpoint is None:
             raise CheckpointError(f"agent {self.name!r} needs agent.checkpoint (a policy.pt)")
         self.actor, self.blob = load_policy(self.params.checkpoint, obs_spec, self.params.allow_model_mismatch)
-        self.forward = NumpyMLP(self.actor)  # one observation per step: numpy is cheaper than torch
+        # one observation per step: numpy is cheaper than torch (a conv1d actor: torch, it has no numpy copy)
+        self.forward = _TorchForward(self.actor) if isinstance(self.actor, ConvActor) else NumpyMLP(self.actor)
         self.generator = torch.Generator().manual_seed(seed)
 
     name = "policy"

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from agents.networks import Actor, Critic, NumpyMLP
-from agents.policy import check_obs_spec, load_policy, network_from_blob
+from agents.policy import CheckpointError, check_obs_spec, load_policy, network_from_blob
 
 if TYPE_CHECKING:
     from agents.ppo import PPOParams
@@ -72,6 +72,8 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
     blob = None
     if init is not None:
         actor, blob = load_policy(init, obs_spec, allow_model_mismatch)  # CheckpointError if the obs spec differs
+        if "conv" in blob["arch"]:
+            raise CheckpointError(f"{init}: a conv1d actor (train.bc.network); PPO fine-tunes the MLP actor only")
         actor.train()
     else:
         actor = Actor(obs_dim, act_dim, params.hidden, params.layers)

@@ -104,6 +104,42 @@ def test_eval_seeds_stay_below_2_53(tmp_path, capsys):
                    expect="below 2**53")
 
 
+@pytest.mark.parametrize("overrides, expect", [
+    (["train.bc.weight.kind=sideways"], "train.bc.weight.kind"),
+    (["train.dagger.weight.gain=-1"], "train.dagger.weight.gain"),
+    (["train.bc.weight.threshold_m=0"], "train.bc.weight.threshold_m"),
+    (["env.lidar_history=3"], "lidar_history 3 is only read by the observation component lidar_history"),
+    (["env.observation=[lidar_history]", "env.lidar_history=0"], "env.lidar_history"),
+    (["obstacles.occluded_share=2"], "obstacles.occluded_share"),
+    (["obstacles.occluded_share=0.3"], "occluded_share 0.3 is only read by layout 'random'"),
+    (["train.collect.occluded_share=0.5"], "train.collect.occluded_share 0.5 needs obstacles.layout: random"),
+    (["train.dagger.occluded_share=-0.1"], "train.dagger.occluded_share"),
+])
+def test_imitation_options_are_refused_in_one_line(tmp_path, capsys, overrides, expect):
+    path = experiment(tmp_path, stages=["collect", "bc", "dagger"], train={"collect": {"expert": "lattice"}},
+                      env={"observation": ["lidar", "horizon_path"]})
+    assert_refused(capsys, path, *overrides, expect=expect)
+
+
+def test_replan_weights_need_the_episode_steps_of_the_dataset(tmp_path, capsys):
+    """A data set collected before collect recorded episode_step: refused before anything is written."""
+    import numpy as np
+
+    from agents.bc import load_dataset, save_dataset
+
+    demos = tmp_path / "demos.npz"
+    path = experiment(tmp_path, stages=["collect"], train={"collect": {"steps": 20, "expert": "lattice"}},
+                      env={"observation": ["lidar", "horizon_path"]}, output=str(tmp_path / "first"))
+    assert main([str(path)]) == 0
+    data, meta = load_dataset(tmp_path / "first" / "demos.npz")
+    save_dataset(demos, {k: v for k, v in data.items() if k != "episode_step"}, meta)
+    capsys.readouterr()
+    path = experiment(tmp_path, stages=["bc"], env={"observation": ["lidar", "horizon_path"]},
+                      train={"bc": {"dataset": str(demos), "target": "expert", "weight": {"kind": "replan"}}})
+    assert_refused(capsys, path, expect="has no episode steps")
+    assert np.load(demos)["obs"].shape[0] == 20
+
+
 def test_mpc_weights_must_be_finite(tmp_path, capsys):
     path = experiment(tmp_path, controller={"name": "mpc", "Q": [1.0, float("nan"), 1.0, 1.0]})
     assert_refused(capsys, path, expect="Q")

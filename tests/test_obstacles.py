@@ -140,3 +140,94 @@ def test_count_length_scales_the_count_with_the_track_length():
 def test_bad_counts_are_rejected(count):
     with pytest.raises(ValueError):
         ObstaclesConfig(layout="random", count=count)
+
+
+# --------------------------------------------------------------------------- boxes behind wall tips (occluded_share)
+
+
+def hidden_by_pymunk(env: PathPlanningEnv, centre: np.ndarray, view_m: float) -> bool:
+    """Independent line of sight: pymunk's segment query from the raceline point `view_m` (arc length)
+    before the box to the box's centre meets a wall segment of the world."""
+    s, _, _ = env.ref.project(centre)
+    eye = tuple(env.ref.sample(np.array([s - view_m]))[0, :2])
+    hits = env.world.space.segment_query(eye, tuple(centre), 0.0, pymunk.ShapeFilter(mask=WORLD_FILTER.categories))
+    return any(isinstance(h.shape, pymunk.Segment) for h in hits)
+
+
+def layouts(env: PathPlanningEnv, seeds) -> list[np.ndarray]:
+    return [env.reset(seed=s)[1]["obstacles"] for s in seeds]
+
+
+def test_occluded_layouts_have_a_box_the_wall_hides():
+    cfg = {"obstacles": {"layout": "random", "count": [2, 4], "occluded_share": 1.0}}
+    env = PathPlanningEnv(cfg)
+    width = env.vehicle.width + 2 * env.cfg.obstacles.passage_margin_m
+    for seed in range(500, 540):
+        centres = env.reset(seed=seed)[1]["obstacles"]  # the world holds this layout's boxes
+        assert hidden_by_pymunk(env, centres[0], 3.0), centres[0]  # the first box: behind the wall
+        assert 2 <= len(centres) <= 4
+        for c in centres:  # and still passable (pymunk lanes, as above)
+            assert lane_is_free(env, c, 1.0, width, env.vehicle.length) or \
+                lane_is_free(env, c, -1.0, width, env.vehicle.length)
+        s = np.sort([env.ref.project(c)[0] for c in centres])
+        gaps = np.diff(np.r_[s, s[0] + env.ref.length])
+        assert gaps.min() >= env.cfg.obstacles.min_spacing_m - 0.05
+    # plain layouts rarely have one: the share is what puts it there
+    plain = PathPlanningEnv({"obstacles": {"layout": "random", "count": [2, 4]}})
+    hidden = [any(hidden_by_pymunk(plain, c, 3.0) for c in cs) for cs in layouts(plain, range(500, 600))]
+    assert np.mean(hidden) < 0.3
+    half = PathPlanningEnv({"obstacles": {"layout": "random", "count": [2, 4], "occluded_share": 0.5}})
+    hidden = [any(hidden_by_pymunk(half, c, 3.0) for c in cs) for cs in layouts(half, range(500, 700))]
+    assert 0.45 < np.mean(hidden) < 0.8
+
+
+def test_share_zero_draws_the_layouts_of_before():
+    a = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3}})
+    b = PathPlanningEnv({"obstacles": {"layout": "random", "count": 3, "occluded_share": 0.0}})
+    for s in range(5):
+        np.testing.assert_array_equal(a.reset(seed=s)[1]["obstacles"], b.reset(seed=s)[1]["obstacles"])
+
+
+def test_hidden_arc_lengths_on_a_ring_closed_form(tmp_path):
+    """Ring of raceline radius 4 m, inner wall at 3 m: the chord over an arc of angle phi passes the centre at
+    4 cos(phi / 2), inside the inner wall for phi > 2 acos(3 / 4) = 1.445 rad, i.e. a view of 5.78 m of arc:
+    every raceline point is hidden from 6.3 m before it, none from 5.3 m (the map's pixels: +- 0.05 m)."""
+    from envs.obstacles import hidden_arc_lengths
+    from helpers import write_circle_track
+
+    yaml_path, csv = write_circle_track(tmp_path)
+    env = PathPlanningEnv({"track": {"map": str(yaml_path), "raceline": str(csv)}})
+    grid = np.arange(0.0, env.ref.length, 0.05)
+    assert len(hidden_arc_lengths(env.ref, env.track.walls, 5.3)) == 0
+    assert len(hidden_arc_lengths(env.ref, env.track.walls, 6.3)) == len(grid)
+
+
+def test_occluded_share_needs_random_layouts():
+    with pytest.raises(ValueError, match="occluded_share 0.3 is only read by layout 'random'"):
+        ObstaclesConfig(layout="2obs", occluded_share=0.3)
+
+
+def test_a_training_stage_share_draws_hidden_boxes_and_leaves_eval_alone(tmp_path):
+    """train.collect.occluded_share: the collect stage's env draws boxes behind the wall; the eval stage of the
+    same run evaluates the plain layouts (the same episodes.csv as without the option)."""
+    import csv
+
+    from pwl.app.pipeline.config import load_experiment
+    from pwl.app.pipeline.run import main
+    from pwl.app.pipeline.stages import with_occluded_share
+
+    base = ["stages=[collect,eval]", "train.collect.steps=20", "train.collect.progress_bar=false",
+            "eval.episodes=3", "eval.video=false", "eval.progress_bar=false", "agent.name=lattice"]
+    exp = load_experiment("assets/experiments/nudge_random.yaml", base + [f"output={tmp_path / 'x'}"])
+    env = PathPlanningEnv(with_occluded_share(exp, 1.0).env_config())
+    for seed in range(3):
+        assert hidden_by_pymunk(env, env.reset(seed=seed)[1]["obstacles"][0], env.cfg.obstacles.occluded_view_m)
+    assert with_occluded_share(exp, 0.0) is exp and exp.obstacles.occluded_share == 0.0
+    rows = []
+    for name, extra in (("plain", []), ("hidden", ["train.collect.occluded_share=1.0"])):
+        args = ["assets/experiments/nudge_random.yaml"] + [a for o in base + extra + [f"output={tmp_path / name}"]
+                                                         for a in ("--set", o)]
+        assert main(args) == 0
+        with open(tmp_path / name / "episodes.csv") as f:
+            rows.append([{k: v for k, v in r.items() if "time" not in k} for r in csv.DictReader(f)])
+    assert rows[0] == rows[1] and len(rows[0]) == 3

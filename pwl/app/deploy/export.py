@@ -68,6 +68,8 @@ def build_model(actor, blob: dict) -> "Any":
     if "max_offset" not in spec or "obs_dim" not in spec:
         raise PolicyFileError("the policy records no obs spec (max_offset, obs_dim): it cannot be exported")
     layout = observation_layout(spec)
+    if "conv" in (blob.get("arch") or {}):
+        raise PolicyFileError("a conv1d actor (train.bc.network): the export writes the tanh MLP actor only")
     mlp = NumpyMLP(actor)
     max_offset = float(spec["max_offset"])
     obs_dim, act_dim = int(actor.obs_dim), int(actor.act_dim)

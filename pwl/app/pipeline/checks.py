@@ -56,6 +56,13 @@ def check_env(exp: Experiment, ctx) -> None:
         if share > 0 and exp.obstacles.layout != "random":
             raise ConfigError(f"train.{stage}.occluded_share {share:g} needs obstacles.layout: random "
                               f"(layout is {exp.obstacles.layout!r})")
+    if "bc" in exp.stages and exp.stage_params("bc")["network"]["kind"] == "conv1d":
+        if "ppo" in exp.stages[exp.stages.index("bc"):]:
+            raise ConfigError("train.bc.network kind conv1d: stage ppo fine-tunes the MLP actor only "
+                              "(stop before ppo, e.g. stages: [collect, bc, dagger, eval])")
+        if not {"lidar", "lidar_history"} & set(exp.env.observation):
+            raise ConfigError(f"train.bc.network kind conv1d needs lidar or lidar_history in env.observation "
+                              f"(has {list(exp.env.observation)})")
     env = ctx.make_env(exp)
     try:
         obs, _ = env.reset(seed=exp.eval_seed0)
@@ -83,13 +90,18 @@ def check_checkpoints(exp: Experiment, env) -> None:
                 and needs_checkpoint(exp.agent.name):
             _load_policy(exp.agent.checkpoint, spec, "agent.checkpoint", exp.agent.allow_model_mismatch)
         if stage == "ppo" and exp.agent.init is not None:
-            _load_policy(exp.agent.init, spec, "agent.init", exp.agent.allow_model_mismatch)
+            blob = _load_policy(exp.agent.init, spec, "agent.init", exp.agent.allow_model_mismatch)
+            if "conv" in blob.get("arch", {}):
+                raise ConfigError(f"agent.init: {exp.agent.init} is a conv1d actor (train.bc.network); stage ppo "
+                                  "fine-tunes the MLP actor only")
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
         if stage == "bc":  # its own data set if given (it is the one used), else the latest of this run
             bc = exp.stage_params("bc")
             _check_demonstrations(exp, env, "stage bc", "train.bc.dataset", bc.get("dataset"),
                                   bc.get("target") == "expert", source)
+            if bc.get("dataset") is not None and bc["weight"]["kind"] == "replan":
+                _check_episode_steps(Path(bc["dataset"]))
         if stage == "dagger":
             _check_demonstrations(exp, env, "stage dagger", None, None, True, source)
         if stage == "ppo" and exp.stage_params("ppo").get("bc_coef", 0) > 0:
@@ -115,6 +127,18 @@ def _check_demonstrations(exp: Experiment, env, who: str, key: str | None, given
     elif expert and source == "collect" and exp.stage_params("collect").get("expert") is None:
         raise CheckpointError(f"{who} needs expert offsets, but stage collect records none: set train.collect.expert "
                               "(e.g. lattice)")
+
+
+def _check_episode_steps(path: Path) -> None:
+    """train.bc.weight kind replan reads each sample's step in its episode (collect records it)."""
+    import numpy as np
+
+    from agents.policy import CheckpointError
+
+    with np.load(path, allow_pickle=False) as z:
+        if "episode_step" not in z.files:
+            raise CheckpointError(f"train.bc.weight kind replan: {path} has no episode steps (episode_step; "
+                                  "collected before this option): collect it again or use kind bend")
 
 
 def _load_dataset(path: Path, exp: Experiment, env, key: str, expert: bool) -> None:
@@ -145,10 +169,10 @@ def _check_ppo_resume(out_dir: Path, spec: dict) -> None:
         raise CheckpointError(f"train.ppo.resume: {e}") from None
 
 
-def _load_policy(path: Path, spec: dict, key: str, allow_model_mismatch: bool = False) -> None:
+def _load_policy(path: Path, spec: dict, key: str, allow_model_mismatch: bool = False) -> dict:
     from agents.policy import CheckpointError, load_policy
 
     try:
-        load_policy(path, spec, allow_model_mismatch)
+        return load_policy(path, spec, allow_model_mismatch)[1]
     except CheckpointError as e:
         raise CheckpointError(f"{key}: {e}") from None

@@ -28,7 +28,7 @@ import torch
 
 from agents.bc import (BCParams, CollectParams, collect, dataset_meta, load_dataset, plan_shift,
                        sample_weights, save_dataset, train_bc)
-from agents.networks import Actor
+from agents.networks import Actor, ConvActor, conv_spec
 from agents.policy import CheckpointError, save_policy
 from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
 from pwl.core.interfaces import StrictModel
@@ -166,7 +166,12 @@ def bc_stage(exp, ctx) -> None:
                  f"{1 + params.weight.gain:g}")
     torch.manual_seed(exp.seed)
     generator = torch.Generator().manual_seed(exp.seed)
-    actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
+    net = params.network
+    if net.kind == "conv1d":  # a 1-D convolution over the beams first (agents.networks.ConvActor)
+        actor = ConvActor(obs.shape[1], labels.shape[1], out_std=params.init_out_std,
+                          conv=conv_spec(env.obs_spec, net.channels, net.kernel, net.stride))
+    else:
+        actor = Actor(obs.shape[1], labels.shape[1], out_std=params.init_out_std)
     with CsvLog(ctx.out_dir / BC_CSV, ["samples", "loss", "val_loss", "eval_return", "eval_lap_rate",
                                            "eval_mean_cte_m", "wall_time_s"]) as train_log:
         rows = train_bc(actor, obs, labels, params, generator, env, eval_seed=exp.seed + 500_000, log=train_log,
