@@ -125,7 +125,7 @@ def test_failure_analysis_rebuilds_the_history():
     from pwl.app.results.failures import obs_spec_of, record_observation
 
     env = env_with(["horizon_path", "lidar_history"], lidar_history=2)
-    spec = obs_spec_of({"env": env.cfg.env.model_dump(mode="json")})
+    spec = obs_spec_of({"env": env.cfg.env.model_dump(mode="json", exclude_unset=True)})
     assert spec["lidar_history"] == 2 and spec["obs_dim"] == env.obs_spec["obs_dim"]
     obs, _ = env.reset(seed=4)
     frames, observations = [], []
