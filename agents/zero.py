@@ -9,7 +9,10 @@ from pwl.core.registry import register
 
 @register("agent", "zero")
 class ZeroAgent(Agent):
-    """Outputs zero offsets whatever it sees."""
+    """Outputs zero offsets whatever it sees (and, with env.action: offsets_speed, the full speed)."""
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        return np.zeros(self.action_dim)
+        out = np.zeros(self.action_dim)
+        if self.obs_spec.get("action") == "offsets_speed":
+            out[-1] = 1.0
+        return out

@@ -20,127 +20,23 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal, Optional
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pydantic
 import pymunk
 
+from envs.config import OpponentError, OpponentsConfig
 from pwl.core import registry
-from pwl.core.errors import UserError
-from pwl.core.interfaces import StrictModel, VehicleParams
+from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath, modified_path
 
 if TYPE_CHECKING:  # pragma: no cover
     from pwl.core.track import Track
-    from envs.world import World
 
 try:  # the C calls behind Body.position/angle and Space.reindex_shapes_for_body (see World.set_car_pose)
     from pymunk._chipmunk import lib as _cp
 except ImportError:  # pragma: no cover
     _cp = None
-
-Range = tuple[float, float]
-
-
-class OpponentError(UserError):
-    """Opponents that cannot be placed or driven on this track."""
-
-
-def _range(lo_name: str):
-    def check(v: Range) -> Range:
-        if v[0] > v[1]:
-            raise ValueError(f"{lo_name}: [lo, hi] needs lo <= hi, got {list(v)}")
-        return v
-    return check
-
-
-class OpponentSpeed(StrictModel):
-    """The opponent's speed, drawn per episode and car: `ratio` x the ego's reference speed at the opponent's
-    place (env.speed, or the raceline's vx there with env.speed: null: the profile scaled), or `mps`."""
-
-    ratio: Optional[tuple[float, float]] = None
-    mps: Optional[tuple[float, float]] = None
-
-    @pydantic.model_validator(mode="after")
-    def _one(self):
-        given = [k for k in ("ratio", "mps") if getattr(self, k) is not None]
-        if len(given) != 1:
-            raise ValueError(f"opponents.speed needs exactly one of ratio, mps (got {', '.join(given) or 'none'})")
-        lo, hi = getattr(self, given[0])
-        if not 0 < lo <= hi or hi > (5.0 if given[0] == "ratio" else 100.0):
-            raise ValueError(f"opponents.speed.{given[0]}: [lo, hi] with 0 < lo <= hi <= "
-                             f"{5 if given[0] == 'ratio' else 100}, got {[lo, hi]}")
-        return self
-
-
-class BrakeConfig(StrictModel):
-    """Random braking: events start at `rate_per_s` (Poisson), each `duration_s` at `to_ratio` of the speed."""
-
-    rate_per_s: float = pydantic.Field(0.1, ge=0, le=100)
-    to_ratio: float = pydantic.Field(0.3, ge=0, le=1)
-    duration_s: float = pydantic.Field(1.0, gt=0, le=100)
-
-
-class OpponentsConfig(StrictModel):
-    """Other cars on the track (module docstring); `count: 0` (the default) is an empty track."""
-
-    count: int | list[int] | dict[Literal["choices"], list[int]] = 0
-    line: Literal["raceline", "centerline", "lane"] = "raceline"
-    lane_offset_m: float = pydantic.Field(0.0, ge=-10, le=10)  # line: lane, to the left of the raceline
-    line_file: Optional[Path] = None  # line: centerline; default: the *_centerline.csv beside the raceline
-    speed: OpponentSpeed = OpponentSpeed(ratio=(0.5, 0.7))
-    gap_m: tuple[float, float] = (3.0, 8.0)
-    behaviour: Literal["line", "block"] = "line"
-    block_range_m: float = pydantic.Field(2.0, gt=0, le=100)  # also what "caught" means (episodes.csv)
-    block_lateral_speed_mps: float = pydantic.Field(0.5, gt=0, le=100)
-    block_max_offset_m: float = pydantic.Field(0.5, ge=0, le=10)
-    brake: Optional[BrakeConfig] = None
-    lookahead_m: float = pydantic.Field(0.8, gt=0, le=100)  # of the opponents' Pure Pursuit
-    control_hz: float = pydantic.Field(20.0, gt=0, le=10_000)  # the opponents' controller and model rate
-    controller: str = "pure_pursuit"
-    wall_margin_m: float = pydantic.Field(0.05, ge=0, le=10)  # opponents' footprint to walls and boxes, at least
-    # the opponents' footprint and limits; default: the ego's (env.vehicle)
-    length: Optional[float] = pydantic.Field(None, gt=0, le=20)
-    width: Optional[float] = pydantic.Field(None, gt=0, le=10)
-
-    _gap = pydantic.field_validator("gap_m")(_range("opponents.gap_m"))
-
-    @pydantic.model_validator(mode="after")
-    def _checks(self):
-        choices = self.count_choices
-        if not choices or any(not 0 <= c <= 20 for c in choices):
-            raise ValueError(f"opponents.count: every count must be in 0..20, got {self.count!r}")
-        if self.gap_m[0] <= 0:
-            raise ValueError(f"opponents.gap_m: the gaps must be > 0 m, got {list(self.gap_m)}")
-        if self.line != "lane" and "lane_offset_m" in self.model_fields_set:
-            raise ValueError(f"opponents.lane_offset_m is only read by line: lane (line is {self.line})")
-        if self.line != "centerline" and self.line_file is not None:
-            raise ValueError(f"opponents.line_file is only read by line: centerline (line is {self.line})")
-        return self
-
-    @property
-    def count_choices(self) -> list[int]:
-        c = self.count
-        if isinstance(c, int):
-            return [c]
-        if isinstance(c, dict):
-            return list(c["choices"])
-        return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
-
-    @property
-    def enabled(self) -> bool:
-        return max(self.count_choices) > 0
-
-    def vehicle(self, ego: VehicleParams) -> VehicleParams:
-        """The opponents' car: the ego's, with `length` / `width` if given."""
-        import dataclasses
-
-        out = dataclasses.replace(ego, **{k: getattr(self, k) for k in ("length", "width") if getattr(self, k)})
-        if out.length < out.wheelbase:
-            raise OpponentError(f"opponents.length {out.length:g} is shorter than the wheelbase {out.wheelbase:g}")
-        return out
-
 
 # --------------------------------------------------------------------------- the room beside a line
 

@@ -105,6 +105,20 @@ def test_eval_seeds_stay_below_2_53(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("overrides, expect", [
+    (["opponents.count=50"], "opponents: count: every count must be in 0..20"),
+    (["opponents.speed={ratio: [0.5, 0.6], mps: [1, 2]}"], "needs exactly one of ratio, mps"),
+    (["opponents.speed.ratio=[0.7, 0.5]"], "opponents.speed: ratio: [lo, hi]"),
+    (["opponents.gap_m=[5, 2]"], "gap_m: [lo, hi] needs lo <= hi"),
+    (["opponents.count=1", "opponents.line=lane", "opponents.lane_offset_m=1.2"], "runs into a wall"),
+    (["opponents.count=1", "opponents.behaviour=ram"], "opponents.behaviour"),
+    (["env.action=offsets_speed", "controller.speed=1.5"], "fixes the speed that env.action offsets_speed decides"),
+    (["env.min_speed_ratio=0.5"], "min_speed_ratio 0.5 is only read by action: offsets_speed"),
+])
+def test_opponent_options_are_refused_in_one_line(tmp_path, capsys, overrides, expect):
+    assert_refused(capsys, experiment(tmp_path), *overrides, expect=expect)
+
+
+@pytest.mark.parametrize("overrides, expect", [
     (["train.bc.weight.kind=sideways"], "train.bc.weight.kind"),
     (["train.dagger.weight.gain=-1"], "train.dagger.weight.gain"),
     (["train.bc.weight.threshold_m=0"], "train.bc.weight.threshold_m"),

@@ -214,15 +214,14 @@ def test_a_training_stage_share_draws_hidden_boxes_and_leaves_eval_alone(tmp_pat
 
     from pwl.app.pipeline.config import load_experiment
     from pwl.app.pipeline.run import main
-    from pwl.app.pipeline.stages import with_occluded_share
 
     base = ["stages=[collect,eval]", "train.collect.steps=20", "train.collect.progress_bar=false",
             "eval.episodes=3", "eval.video=false", "eval.progress_bar=false", "agent.name=lattice"]
     exp = load_experiment("assets/experiments/nudge_random.yaml", base + [f"output={tmp_path / 'x'}"])
-    env = PathPlanningEnv(with_occluded_share(exp, 1.0).env_config())
+    env = PathPlanningEnv(exp.with_occluded_share(1.0).env_config())
     for seed in range(3):
         assert hidden_by_pymunk(env, env.reset(seed=seed)[1]["obstacles"][0], env.cfg.obstacles.occluded_view_m)
-    assert with_occluded_share(exp, 0.0) is exp and exp.obstacles.occluded_share == 0.0
+    assert exp.with_occluded_share(0.0) is exp and exp.obstacles.occluded_share == 0.0
     rows = []
     for name, extra in (("plain", []), ("hidden", ["train.collect.occluded_share=1.0"])):
         args = ["assets/experiments/nudge_random.yaml"] + [a for o in base + extra + [f"output={tmp_path / name}"]

@@ -145,6 +145,9 @@ def test_disjoint_episodes_or_other_groups_give_no_warning(tmp_path, capsys, cap
 
 # ---- 2. the summaries' columns and names ----------------------------------------------------------------
 
+OPPONENT_SOURCES = ("overtakes", "opponent_collisions", "time_behind_s", "min_opponent_clearance_m")
+
+
 def test_summary_extremes_are_extremes_and_the_seed_statistics_say_they_are_means(tmp_path):
     sweep = tmp_path / "sweep"
     clear = {0: [0.30, 0.10, 0.20], 1: [0.05, 0.40, 0.25]}
@@ -154,7 +157,8 @@ def test_summary_extremes_are_extremes_and_the_seed_statistics_say_they_are_mean
         fake_run(sweep / str(s), s, min_clearance_m=clear[s], min_wall_clearance_m=wall[s],
                  max_lat_accel_mps2=accel[s])
     table = summary(load(sweep)).set_index("run")
-    assert list(table.columns) == list(SUMMARY_COLUMNS)  # every column, the new ones too
+    # every column, the new ones too; the opponents' only for runs with opponent cars (none here)
+    assert list(table.columns) == [c for c, (src, _) in SUMMARY_COLUMNS.items() if src not in OPPONENT_SOURCES]
     for s in (0, 1):
         row = table.loc[f"exp-{s}"]
         assert row["max_cte_m"] == max(0.05 * (k + 1) for k in range(3)) and row["mean_cte_m"] == pytest.approx(0.02)
@@ -170,7 +174,7 @@ def test_summary_extremes_are_extremes_and_the_seed_statistics_say_they_are_mean
     assert st.loc["max_lat_accel_mps2 (mean of episode maxima)", "mean"] == pytest.approx(
         np.mean([np.mean(accel[0]), np.mean(accel[1])]))
     assert st.loc["mean_cte_m", "mean"] == pytest.approx(0.02)  # a mean stays under its own name
-    assert len(st) == len(METRICS)
+    assert len(st) == len(METRICS) - 2  # all but overtake_rate and opponent_collision_rate
 
 
 def test_new_columns_of_some_runs_are_dashes_for_the_others(tmp_path, capsys):
@@ -179,9 +183,10 @@ def test_new_columns_of_some_runs_are_dashes_for_the_others(tmp_path, capsys):
     old = fake_run(tmp_path / "old", 1)  # an older episodes.csv: none of the three columns
     table = summary(load(new, old)).set_index("run")
     assert table.loc["exp-new", "min_wall_clearance_m"] == 0.4 and table.loc["exp-new", "max_lat_accel_mps2"] == 3.0
-    assert table.loc["exp-old", list(OPTIONAL_COLUMNS)].isna().all()
+    assert table.loc["exp-old", ["min_clearance_m", "min_wall_clearance_m", "max_lat_accel_mps2"]].isna().all()
     assert "| exp-old | skir |" in to_markdown(table.reset_index()) and " - | - | - |" in to_markdown(table.reset_index())
-    assert list(summary(load(old)).columns) == [c for c in ["run", *SUMMARY_COLUMNS] if c not in OPTIONAL_COLUMNS]
+    assert list(summary(load(old)).columns) == ["run"] + [c for c, (src, _) in SUMMARY_COLUMNS.items()
+                                                          if c not in OPTIONAL_COLUMNS and src not in OPTIONAL_COLUMNS]
     capsys.readouterr()
     assert analysis_main([str(new), str(old), "--resamples", "100"]) == 0
     printed = capsys.readouterr().out.splitlines()
@@ -237,3 +242,18 @@ def test_groups_are_labelled_by_what_decides_the_episodes_not_by_output_settings
     labels = list(seed_groups(root))
     assert len(labels) == 3 and all("eval." not in label for label in labels), labels
     assert any("log_std_init" in label for label in labels), labels
+
+
+def test_overtake_rate_is_overtakes_per_opponent_caught_over_the_runs_episodes(tmp_path):
+    a = fake_run(tmp_path / "a", 0, overtakes=[1, 0, 2], opponents_caught=[1, 1, 2], opponent_collisions=[0, 1, 0],
+                 time_behind_s=[1.0, 2.0, 3.0], min_opponent_clearance_m=[0.3, 0.0, 0.2])
+    b = fake_run(tmp_path / "b", 1, overtakes=[0, 0, 0], opponents_caught=[0, 0, 0], opponent_collisions=[0, 0, 0],
+                 time_behind_s=[0.0, 0.0, 0.0], min_opponent_clearance_m=[1.0, 1.1, 1.2])
+    table = summary(load(a, b)).set_index("run")
+    assert table.loc["exp-a", "overtake_rate"] == pytest.approx(3 / 4)  # not the mean of per-episode rates
+    assert np.isnan(table.loc["exp-b", "overtake_rate"])  # none caught: no rate
+    assert table.loc["exp-a", "opponent_collision_rate"] == pytest.approx(1 / 3)
+    assert table.loc["exp-a", "time_behind_s"] == pytest.approx(2.0)
+    assert table.loc["exp-a", "min_opponent_clearance_m"] == 0.0
+    st = seed_statistics(a, n_resamples=100).set_index("metric")
+    assert st.loc["overtake_rate", "mean"] == pytest.approx(3 / 4)

@@ -20,7 +20,7 @@ import pydantic
 import yaml
 
 from envs.config import ControllerConfig, EnvConfig, ObstaclesConfig, PathEnvConfig, TrackConfig
-from envs.opponents import OpponentsConfig
+from envs.config import OpponentsConfig
 from pwl.app.pipeline.tracks import GenerateParams
 from pwl.core import registry
 from pwl.core.errors import ConfigError
@@ -181,6 +181,13 @@ class Experiment(StrictModel):
         `obstacles` and `opponents`."""
         update = {k: getattr(self.eval, k) for k in ("obstacles", "opponents") if getattr(self.eval, k) is not None}
         return self.model_copy(update=update) if update else self
+
+    def with_occluded_share(self, share: float) -> "Experiment":
+        """The experiment whose random layouts put a box behind a wall in `share` of them (a training stage's
+        `occluded_share`: obstacles.occluded_share for that stage only; 0: the experiment itself)."""
+        if share <= 0:
+            return self
+        return self.model_copy(update={"obstacles": self.obstacles.model_copy(update={"occluded_share": float(share)})})
 
     def env_config(self, raceline: Path | None = None) -> PathEnvConfig:
         """The env-facing sections (`raceline` replaces `optimize` once it is computed)."""

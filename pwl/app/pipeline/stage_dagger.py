@@ -27,9 +27,7 @@ COLUMNS = ["round", "rollout_lap_rate", "rollout_collision_rate", "rollout_episo
 
 def dagger_stage(exp, ctx) -> None:
     params = DaggerParams(**exp.stage_params("dagger"))
-    from pwl.app.pipeline.stages import with_occluded_share
-
-    exp = with_occluded_share(exp, params.occluded_share)
+    exp = exp.with_occluded_share(params.occluded_share)
     if ctx.dataset is None or ctx.checkpoint is None:
         raise CheckpointError("stage dagger needs the demonstrations and the policy of `collect` and `bc` before it")
     env = ctx.make_env(exp)

@@ -114,17 +114,9 @@ def eval_stage(exp, ctx: RunContext) -> None:
 
 
 
-def with_occluded_share(exp, share: float):
-    """The experiment whose random layouts put a box behind a wall in `share` of them (a training stage's
-    `occluded_share`: obstacles.occluded_share for that stage only; 0: `exp` itself)."""
-    if share <= 0:
-        return exp
-    return exp.model_copy(update={"obstacles": exp.obstacles.model_copy(update={"occluded_share": float(share)})})
-
-
 def collect_stage(exp, ctx) -> None:
     params = CollectParams(**exp.stage_params("collect"))
-    exp = with_occluded_share(exp, params.occluded_share)
+    exp = exp.with_occluded_share(params.occluded_share)
     env = ctx.make_env(exp)
     t0 = time.perf_counter()
     with stream_envs(exp, ctx, params.streams, "collect") as envs:

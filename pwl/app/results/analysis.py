@@ -29,7 +29,7 @@ from scipy import stats
 
 from pwl.app.pipeline.errors import error_types, report
 from pwl.app.results.steps import read_run_config
-from pwl.app.results.tables import numbers, read_episodes, read_train
+from pwl.app.results.tables import numbers, read_episodes, read_train, to_markdown
 from pwl.core.cli import Parser
 from pwl.core.outputs import check_distinct, check_output_file, write_outputs
 from pwl.core.results import PARTIAL_HELP, check_complete
@@ -117,10 +117,15 @@ SUMMARY_COLUMNS = {
     "min_clearance_m": ("min_clearance_m", "min"),  # to the boxes (empty without boxes)
     "min_wall_clearance_m": ("min_wall_clearance_m", "min"),
     "max_lat_accel_mps2": ("max_lat_accel_mps2", "max"),
+    "overtake_rate": ("overtakes", "per_caught"),  # opponent cars: overtakes / opponents caught, all episodes
+    "opponent_collision_rate": ("opponent_collisions", "mean"),
+    "time_behind_s": ("time_behind_s", "mean"),
+    "min_opponent_clearance_m": ("min_opponent_clearance_m", "min"),
 }
-# Episode columns an older episodes.csv may lack: in the default table when some run has them, a
-# run without them shows NaN ('-' in the printed, Markdown and HTML tables).
-OPTIONAL_COLUMNS = ("min_clearance_m", "min_wall_clearance_m", "max_lat_accel_mps2")
+# Episode columns (and the per-run metrics of the last ones) an older run or one without opponents may lack: in
+# the default table when some run has them, a run without them shows NaN ('-' in the printed, Markdown and HTML).
+OPTIONAL_COLUMNS = ("min_clearance_m", "min_wall_clearance_m", "max_lat_accel_mps2", "overtakes", "opponent_collisions",
+                    "time_behind_s", "min_opponent_clearance_m", "overtake_rate", "opponent_collision_rate")
 
 
 def summary_columns(columns: str | list[str] | None, df: pd.DataFrame | None = None) -> list[str]:
@@ -129,7 +134,8 @@ def summary_columns(columns: str | list[str] | None, df: pd.DataFrame | None = N
     only when `df` has them. An unknown name is a ValueError naming the known ones."""
     if columns is None:
         return ["run"] + [c for c, (src, _) in SUMMARY_COLUMNS.items()
-                          if c not in OPTIONAL_COLUMNS or df is None or src in df.columns]
+                          if (c not in OPTIONAL_COLUMNS and src not in OPTIONAL_COLUMNS) or df is None
+                          or src in df.columns]
     names = [c.strip() for c in columns.split(",")] if isinstance(columns, str) else list(columns)
     known = ["run", *SUMMARY_COLUMNS]
     bad = [c for c in names if c not in known]
@@ -137,6 +143,11 @@ def summary_columns(columns: str | list[str] | None, df: pd.DataFrame | None = N
         what = f"unknown column {bad[0]!r}" if bad else "no column given"
         raise ValueError(f"--columns: {what}; known: {', '.join(known)}")
     return ["run"] + [c for c in dict.fromkeys(names) if c != "run"]
+
+
+def _overtake_rate(g) -> pd.Series:
+    """Per group of episodes: overtakes / opponents caught, over all of them (NaN where none was caught)."""
+    return (g["overtakes"].sum() / g["opponents_caught"].sum().replace(0, np.nan)).astype(float)
 
 
 def _numeric(df: pd.DataFrame, col: str) -> None:
@@ -159,6 +170,9 @@ def summary(df: pd.DataFrame, columns: str | list[str] | None = None) -> pd.Data
         src, how = SUMMARY_COLUMNS[col]
         if how == "size":
             out[col] = g.size()
+        elif how == "per_caught" and src in df.columns:
+            _numeric(df, "opponents_caught")
+            out[col] = _overtake_rate(g)
         elif src not in df.columns:
             out[col] = pd.Series(np.nan, index=g.size().index)
         else:
@@ -166,21 +180,6 @@ def summary(df: pd.DataFrame, columns: str | list[str] | None = None) -> pd.Data
                 _numeric(df, src)
             out[col] = getattr(g[src], how)()
     return pd.DataFrame(out, index=g.size().index).reset_index()[cols]
-
-
-def _na(v) -> bool:
-    return isinstance(v, float) and np.isnan(v)
-
-
-def to_markdown(table: pd.DataFrame) -> str:
-    """A GitHub Markdown table (floats to 4 significant digits), without extra dependencies."""
-    def cell(v) -> str:
-        return "-" if _na(v) else f"{v:.4g}" if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
-    return "\n".join(lines) + "\n"
-
 
 
 def unfinished_folders(*paths: str | Path) -> list[Path]:
@@ -258,7 +257,8 @@ OUTPUT_KEYS = ("eval.save_steps", "eval.video", "eval.video_episodes", "eval.fra
 OUTPUT_NAMES = ("progress_bar", "log")  # at any depth: train.ppo.progress_bar, train.ppo.log, ...
 # Per-run metrics (the mean over the run's episodes; lap time over completed laps only).
 METRICS = ["clean_lap_rate", "collision_rate", "lap_time_s", "mean_cte_m", "max_cte_m", "mean_abs_offset_m",
-           "min_clearance_m", "min_wall_clearance_m", "max_lat_accel_mps2", "return"]
+           "min_clearance_m", "min_wall_clearance_m", "max_lat_accel_mps2", "return", "overtake_rate",
+           "opponent_collision_rate"]
 # The seed statistics' name of a metric whose per-episode value is an extreme: the statistic is over
 # the runs' means of it, not over the runs' extremes (what the per-run table's column of that name is).
 STAT_LABELS = {"max_cte_m": "max_cte_m (mean of episode maxima)",
@@ -395,12 +395,16 @@ def _run_name(run: Path) -> str:
 
 def run_metrics(df: pd.DataFrame) -> pd.DataFrame:
     """One row per run folder (`path`): the mean of each metric over the run's episodes."""
+    opp = {"opponent_collision_rate": df["opponent_collisions"].astype(float)} if "overtakes" in df.columns else {}
     d = df.assign(clean_lap_rate=(df["lap_completed"].astype(bool) & ~df["collided"].astype(bool)).astype(float),
-                  collision_rate=df["collided"].astype(float))
+                  collision_rate=df["collided"].astype(float), **opp)
     cols = [m for m in METRICS if m in d.columns]
     for col in OPTIONAL_COLUMNS:
         _numeric(d, col)
-    return d.groupby("path", sort=False)[cols].mean()
+    out = d.groupby("path", sort=False)[cols].mean()
+    if "overtakes" in d.columns:
+        out["overtake_rate"] = _overtake_rate(d.groupby("path", sort=False))
+    return out
 
 
 def shared_episodes(df: pd.DataFrame, groups: dict[str, list[Path]]) -> list[tuple[str, str, str, int]]:

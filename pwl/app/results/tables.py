@@ -70,3 +70,17 @@ def numbers(df: pd.DataFrame, col: str, path: Path) -> np.ndarray:
     if (values.isna() & df[col].notna()).any() or pd.api.types.is_bool_dtype(df[col]):
         raise ValueError(f"{path}: damaged (a row has a non-numeric {col})")
     return values.to_numpy(float)
+
+
+def _na(v) -> bool:
+    return isinstance(v, float) and np.isnan(v)
+
+
+def to_markdown(table: pd.DataFrame) -> str:
+    """A GitHub Markdown table (floats to 4 significant digits), without extra dependencies."""
+    def cell(v) -> str:
+        return "-" if _na(v) else f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
