@@ -139,14 +139,18 @@ def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str,
     expert = env.controller
     noisy = NoisyController(expert, rng, params.steer_noise)
     env.record_trajectory = True
-    H = env.horizon_points
     future = int(round(exp.env.predict_time * exp.env.planner_hz))  # planning steps in predict_time
     obs_all, lab_all, ok_all, act_all, step_all = [], [], [], [], []
     planner = None
     if params.expert is not None:  # the expert plans offsets from the observation (the policy's view)
         from pwl.core import registry
 
-        planner = registry.make("agent", params.expert, obs_spec=env.obs_spec, action_dim=H, **params.expert_params)
+        planner = registry.make("agent", params.expert, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0],
+                                **params.expert_params)
+    zero = np.zeros(env.action_space.shape)
+    with_speed = env.cfg.env.action == "offsets_speed"  # + a speed entry: the raceline's expert drives full speed
+    if with_speed:
+        zero[-1] = 1.0
     bar = tqdm(total=params.steps, desc="collect", unit="step",
                disable=None if params.progress_bar else True, dynamic_ncols=True)  # None: off unless a terminal
     episode = 0
@@ -161,13 +165,15 @@ def _collect(exp, env, params: CollectParams, seed: int, stop=None) -> dict[str,
             while not done:
                 obs_ep.append(obs)
                 horizons.append(env.horizon_path.copy())
-                action = planner.act(obs) if planner is not None else np.zeros(H)
+                action = planner.act(obs) if planner is not None else zero
                 acts.append(action)
                 obs, _, term, trunc, _ = env.step(action)
                 traj.append(env.trajectory)
                 k += 1
                 done = term or trunc or (params.max_episode_steps is not None and k >= params.max_episode_steps)
             labels, valid = expert_path_labels(horizons, traj, future)
+            if with_speed:
+                labels = np.hstack([labels, np.ones((len(labels), 1))])
             obs_all.append(np.asarray(obs_ep, dtype=np.float32))
             lab_all.append(labels.astype(np.float32))
             ok_all.append(valid)

@@ -76,6 +76,21 @@ class CountRange(StrictModel):
     max: int = pydantic.Field(ge=0, le=1000)
 
 
+class BoxMotion(StrictModel):
+    """Moving boxes (envs/moving_boxes.py): `along` the raceline, or `across` the track from wall to wall and
+    back, each at a speed drawn per episode from `speed` [lo, hi] m/s."""
+
+    kind: Literal["along", "across"]
+    speed: tuple[float, float] = (0.3, 0.6)
+
+    @pydantic.field_validator("speed")
+    @classmethod
+    def _speed(cls, v):
+        if not 0 <= v[0] <= v[1] <= 20:
+            raise ValueError(f"[lo, hi] with 0 <= lo <= hi <= 20 m/s, got {list(v)}")
+        return v
+
+
 class ObstaclesConfig(StrictModel):
     """Box obstacles: `layout: none | <name in file> | random` (random: `count` boxes per episode).
 
@@ -99,10 +114,13 @@ class ObstaclesConfig(StrictModel):
     # random: this share of the layouts puts one box where a wall hides it from the raceline point
     # occluded_view_m before it (envs/obstacles.py occluded_layout); the eval stage draws without it
     occluded_share: float = pydantic.Field(0.0, ge=0, le=1)
+    motion: Optional[BoxMotion] = None  # moving boxes; None: static
     occluded_view_m: float = pydantic.Field(3.0, gt=0, le=100)
 
     @pydantic.model_validator(mode="after")
     def _occluded_for_random(self):
+        if self.motion is not None and self.layout == "none":
+            raise ValueError("motion moves the boxes of a layout: set obstacles.layout too (random or a named one)")
         if self.occluded_share > 0 and self.layout != "random":
             raise ValueError(f"occluded_share {self.occluded_share:g} is only read by layout 'random' "
                              f"(layout is {self.layout!r})")
@@ -438,6 +456,9 @@ class PathEnvConfig(StrictModel):
     @pydantic.model_validator(mode="after")
     def _controller_speed(self):
         speed, v_max = self.controller.params.get("speed"), self.env.vehicle.v_max
+        if self.obstacles.motion is not None and self.opponents.enabled:
+            raise ValueError("obstacles.motion and opponents: the opponents bend round where boxes stand, not round "
+                             "moving ones; use one of the two")
         if speed is not None and self.env.action == "offsets_speed":
             raise ValueError(f"controller.speed {speed:g} fixes the speed that env.action offsets_speed decides: "
                              "drop controller.speed (env.speed is the reference)")

@@ -38,6 +38,10 @@ try:  # the C calls behind Body.position/angle and Space.reindex_shapes_for_body
 except ImportError:  # pragma: no cover
     _cp = None
 
+class BoxInTheWay(OpponentError):
+    """A box with no room beside it for an opponent (the env draws another random layout)."""
+
+
 # --------------------------------------------------------------------------- the room beside a line
 
 
@@ -190,15 +194,14 @@ class Opponents:
         opp_checker = (FootprintChecker(track.occupancy, self.vehicle) if track.occupancy is not None else None)
         line = self._line(track)
         room = Room(line, opp_checker, cfg.wall_margin_m)
-        if opp_checker is not None:  # the line itself must be clear for the opponent's footprint
-            blocked = room.left(room.s) <= 0.0
-            blocked &= room.right(room.s) <= 0.0
-            if blocked.any():
-                at = float(room.s[np.argmax(blocked)])
+        if opp_checker is not None:  # the line itself must keep the opponent's footprint off the walls
+            pts = line.sample(room.s)
+            clear = opp_checker.clearance(np.column_stack([pts[:, 0], pts[:, 1], pts[:, 3]]))
+            if (clear < 0.0).any():
+                at = float(room.s[np.argmax(clear < 0.0)])
                 raise OpponentError(f"track {track.name}: the opponents' line ({cfg.line}"
                                     + (f", lane_offset_m {cfg.lane_offset_m:g}" if cfg.line == "lane" else "")
-                                    + f") runs into a wall at s = {at:.1f} m (the opponent's footprint, margin "
-                                    f"{cfg.wall_margin_m:g} m)")
+                                    + f") runs into a wall at s = {at:.1f} m (the opponent's footprint)")
         space = env.world.space
         cars = []
         for i in range(max(cfg.count_choices)):
@@ -291,10 +294,11 @@ class Opponents:
         """Offsets that take the opponent's line round each box near it, on the side with room."""
         line, cfg = car.line, self.cfg
         out = []
-        half_box = 0.5 * math.hypot(*box_size)
-        need = half_box + car.half_width + cfg.wall_margin_m + 0.05
         for b in np.asarray(boxes, float).reshape(-1, 2):
             s, _, lat = line.project(b)
+            th = float(line.sample(np.array([s]))[0, 3])
+            across = 0.5 * (box_size[0] * abs(math.sin(th)) + box_size[1] * abs(math.cos(th)))  # along the normal
+            need = across + car.half_width + cfg.wall_margin_m
             if abs(lat) >= need:
                 continue
             left_target, right_target = lat + need, lat - need  # offsets passing left / right of the box
@@ -302,8 +306,8 @@ class Opponents:
             ok_left = left_target <= float(room.left(span).min())
             ok_right = -right_target <= float(room.right(span).min())
             if not (ok_left or ok_right):
-                raise OpponentError(f"track {self.env.track.name}: an opponent cannot pass the box at "
-                                    f"({b[0]:.2f}, {b[1]:.2f}) (no room on either side of its line)")
+                raise BoxInTheWay(f"track {self.env.track.name}: an opponent cannot pass the box at "
+                                  f"({b[0]:.2f}, {b[1]:.2f}) (no room on either side of its line)")
             if ok_left and ok_right:
                 off = left_target if abs(left_target) <= abs(right_target) else right_target
             else:

@@ -18,7 +18,8 @@ import numpy as np
 
 from envs.config import PathEnvConfig, parse_env_config, vehicle_spec
 from envs.observations import Observation
-from envs.opponents import Opponents
+from envs.moving_boxes import MovingBoxes
+from envs.opponents import BoxInTheWay, OpponentError, Opponents
 from envs.realism import SINGLE_TRACK_ONLY, Realism, draw, spec_entry
 from envs.obstacles import check_layouts, load_layouts, random_layout, start_is_clear
 from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
@@ -124,8 +125,10 @@ class PathPlanningEnv(gym.Env):
                                                  f"{round(v / period) * period:g} s")
 
         self._layouts, self._obstacle_size = self._load_obstacles()
-        # other cars (envs/opponents.py): None without any, the plain path
+        # other cars (envs/opponents.py): None without any, the plain path; moving boxes likewise
         self.opponents = Opponents(self.cfg.opponents, self) if self.cfg.opponents.enabled else None
+        motion = self.cfg.obstacles.motion
+        self.box_motion = MovingBoxes(motion.kind, motion.speed) if motion is not None else None
         self.action_space = gym.spaces.Box(-cfg.max_offset, cfg.max_offset, (cfg.horizon,), np.float32)
         if cfg.action == "offsets_speed":  # + the speed ratio
             self.action_space = gym.spaces.Box(
@@ -279,7 +282,7 @@ class PathPlanningEnv(gym.Env):
                 start_s = self._clear_start(rng)
             else:
                 raise TrackError(f"no start pose clear of the obstacles of layout {oc.layout!r}")
-        self.world.set_obstacles(obstacles, self._obstacle_size)
+        self.world.set_obstacles(obstacles, self._obstacle_size, moving=self.box_motion is not None)
         if cfg.randomize:  # drawn after the start and the boxes: the same episodes as without randomisation
             self.randomized = draw(cfg, rng)
             self._realism = Realism.of(cfg, self.randomized)
@@ -293,7 +296,20 @@ class PathPlanningEnv(gym.Env):
         self.world.set_car_pose(x, y, theta)
         self.controller.reset()
         if self.opponents is not None:  # drawn after everything else: the same episodes as without them
-            self.opponents.reset(rng, start_s, obstacles, self._obstacle_size)
+            for attempt in range(100):
+                try:
+                    self.opponents.reset(rng, start_s, obstacles, self._obstacle_size)
+                    break
+                except BoxInTheWay as e:  # a random box with no room for an opponent beside it: another layout
+                    if oc.layout != "random" or attempt == 99:
+                        raise OpponentError(str(e)) from None
+                    lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
+                    obstacles = random_layout(self.ref, len(obstacles), rng, start_s, oc.min_spacing_m,
+                                              oc.start_clearance_m, oc.lateral_jitter_m, walls=self.track.walls,
+                                              size=self._obstacle_size, lane=lane, occluded=oc.occlusion)
+                    self.world.set_obstacles(obstacles, self._obstacle_size, moving=self.box_motion is not None)
+        if self.box_motion is not None:  # the boxes' speeds and directions: the last draws of the reset
+            self.box_motion.reset(rng, self.ref, obstacles, self._obstacle_size, self._checkers[self._track_index])
         if self._realism is not None:
             self._realism.reset(self.world.lidar, self.model, rng, cfg.lidar_range)
 
@@ -345,7 +361,11 @@ class PathPlanningEnv(gym.Env):
         trajectory = self.trajectory = [] if self.record_trajectory else None
         poses = [] if self.record_frames else None  # substep poses, for smooth videos
         opp_poses: list = []  # the opponents' at each substep (when recording)
-        visited = [] if have_obstacles else None  # surviving substep poses, for the clearance stat
+        boxes = self.box_motion
+        if boxes is not None:  # this step's box motion, interpolated over the substeps
+            boxes.advance(self.substeps * cfg.dt)
+        # surviving substep poses, for the clearance stat (moving boxes: taken at each substep instead)
+        visited = [] if have_obstacles and boxes is None else None
         wall_poses = self._wall_poses
         control, drive, move = controller.control, model.step, world.drive_car  # bound once per step
         actuate = self._realism.actuate if self._realism is not None and self._realism.actuates else None
@@ -360,6 +380,8 @@ class PathPlanningEnv(gym.Env):
                 steer, speed = actuate(steer, speed)
             if opponents is not None:  # the other cars move first: the ego's query meets them where they are
                 opponents.substep()
+            if boxes is not None:
+                world.move_obstacles(boxes.at((k + 1) / self.substeps))
             drive(steer, speed)
             x, y, theta = model.x, model.y, model.theta
             touching = move(x, y, theta)  # pose set, then the shape query (and the sweep's, World.drive_car)
@@ -379,6 +401,8 @@ class PathPlanningEnv(gym.Env):
             survived += 1
             if visited is not None:
                 visited.append((x, y, theta))
+            elif boxes is not None and have_obstacles:
+                self._stats["min_clearance"] = world.min_clearance_along([(x, y, theta)], self._stats["min_clearance"])
         if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
             self._stats["min_clearance"] = world.min_clearance_along(visited, self._stats["min_clearance"])
         if poses is not None:
@@ -539,6 +563,8 @@ class PathPlanningEnv(gym.Env):
             frame[key] = np.array(value, dtype=float)
         if self.opponents is not None:  # (k, 7) [x, y, theta, v, front, rear, half_width] and their trails
             frame["opponents"] = self.opponents.frame()
+        if self.box_motion is not None:  # the moving boxes' centres at the planning step
+            frame["box_centres"] = self.world.obstacles.copy()
         return frame
 
     def frame_data(self) -> dict[str, Any]:

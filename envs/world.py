@@ -168,6 +168,7 @@ class World:
         self.space.add(*wall_shapes)
         self._use_spatial_hash()
         self.obstacle_shapes: list[pymunk.Poly] = []
+        self._box_bodies: list[pymunk.Body] = []  # moving boxes' kinematic bodies (set_obstacles(moving=True))
         self.obstacles = np.zeros((0, 2))
         self._obstacle_xy: list[tuple[float, float]] = []
 
@@ -261,20 +262,21 @@ class World:
 
     # ---------------------------------------------------------------- obstacles
 
-    def set_obstacles(self, centres: np.ndarray, size=(0.35, 0.35)) -> None:
+    def set_obstacles(self, centres: np.ndarray, size=(0.35, 0.35), moving: bool = False) -> None:
         """Replace the box obstacles by axis-aligned boxes of `size` at `centres` (k, 2).
 
         The same layout again (a fixed layout every reset) keeps its shapes; replaced shapes are
         removed from the space, detached from the static body and dropped from pymunk's list of
         removed shapes: either would otherwise keep every shape ever made (+46 MiB over 10,000 resets).
+        `moving`: each box on a kinematic body of its own, moved by `move_obstacles` (envs/moving_boxes.py).
         """
         centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         size = (float(size[0]), float(size[1]))
         if size == self.obstacle_size and np.array_equal(centres, self.obstacles) and \
-                len(self.obstacle_shapes) == len(centres):
+                len(self.obstacle_shapes) == len(centres) and moving == bool(self._box_bodies):
             return
         if self.obstacle_shapes:
-            self.space.remove(*self.obstacle_shapes)
+            self.space.remove(*self.obstacle_shapes, *self._box_bodies)
             for shape in self.obstacle_shapes:
                 shape.body = None
             # pymunk keeps removed shapes alive until the next Space.step (for its callbacks);
@@ -287,13 +289,33 @@ class World:
         self._set_box_size(size)
         hx, hy = self._box_half
         self.obstacle_shapes = []
+        self._box_bodies = []
         for cx, cy in self.obstacles:
-            box = pymunk.Poly(self.space.static_body,
-                              [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)])
+            if moving:
+                body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+                body.position = (float(cx), float(cy))
+                box = pymunk.Poly(body, [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)])
+                self._box_bodies.append(body)
+            else:
+                box = pymunk.Poly(self.space.static_body,
+                                  [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)])
             box.filter = WORLD_FILTER
             self.obstacle_shapes.append(box)
         if self.obstacle_shapes:
-            self.space.add(*self.obstacle_shapes)
+            self.space.add(*self._box_bodies, *self.obstacle_shapes)
+
+    def move_obstacles(self, centres: np.ndarray) -> None:
+        """Move the boxes of `set_obstacles(..., moving=True)` to `centres` (k, 2): bodies, spatial index, the
+        positions the clearances are computed from."""
+        self.obstacles = centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+        self._obstacle_xy = xy = [(float(x), float(y)) for x, y in centres]
+        for body, p in zip(self._box_bodies, xy):
+            if _cp is not None:
+                _cp.cpBodySetPosition(body._body, p)
+                _cp.cpSpaceReindexShapesForBody(self.space._space, body._body)
+            else:  # pragma: no cover
+                body.position = p
+                self.space.reindex_shapes_for_body(body)
 
     def _set_box_size(self, size) -> None:
         self.obstacle_size = (float(size[0]), float(size[1]))

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from envs.render import Renderer
+from envs.world import box_polygons
 from pwl.core.interfaces import VehicleParams
 from pwl.core.results import temp_path
 
@@ -192,8 +193,11 @@ class EpisodeVideo:
                 tr.append((row[0], row[1]))
         trails = self.opponent_trails or None
         draw = partial(self.renderer.draw, opponent_trails=trails)
+        corners = self.corners
+        if "box_centres" in frame and len(corners):  # moving boxes: where they are at this step
+            corners = box_polygons(frame["box_centres"], corners[0].max(axis=0) - corners[0].min(axis=0))
         if self.fps is None or "substeps" not in frame:
-            img = draw(frame, self.corners, self.vehicle, rgb=False, trail=np.array(self.trail))
+            img = draw(frame, corners, self.vehicle, rgb=False, trail=np.array(self.trail))
             self._emit(img)
             if frame.get("collided"):
                 self._hold(self.renderer.collision_marker(img, frame), HOLD_FRAMES_PER_STEP)
@@ -206,11 +210,11 @@ class EpisodeVideo:
             k = int(math.floor((tau - t0) / self.dt + 1e-9))
             x, y, th, v = pose_at(frame, k)
             here = np.vstack([trail, [(x, y)]])
-            self._emit(draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th), trail=here, t=tau, v=v,
+            self._emit(draw(frame, corners, self.vehicle, rgb=False, pose=(x, y, th), trail=here, t=tau, v=v,
                             opponents=opponents_at(frame, k)))
         if frame.get("collided"):  # the pose of contact: the last substep
             x, y, th, v = (float(a) for a in frame["substeps"][-1])
-            img = draw(frame, self.corners, self.vehicle, rgb=False, pose=(x, y, th),
+            img = draw(frame, corners, self.vehicle, rgb=False, pose=(x, y, th),
                        trail=np.vstack([trail, [(x, y)]]), t=t_end, v=v, opponents=opponents_at(frame, n))
             self._hold(self.renderer.collision_marker(img, frame, pose=(x, y, th)), math.ceil(HOLD_S * self.fps))
 
