@@ -360,10 +360,14 @@ class Opponents:
                 car.path_s0, car.path_reach, car.path_v, car.path_block = car.s_line, reach, v, car.block
 
     def _block(self, car: Opponent, dt_plan: float) -> None:
-        """Towards the ego's lateral side while it is within block_range_m behind, else back to the line."""
+        """Towards the ego's lateral side while it is within block_range_m behind; held while the ego is beside
+        it (a car alongside is not driven into); back to the line once the ego is a car length ahead or out
+        of range."""
         env, cfg = self.env, self.cfg
         gap = car.progress - env._progress - (car.rear + env.vehicle.length - env.vehicle.rear_overhang)
         target = 0.0
+        if -(car.front + car.rear + env.vehicle.length) < gap < 0.0:  # overlapping along the track: hold
+            return
         if 0.0 <= gap <= cfg.block_range_m:
             m = env.model
             _, _, lat_ego = car.line.project((m.x, m.y), hint=car.hint)
