@@ -270,3 +270,21 @@ def test_space_time_rows_cover_exactly_the_stations_where_the_car_meets_the_obje
             assert np.any((rows >= sigma - rear - ds) & (rows <= sigma + front + ds)), (vs, sigma)
         else:  # no row within the footprint's window (to the fill spacing)
             assert not np.any((rows > sigma - rear + 2 * ds) & (rows < sigma + front - 2 * ds)), (vs, sigma)
+
+
+def test_a_blocking_opponent_holds_its_offset_while_the_ego_is_beside(ring):
+    env = ring_env(ring, opponents={"count": 1, "speed": {"ratio": [0.5, 0.5]}, "gap_m": [2.0, 2.0],
+                                    "behaviour": "block", "block_range_m": 3.0, "block_lateral_speed_mps": 0.3,
+                                    "block_max_offset_m": 0.3})
+    env.reset(seed=2)
+    car, veh = env.opponents.cars[0], env.vehicle
+    beside = []
+    for _ in range(60):
+        info = run_zero(env, 1, offsets=-0.6)  # the ego passes 0.6 m to the right
+        gap = car.progress - env._progress - (car.rear + veh.length - veh.rear_overhang)
+        if -(car.front + car.rear + veh.length) < gap < 0.0:
+            beside.append(car.block)
+        if "episode_stats" in info:
+            break
+    assert len(beside) >= 5 and max(beside) - min(beside) < 1e-12  # held
+    assert beside[0] < -0.05  # it had moved towards the ego's side (right) before
