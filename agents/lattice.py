@@ -115,6 +115,10 @@ class LatticeParams(StrictModel):
                                             "track (its unseen part, e.g. a car seen from behind)")
     # env.action offsets_speed: the speed levels (of the reference) tried when the full speed's plans collide
     speed_levels: list[Annotated[float, pydantic.Field(gt=0, le=1)]] = [0.8, 0.6, 0.45, 0.3]
+    soft_wall_m: float = pydantic.Field(0.0, ge=0, description="beside a moving object, wall clearance below "
+                                        "this costs as box clearance does (w_clearance)")
+    lateral_spread_mps: float = pydantic.Field(0.0, ge=0, description="a moving object may turn: its lateral "
+                                               "extent widened by this x the time until the car meets it")
     w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
     w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
 
@@ -417,8 +421,8 @@ class LatticeAgent(Agent):
         p = self.params
         if moving:
             v = ratio * S[-1] / self._predict_time
-            extra = [space_time_points(ss, ll, t.vs, t.vl, v, p.moving_length_m, p.ds, self.front, self.rear)
-                     for ss, ll, t in moving]
+            extra = [space_time_points(ss, ll, t.vs, t.vl, v, p.moving_length_m, p.ds, self.front, self.rear,
+                                       spread=p.lateral_spread_mps) for ss, ll, t in moving]
             s_pts = np.concatenate([s_pts] + [a for a, _ in extra])
             l_pts = np.concatenate([l_pts] + [b for _, b in extra])
             small = np.concatenate([small, np.ones(sum(len(a) for a, _ in extra), bool)])
@@ -461,6 +465,8 @@ class LatticeAgent(Agent):
             clear_b = self._clearance(boxes, idx, lo, hi).min(axis=1)
             cost += p.w_collision * np.maximum(p.margin_m - clear_b, 0.0)
         cost += p.w_clearance * np.maximum(p.soft_clearance_m - clear_b, 0.0)
+        if moving and p.soft_wall_m > 0:  # beside a mover, room from the walls too
+            cost += p.w_clearance * np.maximum(p.soft_wall_m - clear_w, 0.0)
         cost += p.w_offset * np.abs(A).mean(axis=1)
         d2 = A[:, 2:] - 2 * A[:, 1:-1] + A[:, :-2]
         cost += p.w_smooth * (d2 ** 2).sum(axis=1)

@@ -104,7 +104,8 @@ def ego_advance(v: float, dt: float, e: float, slope: float, kappa: float) -> fl
 
 
 def space_time_points(s: np.ndarray, l: np.ndarray, vs: float, vl: float, v_ego: float, length: float,
-                      ds: float, front: float, rear: float, min_gap: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                      ds: float, front: float, rear: float, min_gap: float = 0.1,
+                      spread: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """A moving object's points placed where the car's footprint would meet them, as rows of the planner's grid.
 
     The car's rear axle reaches station sigma at t = sigma / v_ego, and its footprint then covers
@@ -115,7 +116,8 @@ def space_time_points(s: np.ndarray, l: np.ndarray, vs: float, vl: float, v_ego:
     own speed stays where it is relative to it for 1 / min_gap times the distance). The grid tests a candidate
     at station sigma against the rows [sigma - rear, sigma + front], so stations [a, b] are rows
     [a + front, b - rear] (at least one row): those are filled every `ds`, over the object's lateral extent
-    shifted by vl sigma / v_ego. r = 0: the object where it is."""
+    shifted by vl sigma / v_ego (and widened by `spread` m/s x the time to the row either way: an object that
+    may turn, e.g. a car that blocks). r = 0: the object where it is."""
     s = np.asarray(s, float)
     l = np.asarray(l, float)
     if not len(s):
@@ -130,7 +132,16 @@ def space_time_points(s: np.ndarray, l: np.ndarray, vs: float, vl: float, v_ego:
     row_lo = a + front
     row_hi = max(b - rear, row_lo)
     sigma = np.linspace(row_lo, row_hi, max(int(math.ceil((row_hi - row_lo) / ds)) + 1, 2))
-    L = np.unique(np.round(l / 0.02) * 0.02)  # the lateral extent, 2 cm apart
-    S_all = np.repeat(sigma, len(L))
-    L_all = np.tile(L, len(sigma))
-    return S_all, L_all + vl * np.maximum(S_all, 0.0) / v_ego
+    if spread <= 0.0:
+        L = np.unique(np.round(l / 0.02) * 0.02)  # the lateral extent, 2 cm apart
+        S_all = np.repeat(sigma, len(L))
+        L_all = np.tile(L, len(sigma))
+        return S_all, L_all + vl * np.maximum(S_all, 0.0) / v_ego
+    # the lateral extent widened by `spread` m/s either way over the time to each row (it may turn)
+    t = np.maximum(sigma, 0.0) / v_ego
+    lo = float(l.min()) + vl * t - spread * t
+    hi = float(l.max()) + vl * t + spread * t
+    n = np.maximum(np.ceil((hi - lo) / 0.02).astype(int) + 1, 2)
+    S_all = np.repeat(sigma, n)
+    frac = np.concatenate([np.linspace(0.0, 1.0, k) for k in n])
+    return S_all, np.repeat(lo, n) + frac * np.repeat(hi - lo, n)

@@ -288,3 +288,15 @@ def test_a_blocking_opponent_holds_its_offset_while_the_ego_is_beside(ring):
             break
     assert len(beside) >= 5 and max(beside) - min(beside) < 1e-12  # held
     assert beside[0] < -0.05  # it had moved towards the ego's side (right) before
+
+
+def test_space_time_rows_widen_by_the_lateral_spread_over_the_time_to_each_row():
+    v, spread, vl = 2.0, 0.3, 0.1
+    rows, lat = space_time_points(np.array([1.5, 1.8]), np.array([-0.1, 0.1]), 1.0, vl, v, 0.6, 0.05, 0.48, 0.1,
+                                  spread=spread)
+    for sigma in np.unique(rows)[::7]:
+        at = lat[rows == sigma]
+        t = max(sigma, 0.0) / v
+        assert at.min() == pytest.approx(-0.1 + vl * t - spread * t, abs=1e-9)
+        assert at.max() == pytest.approx(0.1 + vl * t + spread * t, abs=1e-9)
+        assert np.all(np.diff(np.sort(at)) <= 0.02 + 1e-9)  # filled, 2 cm apart at most
