@@ -130,6 +130,16 @@ def test_layout_of_every_component_adds_up():
     assert layout[-1]["start"] + layout[-1]["size"] == env.observation_space.shape[0]
 
 
+def test_ego_speed_is_in_the_layout_and_a_speed_action_is_refused():
+    env = PathPlanningEnv({"env": {"observation": ["lidar", "horizon_path", "ego_speed"], "lidar_beams": 20,
+                                   "action": "offsets_speed"}})
+    layout = observation_layout(env.obs_spec)
+    assert layout[-1] == {"name": "ego_speed", "start": 40, "size": 1}
+    actor = Actor(env.obs_spec["obs_dim"], env.action_space.shape[0])
+    with pytest.raises(PolicyFileError, match="offsets-only policies"):
+        build_model(actor, {"obs_spec": env.obs_spec})
+
+
 def test_bench_reports_the_onnxruntime_row_latency():
     from pwl.app.deploy.export import bench_onnx
 

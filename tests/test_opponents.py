@@ -300,3 +300,28 @@ def test_space_time_rows_widen_by_the_lateral_spread_over_the_time_to_each_row()
         assert at.min() == pytest.approx(-0.1 + vl * t - spread * t, abs=1e-9)
         assert at.max() == pytest.approx(0.1 + vl * t + spread * t, abs=1e-9)
         assert np.all(np.diff(np.sort(at)) <= 0.02 + 1e-9)  # filled, 2 cm apart at most
+
+
+def test_the_car_side_observation_has_the_envs_ego_speed(tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from agents.networks import Actor
+    from agents.policy import save_policy
+    from pwl.app.deploy import export as export_cli
+    from pwl.core.track import load_waypoints
+    from pwl.ros.pipeline import Planner
+    from pwl.ros.policy import OnnxPolicy
+    from pathlib import Path
+
+    env = PathPlanningEnv({"env": {"observation": ["lidar", "horizon_path", "ego_speed"], "lidar_beams": 30}})
+    torch.manual_seed(0)
+    save_policy(tmp_path / "p.pt", Actor(env.obs_spec["obs_dim"], 10), env.obs_spec, "bc")
+    assert export_cli.main([str(tmp_path / "p.pt"), "-o", str(tmp_path / "p.onnx")]) == 0
+    raceline = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir" / "skir_raceline.csv"
+    planner = Planner(OnnxPolicy(tmp_path / "p.onnx", runtime="numpy"), load_waypoints(raceline)[0])
+    obs, _ = env.reset(seed=2)
+    for _ in range(5):
+        m = env.model
+        car = planner.observe(env.scan().astype(np.float32), (m.x, m.y, m.v, m.theta))
+        assert car[-1] == np.float32(obs[-1]) == np.float32(m.v)  # the speed the car's odometry gives
+        obs, *_ = env.step(np.zeros(10))

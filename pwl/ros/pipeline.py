@@ -97,7 +97,7 @@ class Planner:
 
     def observe(self, ranges: np.ndarray, state: State) -> np.ndarray:
         """The observation at `state` with scan `ranges` (the policy's beams); cuts the horizon path."""
-        x, y, _, theta = state
+        x, y, v, theta = state
         s, self._idx, _ = self.ref.project((x, y), hint=self._idx)
         speed = self.speed if self.speed is not None else float(self.ref.sample(np.array([s]))[0, 2])
         self.horizon = self.ref.horizon(s, speed * self.predict_time, self.horizon_points, speed)
@@ -105,7 +105,8 @@ class Planner:
                  "horizon_path": lambda: world_to_car(self.horizon, (x, y, theta)).ravel(),
                  "pose": lambda: np.array([x, y]),
                  "prev_offsets": lambda: self.last_offsets,
-                 "lidar_history": lambda: self._history(ranges)}
+                 "lidar_history": lambda: self._history(ranges),
+                 "ego_speed": lambda: np.array([v])}
         return np.concatenate([parts[c]() for c in self.components], dtype=np.float32)
 
     def _history(self, ranges: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ class PolicyFileError(UserError):
 def observation_layout(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """The observation vector's components in order: [{"name", "start", "size"}, ...] (envs/observations.py)."""
     sizes = {"lidar": int(spec["lidar_beams"]), "horizon_path": 2 * int(spec["horizon"]), "pose": 2,
-             "prev_offsets": int(spec["horizon"])}
+             "prev_offsets": int(spec["horizon"]), "ego_speed": 1}
     if "lidar_history" in spec["observation"]:  # k scans, newest first
         if "lidar_history" not in spec:
             raise PolicyFileError("observation component lidar_history without its depth (lidar_history) in the spec")

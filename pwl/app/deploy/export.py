@@ -68,6 +68,9 @@ def build_model(actor, blob: dict) -> "Any":
     if "max_offset" not in spec or "obs_dim" not in spec:
         raise PolicyFileError("the policy records no obs spec (max_offset, obs_dim): it cannot be exported")
     layout = observation_layout(spec)
+    if spec.get("action", "offsets") != "offsets":  # the graph and the car side clip offsets only
+        raise PolicyFileError(f"a policy with env.action {spec['action']} (a speed entry): the export writes "
+                              "offsets-only policies")
     if "conv" in (blob.get("arch") or {}):
         raise PolicyFileError("a conv1d actor (train.bc.network): the export writes the tanh MLP actor only")
     mlp = NumpyMLP(actor)
