@@ -76,6 +76,23 @@ class CountRange(StrictModel):
     max: int = pydantic.Field(ge=0, le=1000)
 
 
+def count_choices(c) -> list[int]:
+    """The counts an episode may draw from (uniformly) for a `count` setting: an int (one entry), a range
+    `[lo, hi]` or `{min, max}` (inclusive), `{choices: [...]}` or a list of 3 or more."""
+    if isinstance(c, int):
+        return [c]
+    if isinstance(c, CountRange):
+        return list(range(c.min, c.max + 1))
+    if isinstance(c, dict):
+        return list(c["choices"])
+    return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
+
+
+def draw_count(choices: list[int], rng) -> int:
+    """One count of `choices` from `rng`; a fixed count draws nothing (the same streams as without a draw)."""
+    return choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+
+
 class BoxMotion(StrictModel):
     """Moving boxes (envs/moving_boxes.py): `along` the raceline, or `across` the track from wall to wall and
     back, each at a speed drawn per episode from `speed` [lo, hi] m/s."""
@@ -149,14 +166,7 @@ class ObstaclesConfig(StrictModel):
     @property
     def count_choices(self) -> list[int]:
         """The counts an episode may draw from (uniformly); one entry for a fixed count."""
-        c = self.count
-        if isinstance(c, int):
-            return [c]
-        if isinstance(c, CountRange):
-            return list(range(c.min, c.max + 1))
-        if isinstance(c, dict):
-            return list(c["choices"])
-        return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
+        return count_choices(self.count)
 
 
 # ---- other cars (envs/opponents.py)
@@ -240,12 +250,7 @@ class OpponentsConfig(StrictModel):
 
     @property
     def count_choices(self) -> list[int]:
-        c = self.count
-        if isinstance(c, int):
-            return [c]
-        if isinstance(c, dict):
-            return list(c["choices"])
-        return list(range(c[0], c[1] + 1)) if len(c) == 2 else list(c)
+        return count_choices(self.count)
 
     @property
     def enabled(self) -> bool:

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pymunk
 
-from envs.config import OpponentError, OpponentsConfig
+from envs.config import OpponentError, OpponentsConfig, draw_count
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath, modified_path
@@ -247,8 +247,7 @@ class Opponents:
         data = self._track_data()
         for car in self.cars:  # the previous track's (or episode's) cars leave the track
             car.set_pose(1e6 + 10.0 * car.index, 1e6, 0.0)
-        choices = cfg.count_choices
-        count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+        count = draw_count(cfg.count_choices, rng)
         line: ReferencePath = data["line"]
         ref: ReferencePath = env.ref
         self.cars = data["cars"][:count]

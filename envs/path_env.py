@@ -16,7 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.config import PathEnvConfig, parse_env_config, vehicle_spec
+from envs.config import PathEnvConfig, draw_count, parse_env_config, vehicle_spec
 from envs.observations import Observation
 from envs.moving_boxes import MovingBoxes
 from envs.opponents import BoxInTheWay, OpponentError, Opponents
@@ -216,6 +216,14 @@ class PathPlanningEnv(gym.Env):
                              f"allowed: none, random, {', '.join(layouts)}")
         return layouts, size
 
+    def _random_boxes(self, rng, count: int, start_s: float) -> np.ndarray:
+        """`count` random passable boxes (envs/obstacles.py random_layout) for a start at `start_s`."""
+        oc = self.cfg.obstacles
+        lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
+        return random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
+                             oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size, lane=lane,
+                             occluded=oc.occlusion)
+
     def _track_weights(self, weights: dict[str, float]) -> np.ndarray | None:
         """track.weights -> the pool's draw probabilities (None: uniform, the draws of before)."""
         if not weights:
@@ -264,14 +272,10 @@ class PathPlanningEnv(gym.Env):
             self._use_track(int(k) % len(self.tracks))
         start_s = self._clear_start(rng, None if cfg.random_start else 0.0)
         if oc.layout == "random":
-            choices = oc.count_choices  # a fixed count draws nothing (same streams as before)
-            count = choices[0] if len(choices) == 1 else int(choices[rng.integers(len(choices))])
+            count = draw_count(oc.count_choices, rng)
             if oc.count_length_m is not None:  # a density: boxes per count_length_m metres of raceline
                 count = max(1, round(count * self.ref.length / oc.count_length_m))
-            lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
-            obstacles = random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
-                                      oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size,
-                                      lane=lane, occluded=oc.occlusion)
+            obstacles = self._random_boxes(rng, count, start_s)
         elif oc.layout == "none":
             obstacles = np.zeros((0, 2))
         else:
@@ -303,10 +307,7 @@ class PathPlanningEnv(gym.Env):
                 except BoxInTheWay as e:  # a random box with no room for an opponent beside it: another layout
                     if oc.layout != "random" or attempt == 99:
                         raise OpponentError(str(e)) from None
-                    lane = (self.vehicle.width + 2 * oc.passage_margin_m, self.vehicle.length)
-                    obstacles = random_layout(self.ref, len(obstacles), rng, start_s, oc.min_spacing_m,
-                                              oc.start_clearance_m, oc.lateral_jitter_m, walls=self.track.walls,
-                                              size=self._obstacle_size, lane=lane, occluded=oc.occlusion)
+                    obstacles = self._random_boxes(rng, len(obstacles), start_s)
                     self.world.set_obstacles(obstacles, self._obstacle_size, moving=self.box_motion is not None)
         if self.box_motion is not None:  # the boxes' speeds and directions: the last draws of the reset
             self.box_motion.reset(rng, self.ref, obstacles, self._obstacle_size, self._checkers[self._track_index])
