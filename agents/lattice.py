@@ -385,11 +385,12 @@ class LatticeAgent(Agent):
         moving: list = []
         if self.tracker is not None:  # moving clusters out of the static points, planned against per speed
             s_pts, l_pts, small, moving = self._track(s_pts, l_pts, small, path, S, e, slope)
+        ctx = self._context(s_pts, l_pts, small, S, e, slope)
         if not self.with_speed:
-            best, A, cost, clear_w, clear_b = self._choose(s_pts, l_pts, small, moving, S, e, slope, 1.0)
+            best, A, cost, clear_w, clear_b = self._choose(ctx, moving, S, 1.0)
             ratio = 1.0
         else:
-            best, A, cost, clear_w, clear_b, ratio = self._choose_speed(s_pts, l_pts, small, moving, S, e, slope)
+            best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S)
         self.prev_target = float(self._d[best])
         self.speed_ratio = ratio
         self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
@@ -398,7 +399,7 @@ class LatticeAgent(Agent):
                      "hold": float(self._hold[best]), "speed_ratio": ratio}
         return A[best].copy()
 
-    def _choose_speed(self, s_pts, l_pts, small, moving, S, e, slope):
+    def _choose_speed(self, ctx: dict[str, Any], moving, S):
         """Follow or overtake: each speed level's best plan, costed with its own plan cost (the moving objects met
         at that speed) + w_slow (1 - level) + w_speed_change |level - last level|; the cheapest wins. Levels below
         1 are tried only while every moving object is wholly ahead of the car's front (once beside one, the pass
@@ -409,32 +410,23 @@ class LatticeAgent(Agent):
         levels = sorted(set(p.speed_levels) | {1.0}, reverse=True) if behind else [1.0]
         best_total, choice = math.inf, None
         for ratio in levels:
-            out = self._choose(s_pts, l_pts, small, moving, S, e, slope, ratio)
+            out = self._choose(ctx, moving, S, ratio)
             total = out[2][out[0]] + p.w_slow * (1.0 - ratio) + p.w_speed_change * abs(ratio - self.speed_ratio)
             if total < best_total:
                 best_total, choice = total, (*out, ratio)
         return choice
 
-    def _choose(self, s_pts, l_pts, small, moving, S, e, slope, ratio):
-        """(best candidate, candidates, costs, wall and box clearances) with the moving objects met at the
-        speed `ratio` x the reference."""
+    def _context(self, s_pts, l_pts, small, S, e, slope) -> dict[str, Any]:
+        """What every speed level shares: the candidates, their swept footprints, the static obstacles' grids
+        and the cost terms that do not depend on the moving objects (`_choose` adds them up in order)."""
         p = self.params
-        if moving:
-            v = ratio * S[-1] / self._predict_time
-            extra = [space_time_points(ss, ll, t.vs, t.vl, v, p.moving_length_m, p.ds, self.front, self.rear,
-                                       spread=p.lateral_spread_mps) for ss, ll, t in moving]
-            s_pts = np.concatenate([s_pts] + [a for a, _ in extra])
-            l_pts = np.concatenate([l_pts] + [b for _, b in extra])
-            small = np.concatenate([small, np.ones(sum(len(a) for a, _ in extra), bool)])
         A = self.candidate_offsets(S, e, slope)  # (C, H): the actions
         A = np.vstack([A, np.zeros(self.H)])  # the raceline itself: its wall clearance is trusted
         grid = self._cache[3]
         G, NB = grid["G"], self.n_bins
         if self._rows is None or self._rows.shape[1] != G:
             self._rows = np.arange(G)[None, :]
-        g_idx = np.floor((s_pts - grid["s_lo"]) / p.ds + 0.5).astype(int)
-        b_idx = np.floor((l_pts + p.lateral_range_m) / p.dl).astype(int)
-        ok = (g_idx >= 0) & (g_idx < G) & (b_idx >= 0) & (b_idx < NB)
+        g_idx, b_idx, ok = self._cells(s_pts, l_pts, grid)
         walls = np.zeros((G, NB), dtype=bool)
         boxes = np.zeros((G, NB), dtype=bool)
         walls[g_idx[ok & ~small], b_idx[ok & ~small]] = True
@@ -451,30 +443,65 @@ class LatticeAgent(Agent):
         c_b = (lo_b + hi_b) // 2
         idx = {"lo": base + lo_b, "hi1": base + np.minimum(hi_b + 1, NB - 1), "lo1": base + np.maximum(lo_b - 1, 0),
                "c": base + c_b, "c1": base + np.minimum(c_b + 1, NB - 1)}
-        cost = np.zeros(len(A))
-        clear_w = clear_b = np.full(len(A), 10.0)
+        ctx = {"A": A, "grid": grid, "idx": idx, "lo": lo, "hi": hi, "boxes": boxes, "wall_cost": None,
+               "clear_w": np.full(len(A), 10.0)}
         if walls.any():
             rows_w = self._clearance(walls, idx, lo, hi)
             # Per row, never ask for more wall clearance than the raceline itself has there (it was
             # optimised with the walls); where the raceline row is blocked (a box seen as wall), ask it all.
             zero = rows_w[-1]
             need = np.where(zero >= 0.0, np.minimum(p.wall_margin_m, zero - 0.01), p.margin_m)
-            cost += p.w_collision * np.maximum(need[None, :] - rows_w, 0.0).max(axis=1)
-            clear_w = rows_w.min(axis=1)
+            ctx["wall_cost"] = p.w_collision * np.maximum(need[None, :] - rows_w, 0.0).max(axis=1)
+            ctx["clear_w"] = rows_w.min(axis=1)
+        ctx["offset_cost"] = p.w_offset * np.abs(A).mean(axis=1)
+        d2 = A[:, 2:] - 2 * A[:, 1:-1] + A[:, :-2]
+        ctx["smooth_cost"] = p.w_smooth * (d2 ** 2).sum(axis=1)
+        ctx["consistency_cost"] = None
+        if self.prev is not None:
+            shifted = np.interp(S + self._step_m, S, self.prev)
+            ctx["consistency_cost"] = p.w_consistency * np.abs(A - shifted[None, :]).mean(axis=1)
+        ctx["switch_cost"] = None
+        if self.prev_target is not None and abs(self.prev_target) >= 0.15:  # keep the side to pass on
+            ctx["switch_cost"] = p.w_switch * ((self._d * self.prev_target < 0) & (np.abs(self._d) >= 0.15))
+        return ctx
+
+    def _cells(self, s_pts, l_pts, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Grid row and lateral bin of every point, and which lie on the grid."""
+        p = self.params
+        g_idx = np.floor((s_pts - grid["s_lo"]) / p.ds + 0.5).astype(int)
+        b_idx = np.floor((l_pts + p.lateral_range_m) / p.dl).astype(int)
+        ok = (g_idx >= 0) & (g_idx < grid["G"]) & (b_idx >= 0) & (b_idx < self.n_bins)
+        return g_idx, b_idx, ok
+
+    def _choose(self, ctx: dict[str, Any], moving, S, ratio):
+        """(best candidate, candidates, costs, wall and box clearances) with the moving objects met at the
+        speed `ratio` x the reference (their rows added to the static boxes' grid of `_context`)."""
+        p = self.params
+        A, idx, lo, hi, boxes = ctx["A"], ctx["idx"], ctx["lo"], ctx["hi"], ctx["boxes"]
+        if moving:
+            v = ratio * S[-1] / self._predict_time
+            extra = [space_time_points(ss, ll, t.vs, t.vl, v, p.moving_length_m, p.ds, self.front, self.rear,
+                                       spread=p.lateral_spread_mps) for ss, ll, t in moving]
+            g_idx, b_idx, ok = self._cells(np.concatenate([a for a, _ in extra]),
+                                           np.concatenate([b for _, b in extra]), ctx["grid"])
+            boxes = boxes.copy()
+            boxes[g_idx[ok], b_idx[ok]] = True
+        cost = np.zeros(len(A))
+        clear_w, clear_b = ctx["clear_w"], np.full(len(A), 10.0)
+        if ctx["wall_cost"] is not None:
+            cost += ctx["wall_cost"]
         if boxes.any():
             clear_b = self._clearance(boxes, idx, lo, hi).min(axis=1)
             cost += p.w_collision * np.maximum(p.margin_m - clear_b, 0.0)
         cost += p.w_clearance * np.maximum(p.soft_clearance_m - clear_b, 0.0)
         if moving and p.soft_wall_m > 0:  # beside a mover, room from the walls too
             cost += p.w_clearance * np.maximum(p.soft_wall_m - clear_w, 0.0)
-        cost += p.w_offset * np.abs(A).mean(axis=1)
-        d2 = A[:, 2:] - 2 * A[:, 1:-1] + A[:, :-2]
-        cost += p.w_smooth * (d2 ** 2).sum(axis=1)
-        if self.prev is not None:
-            shifted = np.interp(S + self._step_m, S, self.prev)
-            cost += p.w_consistency * np.abs(A - shifted[None, :]).mean(axis=1)
-        if self.prev_target is not None and abs(self.prev_target) >= 0.15:  # keep the side to pass on
-            cost[:-1] += p.w_switch * ((self._d * self.prev_target < 0) & (np.abs(self._d) >= 0.15))
+        cost += ctx["offset_cost"]
+        cost += ctx["smooth_cost"]
+        if ctx["consistency_cost"] is not None:
+            cost += ctx["consistency_cost"]
+        if ctx["switch_cost"] is not None:
+            cost[:-1] += ctx["switch_cost"]
         best = int(np.argmin(cost[:-1]))
         return best, A, cost, clear_w, clear_b
 
