@@ -46,3 +46,22 @@ def straight_path(heading=0.0, length=4.0, n=10, v=2.0, x0=-1.0, y0=0.0):
     s = np.linspace(0.0, length, n)
     return np.column_stack([x0 + s * math.cos(heading), y0 + s * math.sin(heading),
                             np.full(n, v), np.full(n, heading)])
+
+
+def car_side_planner(tmp_path: Path, env, seed: int = 0):
+    """The car-side Planner (pwl/ros/pipeline.py) of a random policy for `env`, through pwl.export and the numpy
+    ONNX runtime, on skir's raceline."""
+    import torch
+
+    from agents.networks import Actor
+    from agents.policy import save_policy
+    from pwl.app.deploy import export as export_cli
+    from pwl.core.track import load_waypoints
+    from pwl.ros.pipeline import Planner
+    from pwl.ros.policy import OnnxPolicy
+
+    torch.manual_seed(seed)
+    save_policy(tmp_path / "p.pt", Actor(env.obs_spec["obs_dim"], env.action_space.shape[0]), env.obs_spec, "bc")
+    assert export_cli.main([str(tmp_path / "p.pt"), "-o", str(tmp_path / "p.onnx")]) == 0
+    raceline = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir" / "skir_raceline.csv"
+    return Planner(OnnxPolicy(tmp_path / "p.onnx", runtime="numpy"), load_waypoints(raceline)[0])

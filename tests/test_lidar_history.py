@@ -5,7 +5,6 @@ planner reads its newest scan (the same plans as with `lidar`); the export's lay
 pipeline and the failure analysis' rebuilt observations follow."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -95,24 +94,14 @@ def test_depth_without_the_component_is_refused():
 
 def test_export_layout_and_the_car_side_pipeline_keep_the_history(tmp_path):
     pytest.importorskip("onnx")
-    import torch
-
-    from agents.networks import Actor
-    from agents.policy import save_policy
-    from pwl.app.deploy import export as export_cli
-    from pwl.core.track import load_waypoints
-    from pwl.ros.pipeline import Planner
-    from pwl.ros.policy import OnnxPolicy, observation_layout
+    from pwl.ros.policy import observation_layout
+    from tests.helpers import car_side_planner
 
     env = env_with(["lidar_history", "horizon_path"], lidar_history=3)
     layout = observation_layout(env.obs_spec)
     assert [(c["name"], c["start"], c["size"]) for c in layout] == [("lidar_history", 0, 3 * BEAMS),
                                                                      ("horizon_path", 3 * BEAMS, 20)]
-    torch.manual_seed(0)
-    save_policy(tmp_path / "p.pt", Actor(env.obs_spec["obs_dim"], 10), env.obs_spec, "bc")
-    assert export_cli.main([str(tmp_path / "p.pt"), "-o", str(tmp_path / "p.onnx")]) == 0
-    raceline = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir" / "skir_raceline.csv"
-    planner = Planner(OnnxPolicy(tmp_path / "p.onnx", runtime="numpy"), load_waypoints(raceline)[0])
+    planner = car_side_planner(tmp_path, env)
     obs, _ = env.reset(seed=2)
     for t in range(6):  # the env's scans and poses through the car-side observation
         m = env.model

@@ -303,22 +303,11 @@ def test_space_time_rows_widen_by_the_lateral_spread_over_the_time_to_each_row()
 
 
 def test_the_car_side_observation_has_the_envs_ego_speed(tmp_path):
-    torch = pytest.importorskip("torch")
     pytest.importorskip("onnx")
-    from agents.networks import Actor
-    from agents.policy import save_policy
-    from pwl.app.deploy import export as export_cli
-    from pwl.core.track import load_waypoints
-    from pwl.ros.pipeline import Planner
-    from pwl.ros.policy import OnnxPolicy
-    from pathlib import Path
+    from tests.helpers import car_side_planner
 
     env = PathPlanningEnv({"env": {"observation": ["lidar", "horizon_path", "ego_speed"], "lidar_beams": 30}})
-    torch.manual_seed(0)
-    save_policy(tmp_path / "p.pt", Actor(env.obs_spec["obs_dim"], 10), env.obs_spec, "bc")
-    assert export_cli.main([str(tmp_path / "p.pt"), "-o", str(tmp_path / "p.onnx")]) == 0
-    raceline = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir" / "skir_raceline.csv"
-    planner = Planner(OnnxPolicy(tmp_path / "p.onnx", runtime="numpy"), load_waypoints(raceline)[0])
+    planner = car_side_planner(tmp_path, env)
     obs, _ = env.reset(seed=2)
     for _ in range(5):
         m = env.model
