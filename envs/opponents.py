@@ -140,11 +140,6 @@ class Opponent:
             self.body.angle = theta
             self.space.reindex_shapes_for_body(self.body)
 
-    @property
-    def pose(self) -> tuple[float, float, float]:
-        m = self.model
-        return m.x, m.y, m.theta
-
     def offsets_at(self, s: np.ndarray) -> np.ndarray:
         """Its lateral offset off its line at line stations s: the box bumps, plus the block offset."""
         out = np.full(len(s), self.block)
@@ -178,7 +173,6 @@ class Opponents:
             self.every -= 1
         self._k = 0
         self._stats: dict = {}
-        self.trails: list[list[tuple[float, float]]] = []
 
     # ---------------------------------------------------------------- per track
 
@@ -251,7 +245,6 @@ class Opponents:
         line: ReferencePath = data["line"]
         ref: ReferencePath = env.ref
         self.cars = data["cars"][:count]
-        self.trails = [[] for _ in self.cars]
         ahead = 0.0
         ego_front = env.vehicle.length - env.vehicle.rear_overhang
         min_gap = ego_front + self.vehicle.rear_overhang + 0.3
@@ -281,7 +274,6 @@ class Opponents:
             car.place((x, y, th), v)
             car.s_ref, car.ref_hint, _ = ref.project((x, y))
             car.progress = ref.advance(start_s, car.s_ref)  # ahead of the ego (a gap < half the lap)
-            self.trails[car.index].append((x, y))
         self._k = 0
         self._stats = {"caught": [False] * len(self.cars), "passed_at": [None] * len(self.cars),
                        "overtaken": [False] * len(self.cars), "time_behind": 0.0, "min_clearance": math.inf,
@@ -434,7 +426,6 @@ class Opponents:
             s_new, car.ref_hint, _ = ref.project((m.x, m.y), hint=car.ref_hint)
             car.progress += ref.advance(car.s_ref, s_new)
             car.s_ref = s_new
-            self.trails[car.index].append((m.x, m.y))
             rel = car.progress - env._progress  # rear axle to rear axle, + ahead of the ego
             gap = rel - car.rear - ego_front  # ego front to opponent rear
             i = car.index
