@@ -65,6 +65,13 @@ class NoisyController(Controller):
         return steer + self.noise, speed
 
 
+# Options of the stages that roll out episodes (collect, dagger).
+Streams = Annotated[int, pydantic.Field(ge=1, le=64, description="independent streams of the stage's steps (steps / "
+                                        "streams each), run on the free cores (the numbers depend on this, not on the cores)")]
+OccludedShare = Annotated[float, pydantic.Field(ge=0, le=1, description="share of the stage's random layouts with "
+                                                "one box hidden behind a wall (obstacles.occluded_share)")]
+
+
 class CollectParams(StrictModel):
     """Stage `collect`: expert demonstrations."""
 
@@ -75,10 +82,8 @@ class CollectParams(StrictModel):
     expert: Optional[str] = pydantic.Field(None, description="an agent that plans the offsets (e.g. lattice); "
                                            "labels `expert` = its offsets. None: zero offsets")
     expert_params: dict[str, Any] = {}
-    streams: int = pydantic.Field(1, ge=1, le=64, description="independent streams of steps / streams, run on "
-                                  "the free cores (the numbers depend on this, not on the cores)")
-    occluded_share: float = pydantic.Field(0.0, ge=0, le=1, description="share of this stage's random layouts "
-                                           "with one box hidden behind a wall (obstacles.occluded_share)")
+    streams: Streams = 1
+    occluded_share: OccludedShare = 0.0
     progress_bar: bool = True
 
     @pydantic.model_validator(mode="after")

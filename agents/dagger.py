@@ -21,8 +21,8 @@ import numpy as np
 import pydantic
 import torch
 
-from agents.bc import (BCParams, WeightParams, check_stream_envs, check_streams, sample_weights, split_steps,
-                       train_bc)
+from agents.bc import (BCParams, OccludedShare, Streams, WeightParams, check_stream_envs, check_streams,
+                       sample_weights, split_steps, train_bc)
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -41,10 +41,8 @@ class DaggerParams(StrictModel):
     batch_size: int = pydantic.Field(256, ge=1)
     eval_episodes: int = pydantic.Field(0, ge=0, description="closed-loop episodes after each round")
     weight: WeightParams = WeightParams()  # per-sample loss weights on the union (agents/bc.py; none: plain mean)
-    streams: int = pydantic.Field(1, ge=1, le=64, description="independent rollout streams per round, run on "
-                                  "the free cores (the numbers depend on this, not on the cores)")
-    occluded_share: float = pydantic.Field(0.0, ge=0, le=1, description="share of the rollouts' random layouts "
-                                           "with one box hidden behind a wall (obstacles.occluded_share)")
+    streams: Streams = 1  # per round
+    occluded_share: OccludedShare = 0.0
     progress_bar: bool = True
 
     @pydantic.model_validator(mode="after")

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 import numpy as np
@@ -94,10 +94,7 @@ def draw(env_cfg, rng: np.random.Generator) -> dict[str, float]:
 class Realism:
     """The effective sensor and actuation settings of an episode, and their per-episode state."""
 
-    std_m: float = 0.0
-    dropout: float = 0.0
-    range_scale: float = 1.0
-    angle_offset_rad: float = 0.0
+    noise: LidarNoiseConfig = field(default_factory=LidarNoiseConfig)  # the scans' noise (env.lidar_noise)
     obs_delay_steps: int = 0
     control_delay_substeps: int = 0
     steer_gain: float = 1.0
@@ -115,12 +112,10 @@ class Realism:
         def value(key: str, default: float) -> float:
             return float(drawn.get(key, default))
 
+        noise = LidarNoiseConfig(**{k: value(f"lidar_noise.{k}", v) for k, v in noise.model_dump().items()})
         obs_delay = value("observation_delay_s", env_cfg.observation_delay_s)
         ctrl_delay = value("control_delay_s", env_cfg.control_delay_s)
-        r = cls(std_m=value("lidar_noise.std_m", noise.std_m), dropout=value("lidar_noise.dropout", noise.dropout),
-                range_scale=value("lidar_noise.range_scale", noise.range_scale),
-                angle_offset_rad=value("lidar_noise.angle_offset_rad", noise.angle_offset_rad),
-                obs_delay_steps=int(round(obs_delay * env_cfg.planner_hz)),
+        r = cls(noise=noise, obs_delay_steps=int(round(obs_delay * env_cfg.planner_hz)),
                 control_delay_substeps=int(round(ctrl_delay / env_cfg.dt)),
                 steer_gain=value("vehicle.steer_gain", veh.steer_gain),
                 steer_offset_rad=value("vehicle.steer_offset_rad", veh.steer_offset_rad),
@@ -150,19 +145,20 @@ class Realism:
         """One scan as the sensor reads it at the model's current (true) pose."""
         lidar, theta = self._lidar, model.theta
         x, y = model.x, model.y
-        a = self.angle_offset_rad
+        noise = self.noise
+        a = noise.angle_offset_rad
         if a != 0.0:  # the beams turn by a about the mounting point, which stays on the car's axis
             off = lidar.offset
             x += off * (math.cos(theta) - math.cos(theta + a))
             y += off * (math.sin(theta) - math.sin(theta + a))
             theta = theta + a
         r = np.array(lidar.scan(x, y, theta), dtype=float)
-        if self.range_scale != 1.0:
-            r *= self.range_scale
-        if self.std_m > 0.0:
-            r += self._rng.normal(0.0, self.std_m, r.shape)
-        if self.dropout > 0.0:
-            r[self._rng.random(r.shape) < self.dropout] = self._max_range
+        if noise.range_scale != 1.0:
+            r *= noise.range_scale
+        if noise.std_m > 0.0:
+            r += self._rng.normal(0.0, noise.std_m, r.shape)
+        if noise.dropout > 0.0:
+            r[self._rng.random(r.shape) < noise.dropout] = self._max_range
         np.clip(r, 0.0, self._max_range, out=r)
         return r
 

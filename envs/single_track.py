@@ -268,31 +268,33 @@ class SingleTrackModel:
             r1 = c3 * d - c2 * b - c1 * i1 * r
             b1 = (kf * d - c5 * b) * i1 + q1 * r
             x1, y1 = v * cos(psi + b), v * sin(psi + b)
-            rs, bs = r + hh * r1, b + hh * b1  # stage 2
-            a2 = psi + hh * r + bs
-            r2 = c3 * dm - c2 * bs - c1 * i2 * rs
-            b2 = (kf * dm - c5 * bs) * i2 + q2 * rs
-            x2, y2 = vb * cos(a2), vb * sin(a2)
-            p2 = rs
-            rs, bs = r + hh * r2, b + hh * b2  # stage 3
-            a3 = psi + hh * p2 + bs
-            r3 = c3 * dm - c2 * bs - c1 * i2 * rs
-            b3 = (kf * dm - c5 * bs) * i2 + q2 * rs
-            x3, y3 = vb * cos(a3), vb * sin(a3)
-            p3 = rs
-            rs, bs = r + dt * r3, b + dt * b3  # stage 4
-            a4 = psi + dt * p3 + bs
+            # stages 2 and 3 (the midpoint, from the previous stage's slopes), summed with RK4's weights
+            # in RK4's order: sx = x1 + 2 x2 + 2 x3, and so on
+            rk, bk, pk = r1, b1, r  # the previous stage's yaw acceleration, slip rate and yaw rate
+            sx, sy, sp, sr, sb = x1, y1, r, r1, b1
+            for _ in range(2):
+                rs, bs = r + hh * rk, b + hh * bk
+                a = psi + hh * pk + bs
+                rk = c3 * dm - c2 * bs - c1 * i2 * rs
+                bk = (kf * dm - c5 * bs) * i2 + q2 * rs
+                pk = rs
+                sx += 2.0 * (vb * cos(a))
+                sy += 2.0 * (vb * sin(a))
+                sp += 2.0 * pk
+                sr += 2.0 * rk
+                sb += 2.0 * bk
+            rs, bs = r + dt * rk, b + dt * bk  # stage 4
+            a4 = psi + dt * pk + bs
             r4 = c3 * d_end - c2 * bs - c1 * i4 * rs
             b4 = (kf * d_end - c5 * bs) * i4 + q4 * rs
-            x4, y4 = v_end * cos(a4), v_end * sin(a4)
             w = dt / 6.0
-            xc += w * (x1 + 2.0 * x2 + 2.0 * x3 + x4)
-            yc += w * (y1 + 2.0 * y2 + 2.0 * y3 + y4)
+            xc += w * (sx + v_end * cos(a4))
+            yc += w * (sy + v_end * sin(a4))
             d += w * (6.0 * sv)
             v += w * (6.0 * accel)
-            psi += w * (r + 2.0 * p2 + 2.0 * p3 + rs)
-            r += w * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
-            b += w * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            psi += w * (sp + rs)
+            r += w * (sr + r4)
+            b += w * (sb + b4)
         else:
             n = 1 if lo >= self._fast or -hi >= self._fast else self._splits(v)
             h = dt / n

@@ -36,3 +36,12 @@ def fresh_log_handler():
     logger.handlers[:] = saved
 
 
+@pytest.fixture(scope="module")
+def env_spec():
+    """The default env's obs spec (policies and checkpoints made to match it, or not)."""
+    from envs.path_env import PathPlanningEnv
+
+    env = PathPlanningEnv({"env": {"time_limit_s": 0.5}})
+    spec = env.obs_spec
+    env.close()
+    return spec

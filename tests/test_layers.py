@@ -51,7 +51,7 @@ def test_the_foundation_imports_nothing_by_name():
 
 
 def test_no_source_file_over_600_lines():
-    """A module a reader can hold: the packages' files stay under 600 lines (tests are not counted)."""
-    long = {str(p.relative_to(ROOT)): n for pkg in ("pwl", "envs", "agents", "controllers")
+    """A module a reader can hold: the packages' and the tests' files stay under 600 lines."""
+    long = {str(p.relative_to(ROOT)): n for pkg in ("pwl", "envs", "agents", "controllers", "tests")
             for p in (ROOT / pkg).rglob("*.py") if (n := len(p.read_text().splitlines())) > 600}
     assert not long, long

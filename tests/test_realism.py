@@ -9,7 +9,7 @@ import pytest
 
 from envs.config import EnvConfigError
 from envs.path_env import PathPlanningEnv
-from envs.realism import Realism
+from envs.realism import LidarNoiseConfig, Realism
 from envs.world import World
 from pwl.core.interfaces import VehicleParams
 from pwl.core.paths import SKIR
@@ -90,12 +90,12 @@ def test_angle_offset_shifts_the_hit_of_a_wall_at_a_known_angle():
     car = SimpleNamespace(x=0.0, y=0.0, theta=0.0, steer=0.0, v=0.0)
     phi = world.lidar.angles
     for a in (0.0, 0.1, -0.25):
-        r = Realism(angle_offset_rad=a)
+        r = Realism(noise=LidarNoiseConfig(angle_offset_rad=a))
         r.reset(world.lidar, car, np.random.default_rng(0), 100.0)
         np.testing.assert_allclose(r.sense(car), 8.0 / np.cos(phi + a), rtol=1e-9)
     # the mounting point stays on the car's axis: a scanner 0.5 m ahead, turned, sees the wall 7.5 m off
     world = World([wall], VehicleParams(), 61, math.radians(120.0), 100.0, 0.5)
-    r = Realism(angle_offset_rad=0.2)
+    r = Realism(noise=LidarNoiseConfig(angle_offset_rad=0.2))
     r.reset(world.lidar, car, np.random.default_rng(0), 100.0)
     np.testing.assert_allclose(r.sense(car), 7.5 / np.cos(phi + 0.2), rtol=1e-9)
 

@@ -221,18 +221,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--partial", action="store_true", help=PARTIAL_HELP)
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
-    from pwl.app.pipeline.errors import error_types, report
+    from pwl.app.pipeline.errors import guarded
 
-    try:
+    def work() -> int:
         if not args.partial and args.run.is_dir():
             check_complete(args.run)
         out, steps, count = write_run_bag(args.run, args.out, args.episode, args.distro, args.storage)
-    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/pipeline/errors.py)
-        if args.debug:
-            raise
-        return report(e)
-    print(f"{steps} -> {out} ({count} messages)")
-    return 0
+        print(f"{steps} -> {out} ({count} messages)")
+        return 0
+
+    return guarded(work, args.debug, (KeyError, ValueError))  # bad input: one line, exit 2
 
 
 if __name__ == "__main__":

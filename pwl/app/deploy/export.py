@@ -186,16 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-o", "--out", required=True, help="the ONNX file to write (e.g. policy.onnx)")
     parser.add_argument("--debug", action="store_true", help="a traceback instead of one line on bad input")
     args = parser.parse_args(argv)
-    from pwl.app.pipeline.errors import error_types, report
+    from pwl.app.pipeline.errors import guarded
 
-    try:
+    def work() -> int:
         out = export(args.policy, args.out)
-    except (*error_types(), PolicyFileError, ValueError) as e:
-        if args.debug:
-            raise
-        return report(e)
-    print(f"policy -> {out} (opset {OPSET})")
-    return 0
+        print(f"policy -> {out} (opset {OPSET})")
+        return 0
+
+    return guarded(work, args.debug, (PolicyFileError, ValueError))  # bad input: one line, exit 2
 
 
 if __name__ == "__main__":

@@ -130,17 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--distro", default="humble", help="ROS 2 message definitions (default humble)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = parser.parse_args(argv)
-    from pwl.app.pipeline.errors import error_types, report
+    from pwl.app.pipeline.errors import guarded
 
-    try:
+    def work() -> int:
         out, n = replay(args.bag, args.policy, args.raceline, args.out, args.lookahead, args.speed, args.runtime,
                         args.scan_topic, args.odom_topic, args.distro)
-    except (*error_types(), KeyError, ValueError) as e:  # bad input: one line, exit 2 (pwl/app/pipeline/errors.py)
-        if args.debug:
-            raise
-        return report(e)
-    print(f"{args.bag} -> {out}/commands.csv, {out}/commands.mcap ({n} commands)")
-    return 0
+        print(f"{args.bag} -> {out}/commands.csv, {out}/commands.mcap ({n} commands)")
+        return 0
+
+    return guarded(work, args.debug, (KeyError, ValueError))  # bad input: one line, exit 2
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ reports it.
 from __future__ import annotations
 
 import sys
+from typing import Callable
 
 import pydantic
 
@@ -45,3 +46,14 @@ def report(e: BaseException) -> int:
     return EXIT_USER_ERROR
 
 
+
+
+def guarded(work: Callable[[], int], debug: bool, extra: tuple[type[BaseException], ...] = ()) -> int:
+    """`work()`'s exit code; a bad-input error (`error_types()` and `extra`) as one line and exit 2, or
+    raised with `debug` (a command's `--debug`)."""
+    try:
+        return work()
+    except (*error_types(), *extra) as e:
+        if debug:
+            raise
+        return report(e)

@@ -34,23 +34,23 @@ from pwl.core.cli import Parser
 from pwl.core.outputs import check_distinct, check_output_file, write_outputs
 from pwl.core.results import PARTIAL_HELP, check_complete
 
-# Config values that tell runs apart, as `column: (section, key)`.
+# Config values that tell runs apart, as `column: dotted config key`.
 CONFIG_COLUMNS = {
-    "run": ("name",),
-    "cfg_seed": ("seed",),
-    "cfg_track": ("track", "name"),
-    "cfg_layout": ("obstacles", "layout"),
-    "cfg_predict_time": ("env", "predict_time"),
-    "cfg_speed": ("env", "speed"),
-    "cfg_planner_hz": ("env", "planner_hz"),
-    "cfg_controller": ("controller", "name"),
-    "cfg_agent": ("agent", "name"),
+    "run": "name",
+    "cfg_seed": "seed",
+    "cfg_track": "track.name",
+    "cfg_layout": "obstacles.layout",
+    "cfg_predict_time": "env.predict_time",
+    "cfg_speed": "env.speed",
+    "cfg_planner_hz": "env.planner_hz",
+    "cfg_controller": "controller.name",
+    "cfg_agent": "agent.name",
 }
 
 
-def _get(cfg: dict, keys: tuple[str, ...]):
+def _get(cfg: dict, key: str):
     node = cfg
-    for k in keys:
+    for k in key.split("."):
         if not isinstance(node, dict) or k not in node:
             return None
         node = node[k]
@@ -70,8 +70,8 @@ def load(*paths: str | Path) -> pd.DataFrame:
             continue
         df = read_episodes(p)
         cfg = _config(p)
-        for col, keys in CONFIG_COLUMNS.items():
-            df[col] = _get(cfg, keys)
+        for col, key in CONFIG_COLUMNS.items():
+            df[col] = _get(cfg, key)
         df["run"] = df["run"].fillna(p.name) if "run" in df else p.name
         df["path"] = str(p)
         frames.append(df)
