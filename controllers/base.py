@@ -27,17 +27,21 @@ class PolylineController(Controller):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._line: Polyline | None = None
+        self._stale = False  # a path is set whose Polyline is not built yet
 
     def reset(self) -> None:
         super().reset()
-        self._line = None
+        self._line, self._stale = None, False
 
     def set_path(self, path: np.ndarray) -> None:
         super().set_path(path)
-        self._line = Polyline(self.path) if len(self.path) else None
+        self._line, self._stale = None, len(self.path) > 0  # built at the first control (the env's compiled
+        # substeps, envs/fast_substeps.py, read the path itself and never need it)
 
     def control(self, state) -> tuple[float, float]:
         x, y, v, th = float(state[0]), float(state[1]), float(state[2]), float(state[3])
+        if self._stale:
+            self._line, self._stale = Polyline(self.path), False
         line = self._line
         if line is None:
             return 0.0, 0.0

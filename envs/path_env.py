@@ -10,12 +10,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from controllers.pure_pursuit import PurePursuit
+from envs.episode_stats import episode_stats
 from envs.config import PathEnvConfig, draw_count, parse_env_config, vehicle_spec
 from envs.observations import Observation
 from envs.moving_boxes import MovingBoxes
@@ -30,11 +33,7 @@ from envs.world import World
 from pwl.core import registry
 from pwl.core.planning import ReferencePath, modified_path, world_to_car
 
-# What a real car's tyres hold (friction coefficient x gravity): the kinematic model turns at any lateral
-# acceleration v^2 tan(steer) / wheelbase, so an episode past it gets a warning (once per process).
-TYRE_MU = 1.05
-GRAVITY = 9.81
-_warned: set[str] = set()
+_warned: set[str] = set()  # the settings warned about (once per process)
 
 
 class PathPlanningEnv(gym.Env):
@@ -114,6 +113,7 @@ class PathPlanningEnv(gym.Env):
                       else SingleTrackModel(self.vehicle, cfg.dt, single_track=cfg.vehicle.single_track()))
         self.substeps = cfg.substeps
         self.horizon_points = cfg.horizon
+        self._compiled = self._compiled_substeps()
         # sensor / actuation realism (envs/realism.py): None unless a setting is on (the plain path)
         self._realism = Realism.of(cfg)
         self.randomized: dict[str, float] = {}  # this episode's env.randomize draws
@@ -149,6 +149,16 @@ class PathPlanningEnv(gym.Env):
         self._frame: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ set-up helpers
+
+    def _compiled_substeps(self):
+        """The compiled substeps (envs/fast_substeps.py) for Pure Pursuit on the kinematic model, else None;
+        `PWL_JIT=0` in the environment: None (every substep in Python)."""
+        if (os.environ.get("PWL_JIT", "1") == "0" or type(self.model) is not BicycleModel
+                or type(self._own_controller) is not PurePursuit):
+            return None
+        from envs.fast_substeps import PurePursuitSubsteps  # numba: imported only by the envs that use it
+
+        return PurePursuitSubsteps(self._own_controller, self.model, self.substeps)
 
     def _make_controller(self):
         """One speed: the controller tracks env.speed unless its own `speed` is set explicitly."""
@@ -373,21 +383,36 @@ class PathPlanningEnv(gym.Env):
         opponents = self.opponents
         if opponents is not None:
             opponents.plan()
+        # The compiled controller + model substeps (envs/fast_substeps.py, the same numbers) where nothing but
+        # the path and the car moves them: then each row is the car's state after that substep.
+        rows = None
+        if (self._compiled is not None and poses is None and actuate is None and opponents is None
+                and boxes is None and controller is self._own_controller):
+            rows = self._compiled.run(controller.path, model)
+            if rows is not None and visited is not None:
+                visited = None  # the compiled clearance reads the rows (below)
+        k = -1
         for k in range(self.substeps):
-            steer, speed = control(model.state)
-            if k == 0 and poses is not None:  # poses is a list exactly when record_frames
-                self._frame = self._snapshot(o, modified)
-            if actuate is not None:  # the command on its way to the car: delayed, through the gains
-                steer, speed = actuate(steer, speed)
-            if opponents is not None:  # the other cars move first: the ego's query meets them where they are
-                opponents.substep()
-            if boxes is not None:
-                world.move_obstacles(boxes.at((k + 1) / self.substeps))
-            drive(steer, speed)
-            x, y, theta = model.x, model.y, model.theta
+            if rows is None:
+                steer, speed = control(model.state)
+                if k == 0 and poses is not None:  # poses is a list exactly when record_frames
+                    self._frame = self._snapshot(o, modified)
+                if actuate is not None:  # the command on its way to the car: delayed, through the gains
+                    steer, speed = actuate(steer, speed)
+                if opponents is not None:  # the other cars move first: the ego's query meets them where they are
+                    opponents.substep()
+                if boxes is not None:
+                    world.move_obstacles(boxes.at((k + 1) / self.substeps))
+                drive(steer, speed)
+                x, y, theta = model.x, model.y, model.theta
+            else:
+                row = rows[k]
+                x, y, theta = row[0], row[1], row[2]
             touching = move(x, y, theta)  # pose set, then the shape query (and the sweep's, World.drive_car)
             if touching:  # where the car met the wall or box: the new pose, or the contact in its sweep
-                x, y, theta = model.x, model.y, model.theta = world.pose
+                x, y, theta = world.pose
+                if rows is None:
+                    model.x, model.y, model.theta = x, y, theta
             if wall_poses is not None:
                 wall_poses += (x, y, theta)
             if trajectory is not None:
@@ -404,6 +429,15 @@ class PathPlanningEnv(gym.Env):
                 visited.append((x, y, theta))
             elif boxes is not None and have_obstacles:
                 self._stats["min_clearance"] = world.min_clearance_along([(x, y, theta)], self._stats["min_clearance"])
+        if rows is not None:  # the car as the last substep left it (at the contact, if there was one)
+            if have_obstacles and boxes is None:  # the clearance over the surviving substeps, as below
+                self._stats["min_clearance"] = self._compiled.box_clearance(world, survived,
+                                                                            self._stats["min_clearance"])
+            row = rows[k]
+            model.x, model.y, model.theta, model.v, model.steer, model.max_lat_accel = row[:6]
+            if collided:
+                model.x, model.y, model.theta = x, y, theta
+            controller.debug["lookahead_point"] = (row[6], row[7])
         if visited:  # the running minimum over the substeps, visiting only poses near a box (exact)
             self._stats["min_clearance"] = world.min_clearance_along(visited, self._stats["min_clearance"])
         if poses is not None:
@@ -458,58 +492,8 @@ class PathPlanningEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def episode_stats(self, collided: bool, lap_completed: bool) -> dict[str, Any]:
-        """The per-episode figures of episodes.csv (docs/design.md §5)."""
-        st = self._stats
-        return {
-            "lap_completed": bool(lap_completed),
-            "collided": bool(collided),
-            "lap_time_s": float(self._lap_time) if lap_completed else math.nan,
-            "progress": float(min(max(self._progress / (self.cfg.env.laps * self.ref.length), 0.0), 1.0)),
-            "mean_cte_m": st["cte_sum"] / st["cte_n"],
-            "max_cte_m": st["cte_max"],
-            "mean_abs_offset_m": st["abs_offset_sum"] / max(self._steps, 1),
-            "mean_offset_d2_m": st["offset_d2_sum"] / max(self._steps, 1),
-            "min_clearance_m": st["min_clearance"] if math.isfinite(st["min_clearance"]) else math.nan,
-            "steps": self._steps,
-            "sim_time_s": self._time,
-            **{f"controller_{k}": v for k, v in self.controller.stats.items()},
-            "min_wall_clearance_m": self.min_wall_clearance(),
-            "max_lat_accel_mps2": self.max_lat_accel(),
-            # the single-track model's largest |slip angle| at the centre of gravity (no column for the kinematic one)
-            **({"max_slip_angle_deg": math.degrees(self.model.max_slip_angle)}
-               if isinstance(self.model, SingleTrackModel) else {}),
-            # overtakes, opponents_caught, opponent_collisions, ... (no columns without opponents)
-            **(self.opponents.stats(lap_completed) if self.opponents is not None else {}),
-        }
-
-    def min_wall_clearance(self) -> float:
-        """The episode's smallest distance (m) from the car footprint to an occupied cell of the map, over
-        the reset pose and every substep pose (`World.min_wall_clearance`); nan without a map."""
-        if self._wall_poses is None:
-            return math.nan
-        d = self.world.min_wall_clearance(np.fromiter(self._wall_poses, np.float64, len(self._wall_poses)))
-        return d if math.isfinite(d) else math.nan
-
-    def max_lat_accel(self) -> float:
-        """The episode's largest lateral acceleration v^2 tan(steer) / wheelbase (m/s^2, `BicycleModel`), with a
-        warning (once per process) above what tyres hold, TYRE_MU x GRAVITY. The single-track model's is
-        |v x yaw rate| (`SingleTrackModel`); with Pacejka tyres, which saturate, there is no warning."""
-        a = self.model.max_lat_accel
-        limit = TYRE_MU * GRAVITY
-        vc = self.cfg.env.vehicle
-        if vc.model == "single_track" and vc.tyre == "pacejka":
-            return a
-        if a > limit and "lat_accel" not in _warned:
-            _warned.add("lat_accel")
-            logging.getLogger("pwl").warning(
-                f"track {self.track.name}: the car turned at a lateral acceleration of {a:.1f} m/s^2 "
-                + (f"(speed^2 x tan(steer) / wheelbase), above the {limit:.1f} m/s^2 tyres hold (mu {TYRE_MU:g} x g); "
-                   "the kinematic model does not slide, so such laps are not physical: lower env.speed, or drive "
-                   "the raceline's speed profile (env.speed: null)" if vc.model == "kinematic" else
-                   f"(speed x yaw rate), above the {limit:.1f} m/s^2 tyres hold (mu {TYRE_MU:g} x g); the single-track "
-                   "model's linear tyres do not saturate, so such laps are not physical: lower env.speed or "
-                   "env.speed_scale, or use env.vehicle.tyre: pacejka"))
-        return a
+        """The per-episode figures of episodes.csv (envs/episode_stats.py)."""
+        return episode_stats(self, collided, lap_completed)
 
     # ------------------------------------------------------------------ observation
 

@@ -244,9 +244,9 @@ def test_lateral_acceleration_past_what_tyres_hold_is_warned_once(monkeypatch):
     import logging
     import math
 
-    import envs.path_env as path_env
+    import envs.episode_stats as episode_stats
 
-    monkeypatch.setattr(path_env, "_warned", set())
+    monkeypatch.setattr(episode_stats, "_warned", set())
     records = []
     handler = logging.Handler()
     handler.emit = records.append
@@ -261,7 +261,7 @@ def test_lateral_acceleration_past_what_tyres_hold_is_warned_once(monkeypatch):
         fast = PathPlanningEnv({"env": {"speed": 7.0, "time_limit_s": 4.0}})
         for seed in (0, 1):
             stats = run(fast, seed)
-            assert stats["max_lat_accel_mps2"] > path_env.TYRE_MU * path_env.GRAVITY
+            assert stats["max_lat_accel_mps2"] > episode_stats.TYRE_MU * episode_stats.GRAVITY
         assert len(records) == 1  # once per process
         msg = records[0].getMessage()
         assert records[0].levelno == logging.WARNING and "lateral acceleration" in msg and "env.speed" in msg

@@ -85,17 +85,22 @@ def bench_env(seconds: float = 3.0, windows: int = 3) -> dict:
 
 
 def bench_env_nudging(seconds: float = 3.0) -> dict:
-    """Planning steps/s of the nudging workload: 4 boxes, random actions, through `gym.make`."""
+    """Planning steps/s of the nudging workload: 4 boxes, random actions, through `gym.make`. The actions are
+    drawn uniformly over the action space 4,096 at a time (one `action_space.sample()` per step would add
+    gymnasium's ~60 us a call, a sixth of a step, to the env's time)."""
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the id)
 
     env = gym.make("pwl/PathPlanning-v0", config={"obstacles": {"layout": "4obs"}, "env": {"predict_time": 2.0}})
     env.reset(seed=0)
-    env.action_space.seed(0)
+    space, rng = env.action_space, np.random.default_rng(0)
+    actions: list = []
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if not actions:
+            actions = list(rng.uniform(space.low, space.high, (4096, *space.shape)).astype(space.dtype))
+        _, _, term, trunc, _ = env.step(actions.pop())
         n += 1
         if term or trunc:
             env.reset()
