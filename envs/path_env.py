@@ -383,11 +383,11 @@ class PathPlanningEnv(gym.Env):
         opponents = self.opponents
         if opponents is not None:
             opponents.plan()
-        # The compiled controller + model substeps (envs/fast_substeps.py, the same numbers) where nothing but
-        # the path and the car moves them: then each row is the car's state after that substep.
+        # The compiled controller + model substeps (envs/fast_substeps.py, the same numbers) where only the path
+        # and the car move them (the world never does: a contact ends the episode): each row is the car's state
+        # after that substep.
         rows = None
-        if (self._compiled is not None and poses is None and actuate is None and opponents is None
-                and boxes is None and controller is self._own_controller):
+        if self._compiled is not None and poses is None and actuate is None and controller is self._own_controller:
             rows = self._compiled.run(controller.path, model)
             if rows is not None and visited is not None:
                 visited = None  # the compiled clearance reads the rows (below)
@@ -399,10 +399,11 @@ class PathPlanningEnv(gym.Env):
                     self._frame = self._snapshot(o, modified)
                 if actuate is not None:  # the command on its way to the car: delayed, through the gains
                     steer, speed = actuate(steer, speed)
-                if opponents is not None:  # the other cars move first: the ego's query meets them where they are
-                    opponents.substep()
-                if boxes is not None:
-                    world.move_obstacles(boxes.at((k + 1) / self.substeps))
+            if opponents is not None:  # the other cars move first: the ego's query meets them where they are
+                opponents.substep()
+            if boxes is not None:
+                world.move_obstacles(boxes.at((k + 1) / self.substeps))
+            if rows is None:
                 drive(steer, speed)
                 x, y, theta = model.x, model.y, model.theta
             else:

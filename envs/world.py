@@ -9,6 +9,8 @@ its own World (no scan simulator shared between instances).
 from __future__ import annotations
 
 import math
+from collections import deque
+from itertools import repeat
 
 import numpy as np
 import pymunk
@@ -84,7 +86,8 @@ class Lidar:
             size, at = _ffi.sizeof("cpSegmentQueryInfo"), _ffi.offsetof("cpSegmentQueryInfo", "alpha")
             self._alphas = np.ndarray((n,), np.float64, np.frombuffer(_ffi.buffer(self._infos), np.uint8),
                                       offset=at, strides=(size,))
-            self._calls = [(self._ends[i], self._infos + i) for i in range(n)]
+            self._beam_ends = [self._ends[i] for i in range(n)]
+            self._beam_infos = [self._infos + i for i in range(n)]
             self._origin = _ffi.new("cpVect *")
             self._shift = np.zeros(2)
             self._filter = _ffi.new("cpShapeFilter *", {"group": LIDAR_FILTER.group,
@@ -108,9 +111,9 @@ class Lidar:
             shift[0], shift[1] = ox, oy
             ends += shift  # x + ox, y + oy
             o.x, o.y = ox, oy
-            query, space, origin, filt = _cp.cpSpaceSegmentQueryFirst, self.space._space, o[0], self._filter
-            for end, info in self._calls:
-                query(space, origin, end, 0.0, filt, info)
+            # one query per beam, through map (no Python loop body; consumed by a zero-length deque)
+            deque(map(_cp.cpSpaceSegmentQueryFirst, repeat(self.space._space), repeat(o[0]), self._beam_ends,
+                      repeat(0.0), repeat(self._filter), self._beam_infos), maxlen=0)
             return self._alphas * r
         origin = (ox, oy)
         out = []

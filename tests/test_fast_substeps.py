@@ -93,6 +93,10 @@ def episodes(monkeypatch, jit: str, config: dict, n: int = 4, agent=None) -> lis
     {"obstacles": {"layout": "random", "count": [2, 4]}, "env": {"predict_time": 2.0}},  # crashes into boxes
     {"env": {"speed": 3.0, "time_limit_s": 6.0}},  # walls
     {"controller": {"lookahead": {"min": 0.5, "max": 2.0, "gain": 0.4}}, "env": {"speed": None, "time_limit_s": 5.0}},
+    # the other cars and moving boxes move between the compiled rows' queries, as between the Python substeps
+    {"opponents": {"count": 2, "gap_m": [1.5, 4.0], "speed": {"ratio": [0.4, 0.7]}}, "env": {"time_limit_s": 6.0}},
+    {"obstacles": {"layout": "random", "count": 3, "motion": {"kind": "across", "speed": [0.3, 0.6]}},
+     "env": {"time_limit_s": 6.0}},
 ])
 def test_the_env_gives_the_same_episodes_with_and_without_the_compiled_substeps(monkeypatch, config):
     assert episodes(monkeypatch, "1", config) == episodes(monkeypatch, "0", config)

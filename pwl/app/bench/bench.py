@@ -44,6 +44,8 @@ def _env_sps(env: PathPlanningEnv, seconds: float) -> float:
     """Planning steps/s of `env` with zero offsets (resets included, as in training), from a reset at seed 0."""
     env.reset(seed=0)
     action = np.zeros(env.action_space.shape)
+    env.step(action)  # the first step loads the compiled substeps (envs/fast_substeps.py): not timed
+    env.reset(seed=0)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         _, _, term, trunc, _ = env.step(action)
@@ -93,8 +95,10 @@ def bench_env_nudging(seconds: float = 3.0) -> dict:
     import envs  # noqa: F401  (registers the id)
 
     env = gym.make("pwl/PathPlanning-v0", config={"obstacles": {"layout": "4obs"}, "env": {"predict_time": 2.0}})
-    env.reset(seed=0)
     space, rng = env.action_space, np.random.default_rng(0)
+    env.reset(seed=0)
+    env.step(np.zeros(space.shape, space.dtype))  # the first step loads the compiled substeps: not timed
+    env.reset(seed=0)
     actions: list = []
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
