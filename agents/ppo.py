@@ -434,7 +434,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
         buffer = RolloutBuffer(p.num_steps, p.num_envs, envs.single_observation_space.shape[0],
                                envs.single_action_space.shape[0], p.reward_scale, p.bootstrap_on_lap)
         bar = tqdm(total=p.total_steps, initial=min(run.global_step, p.total_steps), desc=f"ppo {exp.name}",
-                   unit="step", disable=not p.progress_bar, dynamic_ncols=True, smoothing=0.05)
+                   unit="step", disable=None if p.progress_bar else True, dynamic_ncols=True, smoothing=0.05)
         try:
             with Interrupts(envs.abort if isinstance(envs, BatchedVectorEnv) else None) as interrupts:
                 while run.global_step < p.total_steps:

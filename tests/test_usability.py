@@ -79,12 +79,16 @@ def test_a_single_run_writes_run_log(tmp_path):
 
 
 def test_progress_bars_stay_out_of_pipes(tmp_path):
-    """eval.progress_bar true, but stderr is a pipe: no carriage-return states in it."""
+    """The ppo and eval progress bars on, but stderr is a pipe: no carriage-return states in it."""
     path = experiment(tmp_path, {"folder": str(SKIR)})
     data = yaml.safe_load(path.read_text())
     data["eval"].update(progress_bar=True, episodes=2)
+    data.update(stages=["ppo", "eval"], agent={"name": "ppo"},
+                train={"ppo": {"total_steps": 128, "num_envs": 2, "num_steps": 32, "update_epochs": 1, "hidden": 16,
+                               "layers": 1, "obs_norm_steps": 0, "progress_bar": True}})
     path.write_text(yaml.safe_dump(data))
     proc = subprocess.run([sys.executable, "-m", "pwl.run", str(path)], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "\r" not in proc.stderr and "it/s" not in proc.stderr and "ep/s" not in proc.stderr
+    assert "step/s" not in proc.stderr
