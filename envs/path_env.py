@@ -151,14 +151,16 @@ class PathPlanningEnv(gym.Env):
     # ------------------------------------------------------------------ set-up helpers
 
     def _compiled_substeps(self):
-        """The compiled substeps (envs/fast_substeps.py) for Pure Pursuit on the kinematic model, else None;
+        """The compiled substeps (envs/fast_substeps.py) for Pure Pursuit on either model, else None;
         `PWL_JIT=0` in the environment: None (every substep in Python)."""
-        if (os.environ.get("PWL_JIT", "1") == "0" or type(self.model) is not BicycleModel
+        if (os.environ.get("PWL_JIT", "1") == "0" or type(self.model) not in (BicycleModel, SingleTrackModel)
                 or type(self._own_controller) is not PurePursuit):
             return None
-        from envs.fast_substeps import PurePursuitSubsteps  # numba: imported only by the envs that use it
+        from envs import fast_substeps  # numba: imported only by the envs that use it
 
-        return PurePursuitSubsteps(self._own_controller, self.model, self.substeps)
+        kind = (fast_substeps.PurePursuitSubsteps if type(self.model) is BicycleModel
+                else fast_substeps.SingleTrackSubsteps)
+        return kind(self._own_controller, self.model, self.substeps)
 
     def _make_controller(self):
         """One speed: the controller tracks env.speed unless its own `speed` is set explicitly."""
@@ -304,6 +306,7 @@ class PathPlanningEnv(gym.Env):
                 tyres = dataclasses.replace(cfg.vehicle.single_track(), **{k.split(".")[1]: self.randomized[k]
                                                                            for k in SINGLE_TRACK_ONLY if k in self.randomized})
                 self.model = SingleTrackModel(self.vehicle, cfg.dt, single_track=tyres)
+                self._compiled = self._compiled_substeps()
 
         x, y, _, theta = self.ref.sample(np.array([start_s]))[0]
         self.model.reset(x, y, theta, v=cfg.start_speed)
@@ -435,7 +438,7 @@ class PathPlanningEnv(gym.Env):
                 self._stats["min_clearance"] = self._compiled.box_clearance(world, survived,
                                                                             self._stats["min_clearance"])
             row = rows[k]
-            model.x, model.y, model.theta, model.v, model.steer, model.max_lat_accel = row[:6]
+            self._compiled.set_model(model, row)
             if collided:
                 model.x, model.y, model.theta = x, y, theta
             controller.debug["lookahead_point"] = (row[6], row[7])

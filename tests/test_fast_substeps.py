@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from controllers.pure_pursuit import PurePursuit
-from envs.fast_substeps import COLUMNS, PurePursuitSubsteps, box_clearance_along
+from envs.fast_substeps import COLUMNS, ST_COLUMNS, PurePursuitSubsteps, SingleTrackSubsteps, box_clearance_along
 from envs.path_env import PathPlanningEnv
+from envs.single_track import Pacejka, SingleTrackModel, SingleTrackParams
 from envs.vehicle import BicycleModel
 from pwl.core.interfaces import VehicleParams
 
@@ -40,6 +41,36 @@ def test_rows_are_the_python_controller_and_model_bit_for_bit(lookahead, speed):
             want = (model.x, model.y, model.theta, model.v, model.steer, model.max_lat_accel,
                     *ctrl.debug["lookahead_point"])
             assert tuple(rows[k]) == want, (trial, k, dict(zip(COLUMNS, rows[k])), want)
+
+
+@pytest.mark.parametrize("tyre", ["linear", "pacejka"])
+def test_single_track_rows_are_the_python_model_bit_for_bit(tyre):
+    """From rest (CommonRoad's kinematic blend below 0.1 m/s) to beyond v_switch, on both tyre models, with the
+    rear-axle pose moved between calls (the env's contact) or not (the cached centre of gravity)."""
+    rng = np.random.default_rng(11)
+    vehicle = VehicleParams()
+    for trial in range(200):
+        sp = SingleTrackParams(tyre=tyre, mu=float(rng.uniform(0.5, 1.2)),
+                               front=Pacejka(4.8, 2.16, 0.65, float(rng.uniform(0.0, 0.4))))
+        dt = float(rng.choice([0.01, 0.02]))
+        ctrl = PurePursuit(vehicle, dt, lookahead={"min": 0.4, "max": 2.5, "gain": 0.3})
+        model = SingleTrackModel(vehicle, dt, single_track=sp)
+        model.reset(*rng.normal(0.0, 0.5, 2), rng.normal(0.0, 0.6), v=float(rng.choice([0.0, 0.05, 2.0, 6.0, 8.5])),
+                    steer=rng.uniform(-0.4, 0.4))
+        if trial % 2:
+            model.step(0.1, 3.0)  # the CG cached from a step
+        path = random_path(rng, int(rng.integers(2, 14)))
+        path[:, 2] *= float(rng.choice([0.2, 1.0, 2.0]))
+        ctrl.set_path(path)
+        n = int(rng.integers(1, 25))
+        rows = SingleTrackSubsteps(ctrl, model, n).run(ctrl.path, model)
+        assert rows is not None
+        for k in range(n):
+            model.step(*ctrl.control(model.state))
+            want = (model.x, model.y, model.theta, model.v, model.steer, model.max_lat_accel,
+                    *ctrl.debug["lookahead_point"], model.yaw_rate, model.slip_angle, model.max_slip_angle,
+                    *model._pose[3:])
+            assert tuple(rows[k]) == want, (trial, k, dict(zip(ST_COLUMNS, rows[k])), want)
 
 
 def test_a_path_with_a_repeated_point_is_left_to_python():
@@ -97,6 +128,11 @@ def episodes(monkeypatch, jit: str, config: dict, n: int = 4, agent=None) -> lis
     {"opponents": {"count": 2, "gap_m": [1.5, 4.0], "speed": {"ratio": [0.4, 0.7]}}, "env": {"time_limit_s": 6.0}},
     {"obstacles": {"layout": "random", "count": 3, "motion": {"kind": "across", "speed": [0.3, 0.6]}},
      "env": {"time_limit_s": 6.0}},
+    # the single-track model: at the raceline's speed, Pacejka tyres, and mass and friction drawn per episode
+    {"env": {"vehicle": {"model": "single_track"}, "speed": None, "speed_scale": 0.8, "time_limit_s": 5.0}},
+    {"env": {"vehicle": {"model": "single_track", "tyre": "pacejka"}, "speed": 4.0, "time_limit_s": 5.0}},
+    {"obstacles": {"layout": "random", "count": [2, 4]},
+     "env": {"vehicle": {"model": "single_track"}, "randomize": {"vehicle.mu": [0.6, 1.0], "vehicle.m": [3.0, 4.5]}}},
 ])
 def test_the_env_gives_the_same_episodes_with_and_without_the_compiled_substeps(monkeypatch, config):
     assert episodes(monkeypatch, "1", config) == episodes(monkeypatch, "0", config)
@@ -113,7 +149,6 @@ def test_clean_laps_past_boxes_are_the_same_too(monkeypatch):
 def test_other_cases_take_the_python_substeps(monkeypatch):
     monkeypatch.setenv("PWL_JIT", "1")
     assert PathPlanningEnv({"controller": {"name": "stanley"}})._compiled is None
-    assert PathPlanningEnv({"env": {"vehicle": {"model": "single_track"}}})._compiled is None
     env = PathPlanningEnv({"env": {"control_delay_s": 0.02}})  # a delay: compiled rows, but never used
     env.reset(seed=0)
     env.step(np.zeros(10))
