@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pymunk
 
+from envs.compiled import compiled_substeps
 from envs.config import OpponentError, OpponentsConfig, draw_count
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
@@ -98,6 +99,8 @@ class Opponent:
 
         self.index = index
         self.vehicle, self.controller, self.model, self.line = vehicle, controller, model, line
+        self.compiled = None  # its compiled controller and model steps (Opponents._track_data), and this step's
+        self.rows: list | None = None
         self.front, self.rear = vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang
         self.half_width = vehicle.width / 2
         self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
@@ -172,6 +175,7 @@ class Opponents:
         while n % self.every:
             self.every -= 1
         self._k = 0
+        self._k0 = 0  # _k at the last plan
         self._stats: dict = {}
 
     # ---------------------------------------------------------------- per track
@@ -205,6 +209,8 @@ class Opponents:
 
             model = BicycleModel(self.vehicle, env.cfg.env.dt * self.every)
             car = Opponent(i, space, self.vehicle, ctrl, model, line, _opponent_filter())
+            # its controller and model steps of a planning step, compiled (or None: in `substep`, in Python)
+            car.compiled = compiled_substeps(ctrl, model, env.cfg.env.substeps // self.every)
             car.set_pose(1e6 + 10.0 * i, 1e6, 0.0)  # parked far away until drawn
             cars.append(car)
         data = {"line": line, "room": room, "cars": cars, "checker": checker}
@@ -349,6 +355,9 @@ class Opponents:
                 path[:, 2] = v
                 car.controller.set_path(modified_path(path, car.offsets_at(S)))
                 car.path_s0, car.path_reach, car.path_v, car.path_block = car.s_line, reach, v, car.block
+            # the steps this planning step will take (nothing but its path and its state moves them)
+            car.rows = car.compiled.run(car.controller.path, m) if car.compiled is not None else None
+        self._k0 = self._k
 
     def _block(self, car: Opponent, dt_plan: float) -> None:
         """Towards the ego's lateral side while it is within block_range_m behind; held while the ego is beside
@@ -392,8 +401,13 @@ class Opponents:
             m = car.model
             if j == 0:
                 car.from_pose = (m.x, m.y, m.theta)
-                steer, speed = car.controller.control((m.x, m.y, m.v, m.theta))
-                m.step(steer, speed)
+                if car.rows is not None:
+                    row = car.rows[(self._k - 1 - self._k0) // every]
+                    car.compiled.set_model(m, row)
+                    car.controller.debug["lookahead_point"] = (row[6], row[7])
+                else:
+                    steer, speed = car.controller.control((m.x, m.y, m.v, m.theta))
+                    m.step(steer, speed)
             if every == 1 or j == every - 1:
                 car.set_pose(m.x, m.y, m.theta)
             elif (car.x - ex) ** 2 + (car.y - ey) ** 2 < gate2:  # in between only where the ego could meet it

@@ -10,14 +10,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from controllers.pure_pursuit import PurePursuit
+from envs.compiled import compiled_substeps
 from envs.episode_stats import episode_stats
 from envs.config import PathEnvConfig, draw_count, parse_env_config, vehicle_spec
 from envs.observations import Observation
@@ -113,7 +112,7 @@ class PathPlanningEnv(gym.Env):
                       else SingleTrackModel(self.vehicle, cfg.dt, single_track=cfg.vehicle.single_track()))
         self.substeps = cfg.substeps
         self.horizon_points = cfg.horizon
-        self._compiled = self._compiled_substeps()
+        self._compiled = compiled_substeps(self._own_controller, self.model, self.substeps)
         # sensor / actuation realism (envs/realism.py): None unless a setting is on (the plain path)
         self._realism = Realism.of(cfg)
         self.randomized: dict[str, float] = {}  # this episode's env.randomize draws
@@ -149,18 +148,6 @@ class PathPlanningEnv(gym.Env):
         self._frame: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ set-up helpers
-
-    def _compiled_substeps(self):
-        """The compiled substeps (envs/fast_substeps.py) for Pure Pursuit on either model, else None;
-        `PWL_JIT=0` in the environment: None (every substep in Python)."""
-        if (os.environ.get("PWL_JIT", "1") == "0" or type(self.model) not in (BicycleModel, SingleTrackModel)
-                or type(self._own_controller) is not PurePursuit):
-            return None
-        from envs import fast_substeps  # numba: imported only by the envs that use it
-
-        kind = (fast_substeps.PurePursuitSubsteps if type(self.model) is BicycleModel
-                else fast_substeps.SingleTrackSubsteps)
-        return kind(self._own_controller, self.model, self.substeps)
 
     def _make_controller(self):
         """One speed: the controller tracks env.speed unless its own `speed` is set explicitly."""
@@ -306,7 +293,7 @@ class PathPlanningEnv(gym.Env):
                 tyres = dataclasses.replace(cfg.vehicle.single_track(), **{k.split(".")[1]: self.randomized[k]
                                                                            for k in SINGLE_TRACK_ONLY if k in self.randomized})
                 self.model = SingleTrackModel(self.vehicle, cfg.dt, single_track=tyres)
-                self._compiled = self._compiled_substeps()
+                self._compiled = compiled_substeps(self._own_controller, self.model, self.substeps)
 
         x, y, _, theta = self.ref.sample(np.array([start_s]))[0]
         self.model.reset(x, y, theta, v=cfg.start_speed)
