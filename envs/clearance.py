@@ -1,9 +1,11 @@
-"""The car footprint's exact distance to a map's walls over many poses (`WallDistance`): the episode
-statistic `min_wall_clearance_m`, built once per track by `envs/world.py`'s World."""
+"""The car footprint's exact distances: to a map's walls over many poses (`WallDistance`, the episode statistic
+`min_wall_clearance_m`, built once per track by `envs/world.py`'s World), and to the boxes (`clearance_at`,
+`box_clearance_along`, compiled with numba: the statistic `min_clearance_m`, `World.obstacle_clearance`)."""
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from pwl.core.interfaces import VehicleParams
@@ -178,3 +180,71 @@ class WallDistance:
         if best <= 0.0:  # an upper bound at 0: the footprint reaches a wall
             return 0.0
         return self.exact_min(mx, my, c, s, best) * self.res
+
+
+@numba.njit(cache=True, nogil=True)
+def clearance_at(x, y, th, near, below, boxes, half_len, half_w, mid, hx, hy, car_radius, box_radius):
+    """The smallest distance from the car footprint at (x, y, th) (half length and width about the body centre
+    `mid` ahead of the rear axle) to the axis-aligned boxes (half sizes hx, hy) centred at `boxes` (m, 2),
+    inf if none is near: a box whose bounding circle is farther than min(`near`, `below`) from the car's is
+    skipped. Exact for boxes that do not overlap the car (0 if they touch): the distance of two convex polygons
+    is attained at a vertex of one of them, and a point's distance to a box is closed-form in the box's frame.
+    The smallest squared distance is kept and its root taken once (sqrt is monotone and correctly rounded)."""
+    c, s = math.cos(th), math.sin(th)
+    a, b = half_len, half_w
+    mx, my = x + c * mid, y + s * mid  # body centre
+    reach = (below if below < near else near) + car_radius + box_radius
+    reach2 = reach * reach
+    best = math.inf
+    have_corners = False
+    cx = np.empty(4)
+    cy = np.empty(4)
+    for j in range(boxes.shape[0]):
+        ox, oy = boxes[j, 0], boxes[j, 1]
+        dx, dy = ox - mx, oy - my
+        if dx * dx + dy * dy > reach2:
+            continue
+        if not have_corners:  # the car's corners (a, b), (-a, b), (-a, -b), (a, -b)
+            have_corners = True
+            for q in range(4):
+                u = a if q == 0 or q == 3 else -a
+                v = b if q < 2 else -b
+                cx[q], cy[q] = mx + c * u - s * v, my + s * u + c * v
+        for q in range(4):  # car corners to the axis-aligned box
+            ex, ey = abs(cx[q] - ox) - hx, abs(cy[q] - oy) - hy
+            ex = ex if ex > 0.0 else 0.0
+            ey = ey if ey > 0.0 else 0.0
+            d2 = ex * ex + ey * ey
+            if d2 < best:
+                best = d2
+        for q in range(4):  # box corners to the car, in its frame
+            u = hx if q == 0 or q == 3 else -hx
+            v = hy if q < 2 else -hy
+            px, py = dx + u, dy + v
+            ex, ey = abs(c * px + s * py) - a, abs(-s * px + c * py) - b
+            ex = ex if ex > 0.0 else 0.0
+            ey = ey if ey > 0.0 else 0.0
+            d2 = ex * ex + ey * ey
+            if d2 < best:
+                best = d2
+    return math.sqrt(best)
+
+
+@numba.njit(cache=True, nogil=True)
+def box_clearance_along(poses, count, boxes, lowest, near, pad, half_len, half_w, mid, hx, hy, car_radius,
+                        box_radius):
+    """`lowest` lowered by `clearance_at(near, below=running minimum)` at each of the first `count` rows (x, y,
+    theta, ...) of `poses`, in order. A pose whose rear axle is farther than min(near, running minimum) + `pad`
+    from every box centre is not visited (there `clearance_at` would skip every box and give inf)."""
+    for k in range(count):
+        x, y, th = poses[k, 0], poses[k, 1], poses[k, 2]
+        gate = (near if near < lowest else lowest) + pad
+        gate2 = gate * gate
+        for j in range(boxes.shape[0]):
+            dx, dy = boxes[j, 0] - x, boxes[j, 1] - y
+            if dx * dx + dy * dy <= gate2:
+                d = clearance_at(x, y, th, near, lowest, boxes, half_len, half_w, mid, hx, hy, car_radius,
+                                 box_radius)
+                lowest = d if d < lowest else lowest
+                break
+    return lowest

@@ -37,7 +37,7 @@ loop, then CommonRoad's constraints inside the rates), `reset`, and the rear-axl
 writes (a collision puts the car back with `model.x, model.y, model.theta = ...`); the centre of gravity is
 derived from it at every step, so both stay consistent. RK4 at dt with the inputs held; where the tyre terms make
 the ODE stiff for RK4 at dt (low speed: their rates grow as 1/v), the step is split into equal RK4 substeps (one
-at the env's speeds, see `_splits`). Plain Python floats, like BicycleModel (numpy per call costs more).
+at the env's speeds, see `splits`). The step is compiled (envs/single_track_kernel.py, numba).
 """
 from __future__ import annotations
 
@@ -46,9 +46,10 @@ from dataclasses import dataclass
 
 from pwl.core.interfaces import VehicleParams
 
+from envs import single_track_kernel as kernel
+from envs.single_track_kernel import KINEMATIC_BELOW
+
 GRAVITY = 9.81  # CommonRoad's g
-KINEMATIC_BELOW = 0.1  # |v| (m/s) under which CommonRoad's ST switches to its kinematic model
-RK4_LIMIT = 2.0  # largest |lambda| dt per RK4 step (RK4 is stable to 2.78 on the negative real axis)
 
 
 @dataclass(frozen=True)
@@ -153,22 +154,7 @@ class SingleTrackModel:
         self.p, self.sp = params, single_track
         self.dt = float(dt)
         self.speed_gain = float(speed_gain)
-        p, sp = params, single_track
-        L = p.lf + p.lr
-        self._pacejka = sp.tyre == "pacejka"
-        # front / rear lateral force per unit mass and per unit slip angle: k0 + k1 * a (a: the acceleration)
-        cf = sp.front.B * sp.front.C * sp.front.D if self._pacejka else sp.C_Sf  # slope at alpha = 0
-        cr = sp.rear.B * sp.rear.C * sp.rear.D if self._pacejka else sp.C_Sr
-        self._kf0, self._kf1 = sp.mu * cf * GRAVITY * p.lr / L, -sp.mu * cf * sp.h / L
-        self._kr0, self._kr1 = sp.mu * cr * GRAVITY * p.lf / L, sp.mu * cr * sp.h / L
-        self._mf0, self._mf1 = sp.mu * GRAVITY * p.lr / L, -sp.mu * sp.h / L  # mu x load per unit mass (pacejka)
-        self._mr0, self._mr1 = sp.mu * GRAVITY * p.lf / L, sp.mu * sp.h / L
-        self._m_I = sp.m / sp.I_z
-        self._fast = self._stiff_free_speed()
-        self._linear = not self._pacejka
-        # below it no acceleration constraint acts (v_switch, v_max): the fast path of `step`
-        self._v_top = min(sp.v_switch, p.v_max * (1.0 - 1e-12))
-        self._coef = self._coefficients(0.0)
+        self._prm = kernel.params(params, single_track, self.speed_gain, self.dt, GRAVITY)  # for kernel.step
         self.reset(0.0, 0.0, 0.0)
 
     def reset(self, x: float, y: float, theta: float, v: float = 0.0, steer: float = 0.0) -> None:
@@ -193,190 +179,18 @@ class SingleTrackModel:
         lr = self.p.lr
         return (self.x + lr * math.cos(self.theta), self.y + lr * math.sin(self.theta))
 
-    def _stiff_free_speed(self) -> float:
-        """A speed above which one RK4 step of dt is stable for any acceleration (see `_splits`)."""
-        v = 0.5
-        while self._splits(v) > 1 and v < 1e4:
-            v *= 1.25
-        return v
-
-    def _splits(self, v: float) -> int:
-        """RK4 substeps for a step at speed `v`: the largest |eigenvalue| of the (r, beta) Jacobian of the
-        dynamic rates (tyre slopes at zero slip, either sign of full load transfer) times the substep
-        <= RK4_LIMIT."""
-        p, dt = self.p, self.dt
-        v = abs(v) - p.max_accel * dt  # the slowest speed within the step
-        if v < KINEMATIC_BELOW:
-            v = KINEMATIC_BELOW
-        worst = 0.0
-        for a in (p.max_accel, -p.max_accel):
-            _, _, c1, c2, _, c4, c5 = self._coefficients(a)
-            a11, a12, a21, a22 = -c1 / v, -c2, c4 / (v * v) - 1.0, -c5 / v
-            half_tr, det = 0.5 * (a11 + a22), a11 * a22 - a12 * a21
-            worst = max(worst, abs(half_tr) + math.sqrt(abs(half_tr * half_tr - det)))
-        return max(1, math.ceil(worst * dt / RK4_LIMIT))
-
     def step(self, steer_des: float, speed_des: float) -> None:
-        """Advance one substep `dt` towards the desired steering angle and speed."""
-        p, dt = self.p, self.dt
-        slim = p.max_steer
-        steer_des = -slim if -slim > steer_des else steer_des
-        steer_des = slim if slim < steer_des else steer_des
-        rate = p.max_steer_rate
-        d = self.steer
-        sv = (steer_des - d) / dt
-        sv = -rate if -rate > sv else sv
-        sv = rate if rate < sv else sv
-        v_min, v_max = p.v_min, p.v_max
-        speed_des = v_min if v_min > speed_des else speed_des
-        speed_des = v_max if v_max < speed_des else speed_des
-        v = self.v
-        lim = p.max_accel
-        accel = self.speed_gain * (speed_des - v)
-        accel = -lim if -lim > accel else accel
-        accel = lim if lim < accel else accel
-        if abs(accel * dt) > abs(speed_des - v):  # as BicycleModel: do not overshoot within one substep
-            accel = (speed_des - v) / dt
-
+        """Advance one substep `dt` towards the desired steering angle and speed (envs/single_track_kernel.py)."""
         pose = self._pose
         x, y, th = self.x, self.y, self.theta
         if pose is not None and pose[0] == x and pose[1] == y and pose[2] == th:
             xc, yc = pose[3], pose[4]
         else:  # reset, or the env moved the car (a contact): the CG from the rear-axle pose
-            lr = p.lr
+            lr = self.p.lr
             xc, yc = x + lr * math.cos(th), y + lr * math.sin(th)
-        psi, r, b = th, self.yaw_rate, self.slip_angle
-        cos, sin = math.cos, math.sin
-        v_end, d_end = v + accel * dt, d + sv * dt
-        if v < v_end:
-            lo, hi = v, v_end
-        else:
-            lo, hi = v_end, v
-        if self._linear and lo >= self._fast and hi <= self._v_top \
-                and (sv == 0.0 or (-slim < d < slim and -slim < d_end < slim)):
-            # The common case written out: linear tyres, one RK4 step, no constraint active (the accel and
-            # steering velocity are the same at every stage, so are the loads), as `_rates` would give:
-            # r' = c3 d - c2 beta - c1 r / v,  beta' = (kf d - c5 beta) / v + (c4 / v^2 - 1) r.
-            coef = self._coef
-            if coef[0] != accel:  # the coefficients at this acceleration (mostly the last step's)
-                coef = self._coef = self._coefficients(accel)
-            _, kf, c1, c2, c3, c4, c5 = coef
-            hh = 0.5 * dt
-            vb, dm = v + hh * accel, d + hh * sv
-            i1, i2, i4 = 1.0 / v, 1.0 / vb, 1.0 / v_end
-            q1, q2, q4 = c4 * i1 * i1 - 1.0, c4 * i2 * i2 - 1.0, c4 * i4 * i4 - 1.0
-            r1 = c3 * d - c2 * b - c1 * i1 * r
-            b1 = (kf * d - c5 * b) * i1 + q1 * r
-            x1, y1 = v * cos(psi + b), v * sin(psi + b)
-            # stages 2 and 3 (the midpoint, from the previous stage's slopes), summed with RK4's weights
-            # in RK4's order: sx = x1 + 2 x2 + 2 x3, and so on
-            rk, bk, pk = r1, b1, r  # the previous stage's yaw acceleration, slip rate and yaw rate
-            sx, sy, sp, sr, sb = x1, y1, r, r1, b1
-            for _ in range(2):
-                rs, bs = r + hh * rk, b + hh * bk
-                a = psi + hh * pk + bs
-                rk = c3 * dm - c2 * bs - c1 * i2 * rs
-                bk = (kf * dm - c5 * bs) * i2 + q2 * rs
-                pk = rs
-                sx += 2.0 * (vb * cos(a))
-                sy += 2.0 * (vb * sin(a))
-                sp += 2.0 * pk
-                sr += 2.0 * rk
-                sb += 2.0 * bk
-            rs, bs = r + dt * rk, b + dt * bk  # stage 4
-            a4 = psi + dt * pk + bs
-            r4 = c3 * d_end - c2 * bs - c1 * i4 * rs
-            b4 = (kf * d_end - c5 * bs) * i4 + q4 * rs
-            w = dt / 6.0
-            xc += w * (sx + v_end * cos(a4))
-            yc += w * (sy + v_end * sin(a4))
-            d += w * (6.0 * sv)
-            v += w * (6.0 * accel)
-            psi += w * (sp + rs)
-            r += w * (sr + r4)
-            b += w * (sb + b4)
-        else:
-            n = 1 if lo >= self._fast or -hi >= self._fast else self._splits(v)
-            h = dt / n
-            rates = self._rates
-            for _ in range(n):
-                # RK4 on [x, y, delta, v, psi, r, beta]; _rates gives (delta', v', psi', r', beta', course - psi)
-                d1, v1, p1, r1, b1, c1 = rates(d, v, r, b, sv, accel)
-                x1, y1 = v * cos(psi + c1), v * sin(psi + c1)
-                hh = 0.5 * h
-                va, psia = v + hh * v1, psi + hh * p1
-                d2, v2, p2, r2, b2, c2 = rates(d + hh * d1, va, r + hh * r1, b + hh * b1, sv, accel)
-                x2, y2 = va * cos(psia + c2), va * sin(psia + c2)
-                vb, psib = v + hh * v2, psi + hh * p2
-                d3, v3, p3, r3, b3, c3 = rates(d + hh * d2, vb, r + hh * r2, b + hh * b2, sv, accel)
-                x3, y3 = vb * cos(psib + c3), vb * sin(psib + c3)
-                vc, psic = v + h * v3, psi + h * p3
-                d4, v4, p4, r4, b4, c4 = rates(d + h * d3, vc, r + h * r3, b + h * b3, sv, accel)
-                x4, y4 = vc * cos(psic + c4), vc * sin(psic + c4)
-                w = h / 6.0
-                xc += w * (x1 + 2.0 * x2 + 2.0 * x3 + x4)
-                yc += w * (y1 + 2.0 * y2 + 2.0 * y3 + y4)
-                d += w * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
-                v += w * (v1 + 2.0 * v2 + 2.0 * v3 + v4)
-                psi += w * (p1 + 2.0 * p2 + 2.0 * p3 + p4)
-                r += w * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
-                b += w * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        th = math.pi - (math.pi - psi) % (2.0 * math.pi)
-        lr = p.lr
-        x, y = xc - lr * cos(th), yc - lr * sin(th)
+        (x, y, th, self.v, self.steer, self.yaw_rate, self.slip_angle, xc, yc, self.max_lat_accel,
+         self.max_slip_angle) = kernel.step(self._prm, x, y, th, self.v, self.steer, self.yaw_rate, self.slip_angle,
+                                            xc, yc, self.max_lat_accel, self.max_slip_angle, float(steer_des),
+                                            float(speed_des))
         self.x, self.y, self.theta = x, y, th
         self._pose = (x, y, th, xc, yc)
-        self.steer, self.v, self.yaw_rate, self.slip_angle = d, v, r, b
-        lat = v * r
-        lat = -lat if lat < 0.0 else lat
-        if lat > self.max_lat_accel:
-            self.max_lat_accel = lat
-        ab = -b if b < 0.0 else b
-        if ab > self.max_slip_angle:
-            self.max_slip_angle = ab
-
-    def _coefficients(self, a: float) -> tuple:
-        """(a, kf, c1, ..., c5) of the fast path of `step` at acceleration `a`: the front and rear lateral
-        force per unit mass and slip angle kf, kr (with the load transfer of `a`) and their combinations."""
-        lf, lr, mi = self.p.lf, self.p.lr, self._m_I
-        kf, kr = self._kf0 + self._kf1 * a, self._kr0 + self._kr1 * a
-        return (a, kf, mi * (lf * lf * kf + lr * lr * kr), mi * (lf * kf - lr * kr), mi * lf * kf,
-                lr * kr - lf * kf, kf + kr)
-
-    def _rates(self, d: float, v: float, r: float, b: float, sv: float, a: float) -> tuple:
-        """(delta', v', psi', r', beta', course angle - psi) at a state, inputs held: `derivatives` in the
-        fast form (constraints inline, the loads as precomputed affine functions of the acceleration)."""
-        p = self.p
-        lim = p.max_steer
-        if (d <= -lim and sv <= 0.0) or (d >= lim and sv >= 0.0):
-            sv = 0.0
-        # sv is already within +-max_steer_rate (step clips it)
-        amax = p.max_accel
-        pos = amax * self.sp.v_switch / v if v > self.sp.v_switch else amax
-        if (v <= p.v_min and a <= 0.0) or (v >= p.v_max and a >= 0.0):
-            a = 0.0
-        elif a <= -amax:
-            a = -amax
-        elif a >= pos:
-            a = pos
-        lf, lr = p.lf, p.lr
-        if (v if v > 0.0 else -v) < KINEMATIC_BELOW:
-            L = lf + lr
-            t = math.tan(d)
-            cd = math.cos(d)
-            beta_ks = math.atan(t * lr / L)
-            d_beta = (lr * sv) / (L * cd ** 2 * (1 + (t ** 2 * lr / L) ** 2))
-            cb, sb = math.cos(b), math.sin(b)
-            dd_psi = 1 / L * (a * cb * t - v * sb * d_beta * t + v * cb * sv / cd ** 2)
-            return sv, a, v * math.cos(beta_ks) * t / L, dd_psi, d_beta, beta_ks
-        inv = 1.0 / v
-        alpha_f = d - b - lf * r * inv
-        alpha_r = lr * r * inv - b
-        if self._pacejka:
-            sp = self.sp
-            f_f = (self._mf0 + self._mf1 * a) * magic_formula(alpha_f, sp.front)
-            f_r = (self._mr0 + self._mr1 * a) * magic_formula(alpha_r, sp.rear)
-        else:
-            f_f = (self._kf0 + self._kf1 * a) * alpha_f
-            f_r = (self._kr0 + self._kr1 * a) * alpha_r
-        return sv, a, r, self._m_I * (lf * f_f - lr * f_r), (f_f + f_r) * inv - r, b

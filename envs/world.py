@@ -15,7 +15,7 @@ from itertools import repeat
 import numpy as np
 import pymunk
 
-from envs.clearance import WallDistance
+from envs.clearance import WallDistance, box_clearance_along, clearance_at
 from pwl.core.interfaces import VehicleParams
 
 try:  # the C library behind pymunk's queries (see Lidar.scan); the public API is the fallback
@@ -174,6 +174,7 @@ class World:
         self._box_bodies: list[pymunk.Body] = []  # moving boxes' kinematic bodies (set_obstacles(moving=True))
         self.obstacles = np.zeros((0, 2))
         self._obstacle_xy: list[tuple[float, float]] = []
+        self._obstacle_arr = np.empty((0, 2))  # the same centres as an array (the compiled clearances)
 
         # The body frame is the rear axle: the box spans [-rear_overhang, length - rear_overhang].
         p = vehicle
@@ -289,6 +290,7 @@ class World:
                 removed.clear()
         self.obstacles = centres
         self._obstacle_xy = [tuple(map(float, c)) for c in self.obstacles]
+        self._obstacle_arr = np.array(self._obstacle_xy, dtype=float).reshape(-1, 2)
         self._set_box_size(size)
         hx, hy = self._box_half
         self.obstacle_shapes = []
@@ -312,6 +314,7 @@ class World:
         positions the clearances are computed from."""
         self.obstacles = centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         self._obstacle_xy = xy = [(float(x), float(y)) for x, y in centres]
+        self._obstacle_arr = np.array(xy, dtype=float).reshape(-1, 2)
         for body, p in zip(self._box_bodies, xy):
             if _cp is not None:
                 _cp.cpBodySetPosition(body._body, p)
@@ -489,14 +492,14 @@ class World:
     def obstacle_clearance(self, near: float = 1.5, below: float = math.inf) -> float:
         """Smallest distance from the car footprint to any obstacle box (inf if none is near).
 
-        Exact for two boxes that do not overlap (0 if they touch or overlap): the distance of two
-        convex polygons is attained at a vertex of one of them, and the distance of a point to a
-        box is closed-form in the box's frame. Plain floats: a box whose bounding circle stays
-        farther than min(`near`, `below`) from the car's is skipped, so a caller that keeps a
-        running minimum passes it as `below` and pays only for boxes that could lower it.
+        Exact for two boxes that do not overlap (0 if they touch or overlap; `envs.clearance.clearance_at`).
+        A box whose bounding circle stays farther than min(`near`, `below`) from the car's is skipped, so a
+        caller that keeps a running minimum passes it as `below` and pays only for boxes that could lower it.
         """
         x, y, th = self._pose
-        return self._clearance_at(x, y, th, near, below)
+        (hx, hy) = self._box_half
+        return clearance_at(x, y, th, near, below, self._obstacle_arr, self._half_len, self._half_w, self._mid,
+                            hx, hy, self._car_radius, self._box_radius)
 
     def min_clearance_along(self, poses, lowest: float, near: float = 1.5) -> float:
         """`lowest` lowered by `obstacle_clearance(near, below=running minimum)` at each (x, y, theta)
@@ -505,51 +508,12 @@ class World:
         A pose whose rear axle is farther than min(near, running minimum) + `_gate_pad` from every box
         centre is not visited: its body centre is then farther than that minimum + both bounding radii
         from every box (the centre is |a - rear| from the axle), where obstacle_clearance skips every
-        box and returns inf. Collisions never depend on this (pymunk shape queries, `car_touches`)."""
-        boxes = self._obstacle_xy
-        if not boxes:
+        box and returns inf (`envs.clearance.box_clearance_along`). Collisions never depend on this
+        (pymunk shape queries, `car_touches`)."""
+        if not self._obstacle_xy:
             return lowest
-        pad, visit = self._gate_pad, self._clearance_at
-        for x, y, th in poses:
-            gate = (near if near < lowest else lowest) + pad  # min(near, running minimum) + pad
-            gate2 = gate * gate
-            for ox, oy in boxes:
-                dx, dy = ox - x, oy - y
-                if dx * dx + dy * dy <= gate2:
-                    lowest = min(lowest, visit(x, y, th, near, lowest))
-                    break
-        return lowest
-
-    def _clearance_at(self, x: float, y: float, th: float, near: float, below: float) -> float:
-        """obstacle_clearance with the car at (x, y, th). The smallest squared distance is kept and
-        its root taken once (sqrt is monotone and correctly rounded: the same float as the least root)."""
-        c, s = math.cos(th), math.sin(th)
-        a, b, mid = self._half_len, self._half_w, self._mid
-        mx, my = x + c * mid, y + s * mid  # body centre
-        hx, hy = self._box_half
-        reach = min(near, below) + self._car_radius + self._box_radius
-        reach2 = reach * reach
-        corners = None
-        best = math.inf
-        for ox, oy in self._obstacle_xy:
-            dx, dy = ox - mx, oy - my
-            if dx * dx + dy * dy > reach2:
-                continue
-            if corners is None:
-                corners = [(mx + c * u - s * v, my + s * u + c * v) for u, v in ((a, b), (-a, b), (-a, -b), (a, -b))]
-            for px, py in corners:  # car corners to the axis-aligned box
-                ex, ey = abs(px - ox) - hx, abs(py - oy) - hy
-                ex = ex if ex > 0.0 else 0.0
-                ey = ey if ey > 0.0 else 0.0
-                d2 = ex * ex + ey * ey
-                if d2 < best:
-                    best = d2
-            for u, v in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)):  # box corners to the car, in its frame
-                px, py = dx + u, dy + v
-                ex, ey = abs(c * px + s * py) - a, abs(-s * px + c * py) - b
-                ex = ex if ex > 0.0 else 0.0
-                ey = ey if ey > 0.0 else 0.0
-                d2 = ex * ex + ey * ey
-                if d2 < best:
-                    best = d2
-        return math.sqrt(best)
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        (hx, hy) = self._box_half
+        return box_clearance_along(poses, len(poses), self._obstacle_arr, lowest, near, self._gate_pad,
+                                   self._half_len, self._half_w, self._mid, hx, hy, self._car_radius,
+                                   self._box_radius)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from controllers.pure_pursuit import PurePursuit
-from envs.fast_substeps import COLUMNS, ST_COLUMNS, PurePursuitSubsteps, SingleTrackSubsteps, box_clearance_along
+from envs.fast_substeps import COLUMNS, ST_COLUMNS, PurePursuitSubsteps, SingleTrackSubsteps
 from envs.path_env import PathPlanningEnv
 from envs.single_track import Pacejka, SingleTrackModel, SingleTrackParams
 from envs.vehicle import BicycleModel
@@ -80,24 +80,6 @@ def test_a_path_with_a_repeated_point_is_left_to_python():
     assert PurePursuitSubsteps(ctrl, model, 3).run(path[:1], model) is None
     path[1, 0] = math.nan
     assert PurePursuitSubsteps(ctrl, model, 3).run(path, model) is None
-
-
-def test_box_clearance_is_the_worlds_bit_for_bit():
-    env = PathPlanningEnv({"obstacles": {"layout": "random", "count": [3, 6]}})
-    rng = np.random.default_rng(3)
-    world = env.world
-    for trial in range(40):
-        env.reset(seed=trial)
-        boxes = np.array(world._obstacle_xy)
-        # poses around the boxes, at every distance from inside them to beyond the gate
-        centre = boxes[rng.integers(len(boxes), size=12)]
-        poses = np.column_stack([centre + rng.normal(0.0, 0.8, (12, 2)), rng.uniform(-math.pi, math.pi, 12),
-                                 np.zeros((12, len(COLUMNS) - 3))])
-        start = float(rng.choice([math.inf, 0.5, 0.05]))
-        want = world.min_clearance_along([tuple(p[:3]) for p in poses], start)
-        got = box_clearance_along(poses, len(poses), boxes, start, 1.5, world._gate_pad, world._half_len,
-                                  world._half_w, world._mid, *world._box_half, world._car_radius, world._box_radius)
-        assert got == want, (trial, got, want)
 
 
 def episodes(monkeypatch, jit: str, config: dict, n: int = 4, agent=None) -> list:

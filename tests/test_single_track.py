@@ -11,6 +11,7 @@ import pytest
 from agents.networks import Actor
 from agents.policy import CheckpointError, check_obs_spec, save_policy
 from envs.config import EnvConfigError, VehicleConfig, parse_env_config
+from envs import single_track_kernel as kernel
 from envs.path_env import PathPlanningEnv
 from envs.single_track import (GRAVITY, KINEMATIC_BELOW, SingleTrackModel, SingleTrackParams, derivatives,
                                magic_formula)
@@ -121,7 +122,7 @@ def test_a_step_is_rk4_of_the_derivatives_at_the_centre_of_gravity(tyre):
         sv, a = _actuators(model, steer, speed)
         ref = _rk4(ref, [sv, a], 0.01, sp)
         model.step(steer, speed)
-        assert model._splits(model.v) == 1
+        assert kernel.splits(model._prm, model.v) == 1
         assert math.hypot(model.x + VP.lr * math.cos(ref[4]) - ref[0], model.y + VP.lr * math.sin(ref[4]) - ref[1]) \
             < 1e-9 * (1 + abs(ref[0]) + abs(ref[1]))
         assert math.remainder(model.theta - ref[4], 2 * math.pi) == pytest.approx(0.0, abs=1e-10)
@@ -135,7 +136,7 @@ def test_low_speed_is_split_into_stable_rk4_steps():
     steps follow a fine RK4 reference (dt / 200) and nothing blows up from rest to walking speed."""
     sp = SingleTrackParams()
     model = SingleTrackModel(VP, 0.01)
-    assert model._splits(0.15) > 1 and model._splits(3.0) == 1
+    assert kernel.splits(model._prm, 0.15) > 1 and kernel.splits(model._prm, 3.0) == 1
     model.reset(0.0, 0.0, 0.0)
     cx, cy = model.cg
     ref = [cx, cy, 0.0, 0.0, 0.0, 0.0, 0.0]

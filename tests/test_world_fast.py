@@ -56,6 +56,12 @@ def _running_min(world: World, poses, lowest: float) -> float:
     return lowest
 
 
+def _clearance(world: World, x: float, y: float, th: float) -> float:
+    """obstacle_clearance at (x, y, th) with no gate at all."""
+    world.set_car_pose(x, y, th)
+    return world.obstacle_clearance(math.inf, math.inf)
+
+
 def test_gated_clearance_equals_the_running_minimum_bit_for_bit_and_never_misses_a_contact():
     rng = np.random.default_rng(0)
     world = World([])
@@ -70,7 +76,7 @@ def test_gated_clearance_equals_the_running_minimum_bit_for_bit_and_never_misses
         lowest = [math.inf, 0.4, 2.0][trial % 3]
         got = world.min_clearance_along(poses, lowest)
         assert got == _running_min(world, poses, lowest)  # exact, not approximately
-        exact = min(world._clearance_at(x, y, th, math.inf, math.inf) for x, y, th in poses)  # no gate
+        exact = min(_clearance(world, x, y, th) for x, y, th in poses)  # no gate
         if exact <= 1.5:
             assert got == min(lowest, exact)
             visited += 1
@@ -91,11 +97,11 @@ def test_env_min_clearance_is_the_minimum_over_its_substep_poses():
     env.action_space.seed(3)
     world = World([], env.vehicle)
     world.set_obstacles(env.world.obstacles, env.world.obstacle_size)
-    exact = world._clearance_at(env.model.x, env.model.y, env.model.theta, math.inf, math.inf)
+    exact = _clearance(world, env.model.x, env.model.y, env.model.theta)
     for _ in range(400):
         _, _, term, trunc, _ = env.step(env.action_space.sample() * 0.3)
         for x, y, th, _ in env.frame_data()["substeps"]:
-            exact = min(exact, world._clearance_at(x, y, th, math.inf, math.inf))
+            exact = min(exact, _clearance(world, x, y, th))
         if term or trunc:
             break
     stat = env.episode_stats(False, False)["min_clearance_m"]
