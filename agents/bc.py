@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import time
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional
 
@@ -22,6 +23,7 @@ import pydantic
 import torch
 from tqdm import tqdm
 
+from agents.candidates import HeadParams
 from agents.networks import Actor, adam
 from agents.policy import CheckpointError, check_obs_spec
 from pwl.core.interfaces import Controller, StrictModel
@@ -335,7 +337,15 @@ class BCParams(StrictModel):
     init_out_std: float = pydantic.Field(1.0, gt=0, description="output-layer init scale (1: random offsets)")
     weight: WeightParams = WeightParams()  # per-sample loss weights (kind none: the plain mean)
     network: NetworkParams = NetworkParams()  # the actor (mlp, or conv1d over the beams first)
+    head: HeadParams = HeadParams()  # offsets (regression) or candidates (a classifier of the lattice's choice)
     progress_bar: bool = True
+
+    @pydantic.model_validator(mode="after")
+    def _head_fits(self) -> "BCParams":
+        if self.head.kind == "candidates" and (self.target != "expert" or self.network.kind != "mlp"):
+            raise ValueError(f"head candidates classifies a planner's offsets with the MLP actor: needs target expert "
+                             f"and network kind mlp (has target {self.target}, network {self.network.kind})")
+        return self
 
 
 def closed_loop_eval(env, actor: Actor, episodes: int, seed: int) -> dict[str, float]:
@@ -349,7 +359,7 @@ def closed_loop_eval(env, actor: Actor, episodes: int, seed: int) -> dict[str, f
             obs, _ = env.reset(seed=seed + ep)
             total, done = 0.0, False
             while not done:
-                action = actor(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+                action = actor.action(obs)
                 obs, r, term, trunc, info = env.step(action)
                 total += r
                 done = term or trunc
@@ -361,10 +371,15 @@ def closed_loop_eval(env, actor: Actor, episodes: int, seed: int) -> dict[str, f
             "eval_mean_cte_m": float(np.mean(ctes))}
 
 
-def weighted_loss(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor, loss: str) -> torch.Tensor:
-    """sum_n w_n x mean_i L(pred_ni, target_ni) / sum_n w_n, L = |.| (l1) or (.)^2 (l2)."""
-    d = pred - target
-    per = (d.abs() if loss == "l1" else d * d).mean(dim=1)
+def weighted_loss(pred: torch.Tensor, target: torch.Tensor, w: torch.Tensor, loss: str,
+                  smoothing: float = 0.0) -> torch.Tensor:
+    """sum_n w_n x mean_i L(pred_ni, target_ni) / sum_n w_n, L = |.| (l1) or (.)^2 (l2); loss ce: sum_n w_n x
+    the cross-entropy of the logits pred_n for the class target_n (label smoothing `smoothing`) / sum_n w_n."""
+    if loss == "ce":
+        per = torch.nn.functional.cross_entropy(pred, target, reduction="none", label_smoothing=smoothing)
+    else:
+        d = pred - target
+        per = (d.abs() if loss == "l1" else d * d).mean(dim=1)
     return (w * per).sum() / w.sum()
 
 
@@ -377,13 +392,15 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
     data; eq. 5b: with the L1 metric, L = sum_t ||pi*(s_t) - pi(s_t)||_1 (`loss: l1`, the default;
     `l2` is the mean squared error). The labels are the expert's offsets (0 when it tracks the
     waypoints, `expert_path` when they move the horizon path onto the path it drove). `weights` (n,):
-    per-sample loss weights (`weighted_loss`; None: the plain mean, `sample_weights`)."""
+    per-sample loss weights (`weighted_loss`; None: the plain mean, `sample_weights`). `head.kind:
+    candidates`: `labels` are class indices (n,) (agents.candidates), the loss their cross-entropy."""
     n = len(obs)
     perm = torch.randperm(n, generator=generator)
     n_val = int(round(params.val_fraction * n)) if n > 10 else 0
     val_idx, train_idx = perm[:n_val], perm[n_val:]
     X = torch.as_tensor(obs, dtype=torch.float32)
-    Y = torch.as_tensor(labels, dtype=torch.float32)
+    classify = params.head.kind == "candidates"
+    Y = torch.as_tensor(labels, dtype=torch.long if classify else torch.float32)
     W = None if weights is None else torch.as_tensor(np.asarray(weights), dtype=torch.float32)
     if W is not None and W.shape != (n,):
         raise ValueError(f"weights: expected {n} per-sample weights, got shape {tuple(W.shape)}")
@@ -391,6 +408,9 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
     actor.norm.set(mean.numpy(), std.numpy())
     opt = adam([p for name, p in actor.named_parameters() if name != "log_std"], params.lr)
     loss_fn = torch.nn.functional.l1_loss if params.loss == "l1" else torch.nn.functional.mse_loss
+    kind = "ce" if classify else params.loss
+    if classify:
+        loss_fn = partial(torch.nn.functional.cross_entropy, label_smoothing=params.head.label_smoothing)
     rows: list[dict[str, float]] = []
     seen, next_eval, t0 = 0, params.eval_every, time.perf_counter()
     running, count = 0.0, 0
@@ -424,7 +444,7 @@ def train_bc(actor: Actor, obs: np.ndarray, labels: np.ndarray, params: BCParams
         if W is None:
             loss = loss_fn(actor(X[idx]), Y[idx])
         else:
-            loss = weighted_loss(actor(X[idx]), Y[idx], W[idx], params.loss)
+            loss = weighted_loss(actor(X[idx]), Y[idx], W[idx], kind, params.head.label_smoothing)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -23,6 +23,7 @@ import torch
 
 from agents.bc import (BCParams, OccludedShare, Streams, WeightParams, check_stream_envs, check_streams,
                        sample_weights, split_steps, train_bc)
+from agents.candidates import HeadError, HeadParams
 from agents.networks import Actor
 from pwl.core.interfaces import Agent, StrictModel
 
@@ -41,6 +42,7 @@ class DaggerParams(StrictModel):
     batch_size: int = pydantic.Field(256, ge=1)
     eval_episodes: int = pydantic.Field(0, ge=0, description="closed-loop episodes after each round")
     weight: WeightParams = WeightParams()  # per-sample loss weights on the union (agents/bc.py; none: plain mean)
+    head: HeadParams = HeadParams()  # the head of the policy it continues (agents/candidates.py), its loss options
     streams: Streams = 1  # per round
     occluded_share: OccludedShare = 0.0
     progress_bar: bool = True
@@ -68,7 +70,7 @@ def rollout(env, actor: Actor, expert: Agent, steps: int, rng: np.random.Generat
                 k += 1
                 obs_l.append(np.asarray(obs, dtype=np.float32))
                 lab_l.append(np.asarray(label, dtype=np.float32))
-                action = label if rng.random() < beta else actor(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+                action = label if rng.random() < beta else actor.action(obs)
                 obs, _, term, trunc, info = env.step(action)
                 done = term or trunc
             if done:
@@ -131,19 +133,27 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
     if params.weight.kind == "replan" and episode_step is None:
         sample_weights(labels, params.weight, None, shift, "train.dagger.weight")  # the one-line refusal
     steps = episode_step
+    table = getattr(actor, "table", None)  # a candidates head: train on the indices of the expert's choices
+    if (table is not None) != (params.head.kind == "candidates"):
+        raise HeadError(f"train.dagger.head {params.head.kind}: the policy it continues has the "
+                        f"{'candidates' if table is not None else 'offsets'} head (train.bc.head)")
+    what = "train.dagger.head candidates"
+    classes = None if table is None else table.labels(obs, labels, what)
     summary = []
     for r in range(params.rounds):
         new_obs, new_lab, stats = round_rollout(env, actor, expert, params, rng, stream_envs)
         X, Y = np.concatenate([X, new_obs]), np.concatenate([Y, new_lab])
+        if classes is not None:
+            classes = np.concatenate([classes, table.labels(new_obs, new_lab, what)])
         if steps is not None:
             steps = np.concatenate([steps, stats["episode_step"]])
         weights = sample_weights(Y, params.weight, steps, shift, "train.dagger.weight")
         bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
                       batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,
-                      progress_bar=params.progress_bar)
+                      head=params.head, progress_bar=params.progress_bar)
         extra = {"round": r + 1, "rollout_lap_rate": stats["lap_rate"], "rollout_collision_rate": stats["collision_rate"],
                  "rollout_episodes": stats["episodes"], "dataset": len(X)}
-        rows = train_bc(actor, X, Y, bc, generator, env if params.eval_episodes else None,
+        rows = train_bc(actor, X, Y if classes is None else classes, bc, generator, env if params.eval_episodes else None,
                         eval_seed=eval_seed, log=_RoundLog(log, extra), weights=weights)
         summary.append({**extra, **rows[-1]})
     return summary, X, Y

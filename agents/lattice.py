@@ -73,6 +73,22 @@ def quintic_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return h0, h1
 
 
+def _segments(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segment lengths, unit directions and the stations (arc length) of the points of a polyline (H, 2)."""
+    seg = np.diff(path, axis=0)
+    seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+    return seg_len, seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)])
+
+
+def start_state(path: np.ndarray) -> tuple[float, float]:
+    """The car's own lateral offset e and heading slope de/ds relative to a car-frame path at its start."""
+    t0 = path[1] - path[0]
+    t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
+    e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
+    slope = float(np.clip(math.tan(-math.atan2(t0[1], t0[0])), -1.0, 1.0))  # d e / d s
+    return e, slope
+
+
 def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:
     """op (np.minimum / np.maximum) over windows of n consecutive columns (out[:, j] covers j .. j+n-1)."""
     out, width = x, 1
@@ -250,10 +266,7 @@ class LatticeAgent(Agent):
     @staticmethod
     def frenet(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, l) of points on the polyline `path` (H, 2) (ends extended), and the stations of its points."""
-        seg = np.diff(path, axis=0)
-        seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
-        u = seg / seg_len[:, None]
-        S = np.concatenate([[0.0], np.cumsum(seg_len)])
+        seg_len, u, S = _segments(path)
         rel = points[:, None, :] - path[None, :-1, :]  # (P, K, 2)
         t = rel[..., 0] * u[None, :, 0] + rel[..., 1] * u[None, :, 1]
         lo = np.zeros(len(seg_len))
@@ -268,10 +281,18 @@ class LatticeAgent(Agent):
 
     # ---------------------------------------------------------------- planning
 
-    def candidate_offsets(self, S: np.ndarray, e: float, slope: float) -> np.ndarray:
-        """Offsets (C, len(S)) of every candidate at stations S, starting at lateral e with de/ds = slope."""
+    def candidate_offsets(self, S: np.ndarray, e: float, slope: float, rows=None) -> np.ndarray:
+        """Offsets (C, len(S)) of every candidate at stations S, starting at lateral e with de/ds = slope
+        (`rows`: only those candidates, e.g. one index)."""
         P0, P1, P2 = self._basis(S)
+        if rows is not None:
+            P0, P1, P2 = P0[rows], P1[rows], P2[rows]
         return np.clip(P0 + e * P1 + slope * P2, -self.max_offset, self.max_offset)
+
+    def path_candidates(self, path: np.ndarray, rows=None) -> np.ndarray:
+        """The candidates' offsets for a car-frame horizon path (H, 2), as `plan` computes them."""
+        S = self._stations if self._stations is not None else _segments(path)[2]
+        return self.candidate_offsets(S, *start_state(path), rows=rows)
 
     def _basis(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Candidates are linear in the start state: offsets = P0 + e P1 + slope P2 (cached per stations)."""
@@ -377,11 +398,7 @@ class LatticeAgent(Agent):
         if self._stations is not None:  # the nominal stations (speed x predict_time): one cached basis
             s_pts = s_pts * (self._stations[-1] / max(S[-1], 1e-9))
             S = self._stations
-        # The car's own lateral offset and heading relative to the path at its start.
-        t0 = path[1] - path[0]
-        t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
-        e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
-        slope = float(np.clip(math.tan(-math.atan2(t0[1], t0[0])), -1.0, 1.0))  # d e / d s
+        e, slope = start_state(path)
         moving: list = []
         if self.tracker is not None:  # moving clusters out of the static points, planned against per speed
             s_pts, l_pts, small, moving = self._track(s_pts, l_pts, small, path, S, e, slope)

@@ -124,6 +124,11 @@ class Actor(nn.Module):
     def arch(self) -> dict:
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden, "layers": self.layers}
 
+    @torch.no_grad()
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic action for one observation (the mean offsets; a classifier head: its choice's)."""
+        return self(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+
 
 class ConvActor(Actor):
     """An Actor whose lidar part goes through a 1-D convolution over the beams first (`train.bc.network:

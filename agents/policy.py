@@ -114,7 +114,12 @@ def network_from_blob(blob: dict, key: str, source: str, kind: str = "policy che
     act or train on NaN without a word)."""
     try:
         arch = blob["arch"]
-        if key == "actor" and "conv" in arch:  # a 1-D convolution over the beams first (ConvActor)
+        if key == "actor" and "head" in arch:  # a classifier of the lattice's candidates (agents.candidates)
+            from agents.candidates import CandidateActor
+
+            net = CandidateActor(arch["obs_dim"], blob["obs_spec"], arch["head"]["lattice"], arch["hidden"],
+                                 arch["layers"])
+        elif key == "actor" and "conv" in arch:  # a 1-D convolution over the beams first (ConvActor)
             net = ConvActor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"], conv=arch["conv"])
         else:
             net = (Actor(arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"]) if key == "actor"
@@ -161,12 +166,17 @@ class PolicyAgent(Agent):
         # one observation per step: numpy is cheaper than torch (a conv1d actor: torch, it has no numpy copy)
         self.forward = _TorchForward(self.actor) if isinstance(self.actor, ConvActor) else NumpyMLP(self.actor)
         self.generator = torch.Generator().manual_seed(seed)
+        self.table = getattr(self.actor, "table", None)  # a candidates head: the lattice's candidates
 
     name = "policy"
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         mean = self.forward(obs)
+        if self.table is not None:  # the logits of the candidates: the argmax's (or a sampled one's) offsets
+            k = int(np.argmax(mean)) if deterministic else int(torch.multinomial(
+                torch.softmax(torch.from_numpy(mean).double(), 0), 1, generator=self.generator))
+            return self.table.offsets(obs, k).astype(np.float64)
         if not deterministic:
             std = self.actor.log_std.exp()
             mean = (torch.from_numpy(mean) + std * torch.randn(mean.shape, generator=self.generator)).numpy()

@@ -74,6 +74,8 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
         actor, blob = load_policy(init, obs_spec, allow_model_mismatch)  # CheckpointError if the obs spec differs
         if "conv" in blob["arch"]:
             raise CheckpointError(f"{init}: a conv1d actor (train.bc.network); PPO fine-tunes the MLP actor only")
+        if "head" in blob["arch"]:
+            raise CheckpointError(f"{init}: a candidates head (train.bc.head); PPO fine-tunes the offsets head only")
         actor.train()
     else:
         actor = Actor(obs_dim, act_dim, params.hidden, params.layers)

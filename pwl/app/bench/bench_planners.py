@@ -1,7 +1,10 @@
 """Per-planning-step cost of the planners (part of `python -m pwl.bench`): the lattice planner
 (agents/lattice.py) and the learned policy (the 4 x 256 tanh actor) on one observation each, the
 way the agents run them (the policy through agents.networks.NumpyMLP, as PolicyAgent.act; the
-torch forward pass of the same actor is reported as `policy_act_torch_us`).
+torch forward pass of the same actor is reported as `policy_act_torch_us`), and the policy with the
+candidates head (agents/candidates.py: its logits, the argmax, that candidate's offsets from the
+observation) through the agent that evaluates it (`policy_candidates_act_us`, BCAgent on a saved
+policy.pt).
 
 Observations are recorded from one lattice-driven lap of skir with 3 random boxes and the
 nudging observation `[lidar, horizon_path]` (predict_time 2 s), so both planners see the same
@@ -9,11 +12,16 @@ inputs as in nudge_random.yaml. Single-threaded (torch 1 thread), like an env wo
 """
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from agents.lattice import LatticeAgent
+from agents.candidates import CandidateActor
 from agents.networks import Actor, NumpyMLP
+from agents.policy import BCAgent, save_policy
 from envs.path_env import PathPlanningEnv
 from pwl.app.bench.timing import per_call_us
 
@@ -51,7 +59,12 @@ def bench_planners(rounds: int = 5) -> dict:
 
         torch_us = per_call_us(act, observations, rounds)
         policy_us = per_call_us(NumpyMLP(actor), observations, rounds)
+        with tempfile.TemporaryDirectory() as tmp:
+            save_policy(Path(tmp) / "policy.pt", CandidateActor(spec["obs_dim"], spec).eval(), spec, "bc")
+            classifier = BCAgent(spec, spec["horizon"], checkpoint=Path(tmp) / "policy.pt")
+        candidates_us = per_call_us(classifier.act, observations, rounds)
     finally:
         torch.set_num_threads(threads)
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
-            "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us}
+            "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us,
+            "policy_candidates_act_us": candidates_us, "lattice_vs_candidates_cost": lattice_us / candidates_us}

@@ -73,6 +73,8 @@ def build_model(actor, blob: dict) -> "Any":
                               "offsets-only policies")
     if "conv" in (blob.get("arch") or {}):
         raise PolicyFileError("a conv1d actor (train.bc.network): the export writes the tanh MLP actor only")
+    if "head" in (blob.get("arch") or {}):
+        raise PolicyFileError("a candidates head (train.bc.head): the export writes the offsets head only")
     mlp = NumpyMLP(actor)
     max_offset = float(spec["max_offset"])
     obs_dim, act_dim = int(actor.obs_dim), int(actor.act_dim)

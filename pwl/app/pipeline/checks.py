@@ -63,6 +63,7 @@ def check_env(exp: Experiment, ctx) -> None:
         if not {"lidar", "lidar_history"} & set(exp.env.observation):
             raise ConfigError(f"train.bc.network kind conv1d needs lidar or lidar_history in env.observation "
                               f"(has {list(exp.env.observation)})")
+    _check_heads(exp)
     env = ctx.make_env(exp)
     try:
         obs, _ = env.reset(seed=exp.eval_seed0)
@@ -80,6 +81,26 @@ def check_env(exp: Experiment, ctx) -> None:
             env.close()
 
 
+def _check_heads(exp: Experiment) -> None:
+    """train.bc.head candidates (agents/candidates.py): no ppo after it; dagger continues with the same head."""
+    if "bc" not in exp.stages:
+        return
+    head, later = exp.stage_params("bc")["head"]["kind"], exp.stages[exp.stages.index("bc"):]
+    if head == "candidates" and "ppo" in later:
+        raise ConfigError("train.bc.head kind candidates: stage ppo fine-tunes the offsets head only "
+                          "(stop before ppo, e.g. stages: [collect, bc, dagger, eval])")
+    if head == "candidates" and exp.env.action != "offsets":
+        raise ConfigError(f"train.bc.head kind candidates needs env.action offsets (has {exp.env.action}): the "
+                          "lattice's speed entry is not one of its candidates")
+    collect = exp.stage_params("collect")
+    if head == "candidates" and "collect" in exp.stages and collect["expert"] != "lattice":
+        raise ConfigError(f"train.bc.head kind candidates classifies the lattice's candidates: needs "
+                          f"train.collect.expert lattice (has {collect['expert']})")
+    if "dagger" in later and exp.stage_params("dagger")["head"]["kind"] != head:
+        raise ConfigError(f"train.dagger.head kind {exp.stage_params('dagger')['head']['kind']}: the bc policy it "
+                          f"continues has head {head} (set train.dagger.head.kind: {head})")
+
+
 def check_checkpoints(exp: Experiment, env) -> None:
     """Load every policy/dataset the stages will read and compare its spec with `env`'s."""
     produced: set[str] = set()
@@ -94,6 +115,9 @@ def check_checkpoints(exp: Experiment, env) -> None:
             if "conv" in blob.get("arch", {}):
                 raise ConfigError(f"agent.init: {exp.agent.init} is a conv1d actor (train.bc.network); stage ppo "
                                   "fine-tunes the MLP actor only")
+            if "head" in blob.get("arch", {}):
+                raise ConfigError(f"agent.init: {exp.agent.init} has a candidates head (train.bc.head); stage ppo "
+                                  "fine-tunes the offsets head only")
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
         if stage == "bc":  # its own data set if given (it is the one used), else the latest of this run
@@ -102,6 +126,8 @@ def check_checkpoints(exp: Experiment, env) -> None:
                                   bc.get("target") == "expert", source)
             if bc.get("dataset") is not None and bc["weight"]["kind"] == "replan":
                 _check_episode_steps(Path(bc["dataset"]))
+            if bc.get("dataset") is not None and bc["head"]["kind"] == "candidates":
+                _check_candidate_labels(Path(bc["dataset"]), spec, exp.stage_params("collect")["expert_params"])
         if stage == "dagger":
             _check_demonstrations(exp, env, "stage dagger", None, None, True, source)
         if stage == "ppo" and exp.stage_params("ppo").get("bc_coef", 0) > 0:
@@ -127,6 +153,14 @@ def _check_demonstrations(exp: Experiment, env, who: str, key: str | None, given
     elif expert and source == "collect" and exp.stage_params("collect").get("expert") is None:
         raise CheckpointError(f"{who} needs expert offsets, but stage collect records none: set train.collect.expert "
                               "(e.g. lattice)")
+
+
+def _check_candidate_labels(path: Path, spec: dict, lattice: dict) -> None:
+    """train.bc.head candidates on a given data set: every expert label is one of the lattice's candidates."""
+    from agents.candidates import CandidateTable
+
+    with np.load(path, allow_pickle=False) as z:
+        CandidateTable(spec, lattice).labels(z["obs"], z["expert"], f"train.bc.head candidates: {path}")
 
 
 def _check_episode_steps(path: Path) -> None:

@@ -28,6 +28,7 @@ import torch
 
 from agents.bc import (BCParams, CollectParams, collect, dataset_meta, load_dataset, plan_shift,
                        sample_weights, save_dataset, train_bc)
+from agents.candidates import CandidateActor
 from agents.networks import Actor, ConvActor, conv_spec
 from agents.policy import CheckpointError, save_policy
 from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
@@ -159,7 +160,12 @@ def bc_stage(exp, ctx) -> None:
     torch.manual_seed(exp.seed)
     generator = torch.Generator().manual_seed(exp.seed)
     net = params.network
-    if net.kind == "conv1d":  # a 1-D convolution over the beams first (agents.networks.ConvActor)
+    if params.head.kind == "candidates":  # a classifier of the teacher's candidates (agents/candidates.py)
+        actor = CandidateActor(obs.shape[1], env.obs_spec, exp.stage_params("collect")["expert_params"],
+                               out_std=params.init_out_std)
+        labels = actor.table.labels(obs, labels)
+        log.info(f"bc: head candidates: {actor.table.size} classes, {len(np.unique(labels))} of them in the labels")
+    elif net.kind == "conv1d":  # a 1-D convolution over the beams first (agents.networks.ConvActor)
         actor = ConvActor(obs.shape[1], labels.shape[1], out_std=params.init_out_std,
                           conv=conv_spec(env.obs_spec, net.channels, net.kernel, net.stride))
     else:
