@@ -85,8 +85,8 @@ def start_state(path: np.ndarray) -> tuple[float, float]:
     t0 = path[1] - path[0]
     t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
     e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
-    slope = float(np.clip(math.tan(-math.atan2(t0[1], t0[0])), -1.0, 1.0))  # d e / d s
-    return e, slope
+    slope = min(max(math.tan(-math.atan2(t0[1], t0[0])), -1.0), 1.0)  # d e / d s, clipped to [-1, 1]
+    return e, float(slope)
 
 
 def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:
