@@ -102,7 +102,3 @@ class CandidateActor(Actor):
         logits = self(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
         return self.table.offsets(obs, int(np.argmax(logits)))
 
-
-def head_of(blob: dict) -> str:
-    """The head a policy checkpoint records (`offsets` for every checkpoint written before the option)."""
-    return str(((blob.get("arch") or {}).get("head") or {}).get("kind", "offsets"))

@@ -153,7 +153,8 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
                       head=params.head, progress_bar=params.progress_bar)
         extra = {"round": r + 1, "rollout_lap_rate": stats["lap_rate"], "rollout_collision_rate": stats["collision_rate"],
                  "rollout_episodes": stats["episodes"], "dataset": len(X)}
-        rows = train_bc(actor, X, Y if classes is None else classes, bc, generator, env if params.eval_episodes else None,
-                        eval_seed=eval_seed, log=_RoundLog(log, extra), weights=weights)
+        rows = train_bc(actor, X, Y if classes is None else classes, bc, generator,
+                        env if params.eval_episodes else None, eval_seed=eval_seed, log=_RoundLog(log, extra),
+                        weights=weights)
         summary.append({**extra, **rows[-1]})
     return summary, X, Y

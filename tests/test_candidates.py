@@ -46,7 +46,8 @@ def test_labels_are_the_lattices_own_choices(lattice_steps):
     for o, a, k in zip(obs, actions, labels):
         np.testing.assert_array_equal(table.offsets(o, k), a)  # bit for bit
         cands = table.offsets(o)
-        assert np.linalg.norm(cands - cands[k], axis=1)[np.arange(len(cands)) != k].min() > 10 * LABEL_TOL  # unambiguous
+        others = np.arange(len(cands)) != k
+        assert np.linalg.norm(cands - cands[k], axis=1)[others].min() > 10 * LABEL_TOL  # unambiguous
 
 
 def quintic(a: float, da: float, b: float, length: float, s: np.ndarray) -> np.ndarray:
@@ -117,7 +118,8 @@ def test_policy_round_trip_gives_the_same_offsets(tmp_path, lattice_steps):
     actor.norm.set(obs.mean(0), obs.std(0))
     save_policy(tmp_path / "p.pt", actor, spec, "bc")
     loaded, blob = load_policy(tmp_path / "p.pt", spec)
-    assert isinstance(loaded, CandidateActor) and loaded.table.params == params and loaded.table.size == 9 * 2 * 3 - 2 * 2  # 0 with a finite hold: no plan
+    assert isinstance(loaded, CandidateActor) and loaded.table.params == params
+    assert loaded.table.size == 9 * 2 * 3 - 2 * 2  # target 0 with a finite hold is no plan
     agent = BCAgent(spec, spec["horizon"], checkpoint=tmp_path / "p.pt")
     lattice = LatticeAgent(spec, spec["horizon"], **params)
     chosen = set()
@@ -174,10 +176,32 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
                          (["stages=[collect,bc]", head, "env.action=offsets_speed"], "needs env.action offsets"),
                          (["stages=[collect,bc]", head, "train.collect.expert=null"], "needs train.collect.expert"),
                          (["stages=[collect,bc]", head, "train.bc.target=zero"], "needs target expert"),
-                         (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"], "40 of 40 expert labels are no candidate")):
+                         (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"],
+                          "40 of 40 expert labels are no candidate")):
         out = tmp_path / "out"
         code = main(["assets/experiments/nudge_random.yaml", "--set", f"output={out}",
                      *[a for s in sets for a in ("--set", s)]])
         err = capsys.readouterr().err
         assert code == 2 and expect in err and len(err.strip().splitlines()) == 1, err
         assert not out.exists()
+
+
+def test_collect_bc_dagger_eval_runs_with_the_head(tmp_path):
+    """The pipeline end to end with a tiny budget: dagger continues the classifier, its data set keeps the
+    expert's offsets (each one a candidate of its observation), eval drives the classifier's offsets."""
+    from pwl.app.pipeline.run import main
+
+    out = tmp_path / "run"
+    sets = ["stages=[collect,bc,dagger,eval]", "train.collect.steps=300", "train.bc.samples=3000",
+            "train.bc.eval_every=3000", "train.bc.eval_episodes=0", "train.dagger.rounds=1", "train.dagger.steps=200",
+            "train.dagger.samples=2000", "train.bc.head.kind=candidates", "train.dagger.head.kind=candidates",
+            "train.dagger.head.label_smoothing=0.1", "eval.episodes=1", "eval.video=false", f"output={out}"]
+    assert main(["assets/experiments/nudge_random.yaml", *[a for s in sets for a in ("--set", s)]]) == 0
+    actor, blob = load_policy(out / "dagger_policy.pt")
+    assert isinstance(actor, CandidateActor) and blob["arch"]["head"] == {"kind": "candidates", "lattice": {}}
+    with np.load(out / "dagger_demos.npz") as z:
+        obs, expert = z["obs"], z["expert"]
+    assert len(obs) == 500 and expert.shape == (500, 10)
+    actor.table.labels(obs, expert)  # every label a candidate (else HeadError)
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 2  # one episode, driven by the dagger policy (agent ppo of the file: a PolicyAgent)
