@@ -2,6 +2,8 @@
 learns them, the policy file round-trips, and what it cannot do is refused in one line."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from agents.policy import BCAgent, load_policy, save_policy
 from envs.path_env import PathPlanningEnv
 from pwl.app.pipeline.config import validate
 
+NUDGE_RANDOM = Path(__file__).resolve().parent.parent / "assets" / "experiments" / "nudge_random.yaml"
 NUDGE = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
          "obstacles": {"layout": "random", "count": 3}}  # nudge_random's observation, 3 random boxes
 
@@ -155,7 +158,7 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
     from agents.bc import dataset_meta, save_dataset
     from pwl.app.deploy.export import main as export_main
     from pwl.app.pipeline.config import load_experiments
-    from pwl.app.pipeline.run import main
+    from refusals import assert_refused
 
     spec = lattice_steps[0]
     save_policy(tmp_path / "cls.pt", CandidateActor(spec["obs_dim"], spec), spec, "bc")
@@ -163,7 +166,7 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
     err = capsys.readouterr().err
     assert "candidates head" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "cls.onnx").exists()
     # a data set of the experiment's env whose expert labels are 10 um off the lattice's candidates
-    exp = load_experiments("assets/experiments/nudge_random.yaml", [])[0]
+    exp = load_experiments(NUDGE_RANDOM, [])[0]
     env = PathPlanningEnv(exp.env_config())
     data = collect(exp, env, CollectParams(steps=40, expert="lattice", progress_bar=False), seed=0)
     data["expert"] = data["expert"] + np.float32(1e-5)
@@ -178,12 +181,9 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
                          (["stages=[collect,bc]", head, "train.bc.target=zero"], "needs target expert"),
                          (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"],
                           "40 of 40 expert labels are no candidate")):
-        out = tmp_path / "out"
-        code = main(["assets/experiments/nudge_random.yaml", "--set", f"output={out}",
-                     *[a for s in sets for a in ("--set", s)]])
-        err = capsys.readouterr().err
-        assert code == 2 and expect in err and len(err.strip().splitlines()) == 1, err
-        assert not out.exists()
+        err = assert_refused(capsys, NUDGE_RANDOM, f"output={tmp_path / 'out'}", *sets, out=tmp_path / "out",
+                             expect=expect)
+        assert len(err.strip().splitlines()) == 1, err
 
 
 def test_collect_bc_dagger_eval_runs_with_the_head(tmp_path):
@@ -196,7 +196,7 @@ def test_collect_bc_dagger_eval_runs_with_the_head(tmp_path):
             "train.bc.eval_every=3000", "train.bc.eval_episodes=0", "train.dagger.rounds=1", "train.dagger.steps=200",
             "train.dagger.samples=2000", "train.bc.head.kind=candidates", "train.dagger.head.kind=candidates",
             "train.dagger.head.label_smoothing=0.1", "eval.episodes=1", "eval.video=false", f"output={out}"]
-    assert main(["assets/experiments/nudge_random.yaml", *[a for s in sets for a in ("--set", s)]]) == 0
+    assert main([str(NUDGE_RANDOM), *[a for s in sets for a in ("--set", s)]]) == 0
     actor, blob = load_policy(out / "dagger_policy.pt")
     assert isinstance(actor, CandidateActor) and blob["arch"]["head"] == {"kind": "candidates", "lattice": {}}
     with np.load(out / "dagger_demos.npz") as z:
