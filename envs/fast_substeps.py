@@ -21,7 +21,6 @@ import math
 import numba
 import numpy as np
 
-from envs.clearance import box_clearance_along
 from envs.single_track_kernel import P_LR
 from envs.single_track_kernel import step as st_step
 
@@ -236,12 +235,7 @@ class PurePursuitSubsteps:
 
     def box_clearance(self, world, count: int, lowest: float, near: float = 1.5) -> float:
         """`world.min_clearance_along` of the first `count` substep poses of the last `run`."""
-        if not world._obstacle_xy:
-            return lowest
-        (hx, hy) = world._box_half
-        return box_clearance_along(self._out, count, world._obstacle_arr, lowest, near, world._gate_pad,
-                                   world._half_len, world._half_w, world._mid, hx, hy, world._car_radius,
-                                   world._box_radius)
+        return world.min_clearance_along(self._out[:count, :3], lowest, near)
 
 
 class SingleTrackSubsteps(PurePursuitSubsteps):
