@@ -391,6 +391,9 @@ class EnvConfig(StrictModel):
     vehicle: VehicleConfig = VehicleConfig()
     # sensor and actuation realism, domain randomisation (envs/realism.py); all off by default
     lidar_noise: Optional[LidarNoiseConfig] = None
+    # what the policy's lidar passes through first (pwl/core/scans.py): fill_dropouts fills a no-return beam
+    # beside a return with the nearer neighbour's range; the car-side pipeline applies the same filter
+    lidar_filter: Literal["none", "fill_dropouts"] = "none"
     observation_delay_s: float = pydantic.Field(0.0, ge=0, le=10)  # rounded to whole planning periods
     control_delay_s: float = pydantic.Field(0.0, ge=0, le=10)  # rounded to whole substeps (dt)
     randomize: dict[str, tuple[float, float]] = {}  # {dotted env key: [lo, hi]}, drawn per episode

@@ -42,7 +42,7 @@ class Lidar(Component):
         return np.zeros(cfg.lidar_beams), np.full(cfg.lidar_beams, cfg.lidar_range)
 
     def value(self):
-        return self.env.scan()
+        return self.env.policy_scan()
 
 
 class HorizonPath(Component):
@@ -117,7 +117,7 @@ class LidarHistory(Component):
     def value(self):
         step = self.env._steps
         if step != self._step or self._scans is None:
-            scan = np.array(self.env.scan(), dtype=float)  # a copy: the lidar may reuse its buffer
+            scan = np.array(self.env.policy_scan(), dtype=float)  # a copy: the lidar may reuse its buffer
             if step == 0 or self._scans is None:
                 self._scans = np.repeat(scan[None], self.k, axis=0)
             else:

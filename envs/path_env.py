@@ -31,6 +31,7 @@ from envs.vehicle import BicycleModel
 from envs.world import World
 from pwl.core import registry
 from pwl.core.planning import ReferencePath, modified_path, world_to_car
+from pwl.core.scans import fill_dropouts
 
 _warned: set[str] = set()  # the settings warned about (once per process)
 
@@ -135,6 +136,7 @@ class PathPlanningEnv(gym.Env):
                 np.append(np.full(cfg.horizon, cfg.max_offset), 1.0).astype(np.float32), dtype=np.float32)
         self.speed_ratio = 1.0  # the last action's speed entry (1 without one)
         self._scan: np.ndarray | None = None
+        self._filtered: np.ndarray | None = None  # the scan through env.lidar_filter, cached per step
         self._ended = False  # the last step ended the episode (step() then needs a reset())
         self.last_offsets = np.zeros(cfg.horizon)  # the offsets applied last (observation prev_offsets)
         self.observe = Observation(self, list(cfg.observation))
@@ -246,6 +248,7 @@ class PathPlanningEnv(gym.Env):
                 "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
                 **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
                 **({"action": cfg.action, "min_speed_ratio": cfg.min_speed_ratio} if cfg.action != "offsets" else {}),
+                **({"lidar_filter": cfg.lidar_filter} if cfg.lidar_filter != "none" else {}),
                 **spec_entry(cfg), **self.observe.spec_entry()}
 
     # ------------------------------------------------------------------ gym API
@@ -500,6 +503,7 @@ class PathPlanningEnv(gym.Env):
         self._horizon = self.ref.horizon(self._s, speed * cfg.predict_time, cfg.horizon, speed)
         r = self._realism
         self._scan = None if r is None else r.observe(self.model)  # the sensed scan (noise, delay)
+        self._filtered = None
         return self.observe()
 
     def scan(self) -> np.ndarray:
@@ -508,6 +512,14 @@ class PathPlanningEnv(gym.Env):
             m = self.model
             self._scan = self.world.lidar.scan(m.x, m.y, m.theta)
         return self._scan
+
+    def policy_scan(self) -> np.ndarray:
+        """The scan as the policy sees it: `scan()` through `env.lidar_filter` (pwl/core/scans.py)."""
+        if self.cfg.env.lidar_filter == "none":
+            return self.scan()
+        if self._filtered is None:
+            self._filtered = fill_dropouts(self.scan(), self.cfg.env.lidar_range)
+        return self._filtered
 
     @property
     def local_horizon_path(self) -> np.ndarray:

@@ -214,6 +214,25 @@ def test_raceline_speeds_reproduce_too(tmp_path):
     np.testing.assert_array_equal(cmds[:len(got)], sim["calls"])
 
 
+def test_dropouts_and_the_fill_filter_reproduce_too(tmp_path):
+    """env.lidar_filter fill_dropouts: the bag's /scan is the sensed scan (holes included); the pipeline applies
+    the policy's filter as the env did, so the replay still gives the simulator's commands."""
+    sim = simulate(tmp_path, {"observation": ["lidar", "horizon_path"], "max_offset": 0.3,
+                              "lidar_noise": {"dropout": 0.1}, "lidar_filter": "fill_dropouts"}, 1.5)
+    bag = read_with_rosbags(tmp_path / "run.mcap")
+    scans = np.array([s.ranges for _, s in bag["/scan"]])
+    assert (scans >= 30.0).mean() > 0.05  # the holes are in the bag
+    out = tmp_path / "replay"
+    assert replay_cli.main([str(tmp_path / "run.mcap"), "--policy", str(tmp_path / "policy.onnx"), "--raceline",
+                            str(RACELINE), "-o", str(out), "--runtime", "numpy"]) == 0
+    import pandas as pd
+
+    table = pd.read_csv(out / "commands.csv", dtype=str)
+    cmds = np.array([[np.float32(float(a)), np.float32(float(b))] for a, b in
+                     zip(table["steering_angle"], table["speed"])], dtype=np.float32)
+    np.testing.assert_array_equal(cmds[:len(sim["calls"])], sim["calls"])
+
+
 def test_the_single_track_model_is_integrated_exactly(tmp_path):
     """env.vehicle.model single_track: yaw rate and slip carry over between steps, so the check integrates the
     whole episode; the bag's /drive is the simulator's commands and /odom's yaw rate the model's."""

@@ -370,7 +370,7 @@ def test_robustness_bad_inputs(tmp_path, capsys, args, expect):
     assert "no such run folder" in capsys.readouterr().err and not out.exists()
 
 
-def test_nudge_random_dr_is_nudge_random_with_randomisation():
+def test_nudge_random_dr_is_nudge_random_with_randomisation_and_the_dropout_filter():
     from pwl.app.pipeline.config import load_experiment
 
     dr = load_experiment("assets/experiments/nudge_random_dr.yaml")
@@ -378,7 +378,8 @@ def test_nudge_random_dr_is_nudge_random_with_randomisation():
     assert dr.env.randomize == {"lidar_noise.std_m": (0.0, 0.05), "lidar_noise.dropout": (0.0, 0.05),
                                 "control_delay_s": (0.0, 0.03), "vehicle.steer_gain": (0.9, 1.1)}
     a, b = dr.model_dump(), plain.model_dump()
-    a["env"]["randomize"] = {}
+    assert dr.env.lidar_filter == "fill_dropouts"
+    a["env"]["randomize"], a["env"]["lidar_filter"] = {}, "none"
     for key in ("name", "output"):
         a.pop(key), b.pop(key)
     assert a == b

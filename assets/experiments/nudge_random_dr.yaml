@@ -1,6 +1,8 @@
 # nudge_random (assets/experiments/nudge_random.yaml) trained with domain randomisation (envs/realism.py): every
 # episode of every stage draws a lidar noise, a dropout share, a command delay and a steering gain from the
-# ranges below (the env's seeded generator), so the policy learns on a family of sensors and cars. The eval
+# ranges below (the env's seeded generator), so the policy learns on a family of sensors and cars; the policy's
+# lidar passes through env.lidar_filter fill_dropouts (a no-return beam beside a return reads its nearer
+# neighbour, pwl/core/scans.py), on the car too (pwl/ros/pipeline.py). The eval
 # stage runs under the same randomisation; the fixed-perturbation grid of docs/deploy.md comes from
 #   python -m pwl.robustness results/nudge_random_dr --grid lidar_noise.std_m=0,0.02,0.05 \
 #       lidar_noise.dropout=0,0.05 control_delay_s=0,0.03 vehicle.steer_gain=0.9,1,1.1 -n 50 \
@@ -19,6 +21,7 @@ env:
   predict_time: 2.0
   observation: [lidar, horizon_path]
   reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0, smoothness: 2.0}
+  lidar_filter: fill_dropouts
   randomize:  # per episode, uniform in [lo, hi]
     lidar_noise.std_m: [0.0, 0.05]
     lidar_noise.dropout: [0.0, 0.05]

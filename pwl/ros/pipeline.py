@@ -5,7 +5,8 @@
 
 The observation is the simulator's (envs/observations.py), built from the messages: the scan's
 ranges for `lidar` (beams matched to the policy's by angle; inf/NaN or beyond range_max read as
-range_max, what the simulator gives where nothing is hit), the horizon path cut from the raceline at
+range_max, what the simulator gives where nothing is hit; then the policy's `lidar_filter`,
+pwl/core/scans.py, as the env applies it), the horizon path cut from the raceline at
 the car's projection and moved into the car frame for `horizon_path`, the rear axle's position for
 `pose`, the previous offsets for `prev_offsets`, the last k scans (newest first, the first scan
 repeated until there are k) for `lidar_history`. The raceline is projected as the env does: the
@@ -26,6 +27,7 @@ import numpy as np
 
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath, modified_path, world_to_car
+from pwl.core.scans import LIDAR_FILTERS, fill_dropouts
 from pwl.ros.messages import MessageError
 from pwl.ros.policy import OnnxPolicy
 
@@ -83,6 +85,9 @@ class Planner:
         self.speed = spec.get("speed")
         self.range_max = float(spec["lidar_range"])
         self.beams = BeamSelector(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])))
+        self.lidar_filter = str(spec.get("lidar_filter", "none"))
+        if self.lidar_filter not in LIDAR_FILTERS:
+            raise MessageError(f"the policy's lidar_filter {self.lidar_filter!r} is none of {', '.join(LIDAR_FILTERS)}")
         reach = (self.speed or float(self.ref.waypoints[:, 2].max())) * self.predict_time
         if reach > 0.5 * self.ref.length:
             raise MessageError(f"the raceline's {self.ref.length:.1f} m lap is shorter than twice the policy's "
@@ -121,6 +126,8 @@ class Planner:
         if not (np.isfinite(r).all() and (r <= self.range_max).all() and (r >= 0).all()):
             r = np.where(np.isfinite(r) & (r <= self.range_max), r, np.float32(self.range_max))
             r = np.maximum(r, np.float32(0.0))
+        if self.lidar_filter == "fill_dropouts":
+            r = fill_dropouts(r, self.range_max)
         return r
 
     def plan(self, ranges: np.ndarray, angle_min: float, angle_increment: float, state: State) -> np.ndarray:
