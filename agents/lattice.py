@@ -32,7 +32,7 @@ import numpy as np
 import pydantic
 
 from pwl.core.errors import UserError
-from pwl.core.interfaces import Agent, StrictModel
+from pwl.core.interfaces import Agent, StrictModel, VehicleParams
 from pwl.core.registry import register
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
@@ -135,6 +135,14 @@ class LatticeParams(StrictModel):
                                         "this costs as box clearance does (w_clearance)")
     lateral_spread_mps: float = pydantic.Field(0.0, ge=0, description="a moving object may turn: its lateral "
                                                "extent widened by this x the time until the car meets it")
+    # closed-loop check (agents/closed_loop.py): simulate Pure Pursuit on the cheapest plans near a box, take the
+    # first whose car clears the box points by closed_loop_margin_m (0 plans: off, the model-only planner)
+    closed_loop_checks: int = pydantic.Field(0, ge=0, le=1000, description="plans simulated in cost order near a box")
+    closed_loop_margin_m: float = pydantic.Field(0.05, ge=0, le=2, description="the simulated car's clearance to "
+                                                 "box points a plan needs")
+    closed_loop_trigger_m: float = pydantic.Field(0.6, ge=0, le=10, description="check when the chosen plan's "
+                                                  "modelled box clearance is below this")
+    closed_loop_dt: float = pydantic.Field(0.02, gt=0, le=0.2, description="the rollouts' time step [s]")
     w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
     w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
 
@@ -205,6 +213,14 @@ class LatticeAgent(Agent):
         self._speed = sl.get("ego_speed")  # observation ego_speed: the tracker's own motion from it
         self._ego_speed: float | None = None
         self.last_tracks: list = []
+        self.closed_loop = None
+        if p.closed_loop_checks > 0:
+            from agents.closed_loop import ClosedLoop
+
+            vehicle = VehicleParams.of(veh)
+            la = p.tracking_lookahead_m if p.tracking_lookahead_m > 0 else 0.8
+            self.closed_loop = ClosedLoop(vehicle, la, 0.8 * self._predict_time, p.closed_loop_dt, self._dt)
+        self.closed_loop_stats = {"checked": 0, "rollouts": 0, "changed": 0}
 
     @property
     def candidates(self) -> int:
@@ -216,6 +232,8 @@ class LatticeAgent(Agent):
         self.speed_ratio = 1.0
         if self.tracker is not None:
             self.tracker.reset()
+        if self.closed_loop is not None:
+            self.closed_loop.reset()
 
     # ---------------------------------------------------------------- perception
 
@@ -394,6 +412,7 @@ class LatticeAgent(Agent):
         p = self.params
         reach = p.lateral_range_m + self.front
         pts, small = self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
+        box_xy = pts[small] if self.closed_loop is not None else None
         s_pts, l_pts, S = self.frenet(pts, path)
         if self._stations is not None:  # the nominal stations (speed x predict_time): one cached basis
             s_pts = s_pts * (self._stations[-1] / max(S[-1], 1e-9))
@@ -408,6 +427,8 @@ class LatticeAgent(Agent):
             ratio = 1.0
         else:
             best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S)
+        if self.closed_loop is not None:
+            best = self._closed_loop(best, A, cost, clear_b, box_xy, path, ratio * S[-1] / self._predict_time)
         self.prev_target = float(self._d[best])
         self.speed_ratio = ratio
         self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
@@ -415,6 +436,23 @@ class LatticeAgent(Agent):
                      "target": float(self._d[best]), "transition": float(self._L[best]),
                      "hold": float(self._hold[best]), "speed_ratio": ratio}
         return A[best].copy()
+
+    def _closed_loop(self, best: int, A: np.ndarray, cost: np.ndarray, clear_b: np.ndarray, boxes: np.ndarray,
+                     path: np.ndarray, speed: float) -> int:
+        """The plan to drive after the closed-loop check (agents/closed_loop.py): `best` when its modelled box
+        clearance is at least `closed_loop_trigger_m`, else the first of the `closed_loop_checks` cheapest plans
+        whose simulated car clears the box points by `closed_loop_margin_m` (or the one that clears them most)."""
+        p, check = self.params, self.closed_loop
+        if clear_b[best] >= p.closed_loop_trigger_m or len(boxes) == 0:
+            check.advance(check.rollout(path, A[best], speed, self._ego_speed))
+            return best
+        order = np.argsort(cost[:-1], kind="stable")[:p.closed_loop_checks]
+        chosen, _, n = check.pick(order, A, path, boxes, speed, p.closed_loop_margin_m, self._ego_speed)
+        stats = self.closed_loop_stats
+        stats["checked"] += 1
+        stats["rollouts"] += n
+        stats["changed"] += chosen != best
+        return chosen
 
     def _choose_speed(self, ctx: dict[str, Any], moving, S):
         """Follow or overtake: each speed level's best plan, costed with its own plan cost (the moving objects met
