@@ -1,5 +1,5 @@
 """Per-planning-step cost of the planners (part of `python -m pwl.bench`): the lattice planner
-(agents/lattice.py) and the learned policy (the 4 x 256 tanh actor) on one observation each, the
+(agents/lattice.py; `lattice_closed_loop_plan_us` with its closed-loop check) and the learned policy (the 4 x 256 tanh actor) on one observation each, the
 way the agents run them (the policy through agents.networks.NumpyMLP, as PolicyAgent.act; the
 torch forward pass of the same actor is reported as `policy_act_torch_us`), and the policy with the
 candidates head (agents/candidates.py: its logits, the argmax, that candidate's offsets from the
@@ -25,6 +25,7 @@ from agents.policy import BCAgent, save_policy
 from envs.path_env import PathPlanningEnv
 from pwl.app.bench.timing import per_call_us
 
+CLOSED_LOOP = {"closed_loop_checks": 8, "closed_loop_margin_m": 0.15}  # the settings of docs/nudging.md
 NUDGE_ENV = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
              "obstacles": {"layout": "random", "count": 3}}
 
@@ -48,6 +49,8 @@ def bench_planners(rounds: int = 5) -> dict:
     observations, spec = record_observations()
     lattice = LatticeAgent(spec, spec["horizon"])
     lattice_us = per_call_us(lattice.act, observations, rounds)
+    checked = LatticeAgent(spec, spec["horizon"], **CLOSED_LOOP)  # the closed-loop check (agents/closed_loop.py)
+    checked_us = per_call_us(checked.act, observations, rounds)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -66,5 +69,6 @@ def bench_planners(rounds: int = 5) -> dict:
     finally:
         torch.set_num_threads(threads)
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
+            "lattice_closed_loop_plan_us": checked_us,
             "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us,
             "policy_candidates_act_us": candidates_us, "lattice_vs_candidates_cost": lattice_us / candidates_us}
