@@ -10,8 +10,9 @@ L2; a label farther than `LABEL_TOL` from every candidate is refused: another ex
 as env.action offsets_speed); its loss is the cross-entropy; its action is the argmax's candidate,
 computed from the observation with the lattice's own code (`LatticeAgent.path_candidates`).
 
-Torch and numpy forward passes give the logits; PPO, the ONNX export and PPO's numpy rollout policy
-take the regression actor only and refuse this one.
+Torch and numpy forward passes give the logits; PPO and PPO's numpy rollout policy take the regression
+actor only and refuse this one; the ONNX export (pwl/app/deploy/export.py `candidate_nodes`) writes the
+argmax and the candidate tables into the graph.
 """
 from __future__ import annotations
 

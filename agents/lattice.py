@@ -33,6 +33,7 @@ import pydantic
 
 from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, StrictModel, VehicleParams
+from pwl.core.planning import start_state
 from pwl.core.registry import register
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
@@ -78,15 +79,6 @@ def _segments(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     seg = np.diff(path, axis=0)
     seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
     return seg_len, seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)])
-
-
-def start_state(path: np.ndarray) -> tuple[float, float]:
-    """The car's own lateral offset e and heading slope de/ds relative to a car-frame path at its start."""
-    t0 = path[1] - path[0]
-    t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
-    e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
-    slope = min(max(math.tan(-math.atan2(t0[1], t0[0])), -1.0), 1.0)  # d e / d s, clipped to [-1, 1]
-    return e, float(slope)
 
 
 def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:

@@ -156,15 +156,11 @@ def test_labels_that_are_no_candidate_are_refused(lattice_steps):
 
 def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattice_steps):
     from agents.bc import dataset_meta, save_dataset
-    from pwl.app.deploy.export import main as export_main
     from pwl.app.pipeline.config import load_experiments
     from refusals import assert_refused
 
     spec = lattice_steps[0]
     save_policy(tmp_path / "cls.pt", CandidateActor(spec["obs_dim"], spec), spec, "bc")
-    assert export_main([str(tmp_path / "cls.pt"), "-o", str(tmp_path / "cls.onnx")]) == 2
-    err = capsys.readouterr().err
-    assert "candidates head" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "cls.onnx").exists()
     # a data set of the experiment's env whose expert labels are 10 um off the lattice's candidates
     exp = load_experiments(NUDGE_RANDOM, [])[0]
     env = PathPlanningEnv(exp.env_config())

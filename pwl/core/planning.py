@@ -197,3 +197,12 @@ def lateral_offsets(horizon_path: np.ndarray, driven_xy: np.ndarray) -> np.ndarr
         nearest = diff[np.arange(len(j)), j]
         out[missing] = np.einsum("hk,hk->h", nearest, n[missing, 0, :])
     return out
+
+
+def start_state(path: np.ndarray) -> tuple[float, float]:
+    """The car's own lateral offset e and heading slope de/ds relative to a car-frame path at its start."""
+    t0 = path[1] - path[0]
+    t0 = t0 / max(math.hypot(t0[0], t0[1]), 1e-9)
+    e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
+    slope = min(max(math.tan(-math.atan2(t0[1], t0[0])), -1.0), 1.0)  # d e / d s, clipped to [-1, 1]
+    return e, float(slope)

@@ -11,8 +11,9 @@ Two runtimes read the same file:
 - `onnxruntime` (default; what a car runs): one thread, ~0.05 ms a row. Agrees with the simulator's
   numpy actor to float32 rounding (~1e-6 m), not bit for bit (other summation orders).
 - `numpy`: the graph's initializers evaluated with exactly the arithmetic of the simulator's actor
-  (agents.networks.NumpyMLP, then the env's float64 clip): the same offsets bit for bit, so an offline
-  replay reproduces a simulated run's commands exactly (needs the `onnx` package to read the file).
+  (agents.networks.NumpyMLP, then the env's float64 clip; for a candidates head the argmax's candidate as
+  LatticeAgent.candidate_offsets computes it): the same offsets bit for bit, so an offline replay
+  reproduces a simulated run's commands exactly (needs the `onnx` package to read the file).
 
 The same concept as `agents/policy.py` on the car's side: the exported graph instead of the torch
 checkpoint.
@@ -28,6 +29,7 @@ import numpy as np
 
 from pwl.core.errors import UserError
 from pwl.core.mlp import mlp_forward
+from pwl.core.planning import start_state
 
 FORMAT = "pwl-onnx/1"
 INPUT, OUTPUT = "obs", "offsets"
@@ -89,6 +91,12 @@ class OnnxPolicy:
         self.metadata = meta
         self.obs_dim = int(self.obs_spec["obs_dim"])
         self.horizon = int(self.obs_spec["horizon"])
+        self.head = json.loads(meta["pwl.head"]) if "pwl.head" in meta else None  # a candidates classifier
+        if self.head is not None:
+            start = next((c["start"] for c in self.layout if c["name"] == "horizon_path"), None)
+            if start is None:
+                raise PolicyFileError(f"{self.path}: a candidates head without horizon_path in its observation")
+            self._path = slice(start, start + 2 * self.horizon)
 
     # ------------------------------------------------------------------ runtimes
 
@@ -137,6 +145,7 @@ class OnnxPolicy:
             # the layout NumpyMLP keeps: (in, out) float32 in C order
             self._layers = [(np.ascontiguousarray(init[f"W{i}"], np.float32), init[f"b{i}"].astype(np.float32))
                             for i in range(n)]
+            self._cand = (init["cand_P0"], init["cand_P1"], init["cand_P2"]) if "pwl.head" in meta else None
         except KeyError as e:
             raise PolicyFileError(f"{self.path}: damaged pwl policy export (no initializer {e})") from None
         return meta
@@ -147,6 +156,11 @@ class OnnxPolicy:
         """Offsets (H,) float64 for one observation (obs_dim,)."""
         if self.runtime == "numpy":
             x = mlp_forward(obs, self._mean, self._std, self._layers)  # as the simulator's NumpyMLP
+            if self._cand is not None:  # the logits: the argmax's candidate, as LatticeAgent.candidate_offsets
+                k = int(np.argmax(x))
+                e, slope = start_state(np.asarray(obs, dtype=float)[self._path].reshape(self.horizon, 2))
+                P0, P1, P2 = self._cand
+                x = np.clip(P0[k] + e * P1[k] + slope * P2[k], -self.max_offset, self.max_offset)
             o = x.astype(np.float64)  # PolicyAgent.act, then the env's clip (float64, envs/path_env.py step)
             return np.minimum(np.maximum(o, -self.max_offset), self.max_offset)
         self._feed[0] = obs

@@ -7,6 +7,10 @@ node by node with onnx's helpers (no tracing):
         -> [Gemm W_i b_i -> Tanh] x layers -> Gemm W b        the 4 x 256 tanh MLP (its mean)
         -> Clip [-max_offset, max_offset] -> offsets (N, H)   the env's clip of the action
 
+and for a candidates head (train.bc.head, agents/candidates.py) the MLP's outputs are the logits of the
+lattice's candidates: ArgMax, then that candidate's offsets from the observation's horizon path with the
+candidate tables as initializers (`candidate_nodes`; `pwl.head` in the metadata).
+
 with the opset pinned (OPSET) and the weights the numpy actor uses (agents.networks.NumpyMLP: float32,
 (in, out) in C order). `metadata_props` carry, as JSON text, the obs spec the policy was trained on
 (`pwl.obs_spec`), the observation layout (`pwl.observation_layout`), `pwl.max_offset`, `pwl.algo`,
@@ -73,8 +77,7 @@ def build_model(actor, blob: dict) -> "Any":
                               "offsets-only policies")
     if "conv" in (blob.get("arch") or {}):
         raise PolicyFileError("a conv1d actor (train.bc.network): the export writes the tanh MLP actor only")
-    if "head" in (blob.get("arch") or {}):
-        raise PolicyFileError("a candidates head (train.bc.head): the export writes the offsets head only")
+    head = (blob.get("arch") or {}).get("head")
     mlp = NumpyMLP(actor)
     max_offset = float(spec["max_offset"])
     obs_dim, act_dim = int(actor.obs_dim), int(actor.act_dim)
@@ -91,7 +94,13 @@ def build_model(actor, blob: dict) -> "Any":
         if i < last:
             nodes.append(helper.make_node("Tanh", [y], [f"h{i}"], name=f"tanh{i}"))
             x = f"h{i}"
-    nodes.append(helper.make_node("Clip", ["mean", "clip_lo", "clip_hi"], [OUTPUT], name="clip_offsets"))
+    if head is None:
+        nodes.append(helper.make_node("Clip", ["mean", "clip_lo", "clip_hi"], [OUTPUT], name="clip_offsets"))
+    else:  # "mean" holds the candidates' logits: the argmax's offsets from the observation's path
+        act_dim = int(spec["horizon"])
+        more_init, more_nodes = candidate_nodes(actor, spec, layout, "mean", "clip_lo", "clip_hi")
+        init += more_init
+        nodes += more_nodes
     graph = helper.make_graph(
         nodes, "pwl_policy",
         [helper.make_tensor_value_info(INPUT, TensorProto.FLOAT, ["batch", obs_dim])],
@@ -103,12 +112,67 @@ def build_model(actor, blob: dict) -> "Any":
                               doc_string="pwl path-planning policy: observation -> lateral offsets of the "
                                          "horizon path (m, left positive), clipped to +-max_offset")
     meta = {"pwl.format": FORMAT, "pwl.obs_spec": json.dumps(spec, sort_keys=True),
+            **({"pwl.head": json.dumps(head, sort_keys=True)} if head is not None else {}),
             "pwl.observation_layout": json.dumps(layout), "pwl.max_offset": max_offset_text(max_offset),
             "pwl.algo": str(blob.get("algo", "")), "pwl.input": f"{INPUT}: (batch, {obs_dim}) float32",
             "pwl.output": f"{OUTPUT}: (batch, {act_dim}) float32, metres along the horizon path's left normals"}
     helper.set_model_props(model, meta)
     onnx.checker.check_model(model)
     return model
+
+
+def candidate_nodes(actor, spec: dict, layout: list, logits: str, lo: str, hi: str) -> tuple[list, list]:
+    """Initializers and nodes from the candidates' `logits` (N, C) to the offsets (N, H) (agents/candidates.py):
+
+        k = ArgMax(logits)                                      the candidate (the first of equal logits)
+        t = (p1 - p0) / max(|p1 - p0|, 1e-9)                    the path's first two points (car frame)
+        e = p0x ty - p0y tx,  slope = Clip(-ty / tx, -1, 1)     pwl.core.planning.start_state
+        offsets = Clip(P0[k] + e P1[k] + slope P2[k], lo, hi)   LatticeAgent.candidate_offsets
+    """
+    from onnx import helper, numpy_helper
+
+    if spec.get("speed") is None:
+        raise PolicyFileError("a candidates head with env.speed null: its candidates depend on each path's "
+                              "stations, the export writes fixed candidate tables (env.speed set) only")
+    lattice = actor.table.lattice
+    P0, P1, P2 = lattice._basis(lattice._stations)
+    start = next(c["start"] for c in layout if c["name"] == "horizon_path")
+    vec = lambda name, values: numpy_helper.from_array(np.array(values, np.int64), name)  # noqa: E731
+    init = [numpy_helper.from_array(np.ascontiguousarray(P, np.float32), f"cand_P{i}") for i, P in enumerate((P0, P1, P2))]
+    init += [vec("p_axis", [1]), vec("p0x_at", [start]), vec("p0y_at", [start + 1]), vec("p1x_at", [start + 2]),
+             vec("p2_end", [start + 4]), vec("c0", [0]), vec("c1", [1]), vec("c2", [2]),
+             numpy_helper.from_array(np.array(1e-9, np.float32), "tiny"),
+             numpy_helper.from_array(np.array(-1.0, np.float32), "minus_one"),
+             numpy_helper.from_array(np.array(1.0, np.float32), "one")]
+    n = helper.make_node
+    nodes = [n("ArgMax", [logits], ["k"], axis=1, keepdims=0, name="candidate"),
+             n("Slice", [INPUT, "p0x_at", "p1x_at", "p_axis"], ["p0"], name="path_p0"),
+             n("Slice", [INPUT, "p1x_at", "p2_end", "p_axis"], ["p1"], name="path_p1"),
+             n("Sub", ["p1", "p0"], ["d0"]),
+             n("Mul", ["d0", "d0"], ["d0sq"]),
+             n("ReduceSum", ["d0sq", "p_axis"], ["d0n2"], keepdims=1),
+             n("Sqrt", ["d0n2"], ["d0n"]),
+             n("Max", ["d0n", "tiny"], ["d0n_safe"]),
+             n("Div", ["d0", "d0n_safe"], ["t0"]),
+             n("Slice", ["t0", "c0", "c1", "p_axis"], ["tx"]),
+             n("Slice", ["t0", "c1", "c2", "p_axis"], ["ty"]),
+             n("Slice", ["p0", "c0", "c1", "p_axis"], ["p0x"]),
+             n("Slice", ["p0", "c1", "c2", "p_axis"], ["p0y"]),
+             n("Mul", ["p0x", "ty"], ["e_a"]),
+             n("Mul", ["p0y", "tx"], ["e_b"]),
+             n("Sub", ["e_a", "e_b"], ["e"], name="lateral_offset"),
+             n("Neg", ["ty"], ["minus_ty"]),
+             n("Div", ["minus_ty", "tx"], ["slope_raw"]),
+             n("Clip", ["slope_raw", "minus_one", "one"], ["slope"], name="heading_slope"),
+             n("Gather", ["cand_P0", "k"], ["P0k"], axis=0),
+             n("Gather", ["cand_P1", "k"], ["P1k"], axis=0),
+             n("Gather", ["cand_P2", "k"], ["P2k"], axis=0),
+             n("Mul", ["e", "P1k"], ["eP1"]),
+             n("Add", ["P0k", "eP1"], ["o_a"]),
+             n("Mul", ["slope", "P2k"], ["sP2"]),
+             n("Add", ["o_a", "sP2"], ["o_b"]),
+             n("Clip", ["o_b", lo, hi], [OUTPUT], name="clip_offsets")]
+    return init, nodes
 
 
 def export(policy: str | Path, out: str | Path) -> Path:
