@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from controllers.pursuit_kernel import pure_pursuit_substeps
@@ -24,21 +25,32 @@ from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import modified_path
 
 
+@numba.njit(cache=True, nogil=True)
+def _rectangle_clearance(poses, points, rear, front, half_width):
+    best = math.inf
+    for i in range(poses.shape[0]):
+        x, y, th = poses[i, 0], poses[i, 1], poses[i, 2]
+        c, s = math.cos(th), math.sin(th)
+        for j in range(points.shape[0]):
+            dx, dy = points[j, 0] - x, points[j, 1] - y
+            u, w = c * dx + s * dy, abs(c * dy - s * dx)  # along and across the car
+            ex = max(max(-rear - u, u - front), 0.0)
+            ey = max(w - half_width, 0.0)
+            if ex == 0.0 and ey == 0.0:  # inside: minus the depth to the nearest edge
+                d = -min(min(u + rear, front - u), half_width - w)
+            else:
+                d = math.sqrt(ex * ex + ey * ey)
+            if d < best:
+                best = d
+    return best
+
+
 def rectangle_clearance(poses: np.ndarray, points: np.ndarray, rear: float, front: float, half_width: float
                         ) -> float:
     """Smallest distance between a car rectangle ([-rear, front] x [-hw, hw] around (x, y), heading theta) at
-    each of `poses` (n, 3) and `points` (k, 2); minus the depth of the deepest point inside (inf: no points)."""
-    if len(points) == 0 or len(poses) == 0:
-        return math.inf
-    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-    dx = points[None, :, 0] - poses[:, 0, None]
-    dy = points[None, :, 1] - poses[:, 1, None]
-    u, w = c * dx + s * dy, np.abs(c * dy - s * dx)  # along and across the car
-    ex = np.maximum(np.maximum(-rear - u, u - front), 0.0)
-    ey = np.maximum(w - half_width, 0.0)
-    outside = np.hypot(ex, ey)
-    depth = np.minimum(np.minimum(u + rear, front - u), half_width - w)  # > 0 inside
-    return float(np.where((ex == 0.0) & (ey == 0.0), -depth, outside).min())
+    each of `poses` (n, 3+) and `points` (k, 2); minus the depth of the deepest point inside (inf: no points)."""
+    return float(_rectangle_clearance(np.ascontiguousarray(poses[:, :3], dtype=float),
+                                      np.ascontiguousarray(points, dtype=float), rear, front, half_width))
 
 
 class ClosedLoop:
@@ -76,7 +88,7 @@ class ClosedLoop:
         return self._out
 
     def clearance(self, rows: np.ndarray, points: np.ndarray) -> float:
-        return rectangle_clearance(rows[:, :3], points, self.rear, self.front, self.half_width)
+        return rectangle_clearance(rows, points, self.rear, self.front, self.half_width)
 
     def advance(self, rows: np.ndarray) -> None:
         """The chosen plan's rollout: where its speed and steering stand at the next planning step."""

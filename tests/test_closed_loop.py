@@ -81,3 +81,23 @@ def test_the_check_avoids_the_clipped_corners_of_the_model_only_lattice(seed, co
     the car laps. Off by default: the model-only planner's plans are unchanged."""
     assert run(seed, count)
     assert not run(seed, count, closed_loop_checks=8, closed_loop_margin_m=0.15)
+
+
+def test_rectangle_clearance_against_a_sampled_outline():
+    """Independent: the distance to the densely sampled outline (points outside the car), on random poses."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 1.0, 4001)
+    outline = np.vstack([np.column_stack([-REAR + t * (FRONT + REAR), np.full_like(t, -HW)]),
+                         np.column_stack([-REAR + t * (FRONT + REAR), np.full_like(t, HW)]),
+                         np.column_stack([np.full_like(t, -REAR), -HW + 2 * HW * t]),
+                         np.column_stack([np.full_like(t, FRONT), -HW + 2 * HW * t])])
+    for _ in range(20):
+        pose = np.array([[*rng.uniform(-1, 1, 2), rng.uniform(-math.pi, math.pi)]])
+        c, s = math.cos(pose[0, 2]), math.sin(pose[0, 2])
+        world = pose[0, :2] + outline @ np.array([[c, s], [-s, c]])
+        pts = pose[0, :2] + rng.uniform(-1.5, 1.5, (30, 2))
+        u = (pts - pose[0, :2]) @ np.array([c, s])
+        w = (pts - pose[0, :2]) @ np.array([-s, c])
+        pts = pts[(u < -REAR) | (u > FRONT) | (np.abs(w) > HW)]  # outside the car
+        want = np.min(np.hypot(*(pts[:, None, :] - world[None, :, :]).transpose(2, 0, 1)))
+        assert rectangle_clearance(pose, pts, REAR, FRONT, HW) == pytest.approx(want, abs=2e-4)
