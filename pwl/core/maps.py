@@ -45,6 +45,9 @@ class OccupancyMap:
         """World (n, 2) -> continuous pixel coordinates (col, row from the bottom)."""
         ox, oy, yaw = self.origin
         d = np.asarray(xy, dtype=float) - (ox, oy)
+        if yaw == 0.0:  # (1 dx + 0 dy, -0 dx + 1 dy): the same numbers (up to the sign of a zero)
+            d /= self.resolution
+            return d
         c, s = np.cos(yaw), np.sin(yaw)
         u = c * d[..., 0] + s * d[..., 1]
         v = -s * d[..., 0] + c * d[..., 1]
@@ -127,6 +130,14 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     full = 65535.0 if img.dtype == np.uint16 else 255.0  # by the pixel type, never by the values
     if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
         img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
+    if img.dtype in (np.uint8, np.uint16) and mode != "raw":  # integer pixels: the rule below, as a table
+        occupied, unknown = _classify_by_table(img, full, negate, occupied_thresh, free_thresh)
+        if not occupied.any():
+            raise TrackError(f"{yaml_path}: no occupied cell: no pixel of {image_path.name} is "
+                             f"{'bright' if negate else 'dark'} enough for an occupancy probability above "
+                             f"occupied_thresh {occupied_thresh:g} (negate {negate}); a track map needs walls")
+        return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path,
+                            unknown[::-1].copy())
     img = img.astype(float)
     if mode == "raw":
         value = np.floor(img) if full == 255.0 else np.rint(img / 257.0)
@@ -148,6 +159,17 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
                              f"occupied_thresh {occupied_thresh:g} (negate {negate}); a track map needs walls")
     return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path,
                         unknown[::-1].copy())
+
+
+def _classify_by_table(img: np.ndarray, full: float, negate: int, occupied_thresh: float, free_thresh: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(occupied, unknown) of an integer image in trinary/scale mode: the float rule of `load_map` evaluated once
+    per possible pixel value (256 or 65,536) and looked up, the same cells as evaluating it per pixel."""
+    values = np.arange(256 if img.dtype == np.uint8 else 65536, dtype=float)
+    occ_prob = values / full if negate else (full - values) / full
+    occupied = occ_prob > occupied_thresh
+    unknown = ~occupied & (occ_prob >= free_thresh)
+    return occupied[img], unknown[img]
 
 
 def _map_thresholds(yaml_path: Path, meta: dict, mode: str) -> tuple[float, float]:

@@ -145,6 +145,7 @@ class Footprint:
         self.free = free
         nx, ny = (int(np.ceil(v / spacing)) + 1 for v in (behind + ahead, 2 * half_width))
         xs, ys = np.linspace(-behind, ahead, nx), np.linspace(-half_width, half_width, ny)
+        self.reach = float(np.hypot(max(behind, ahead), half_width))  # the farthest outline point
         self.outline = np.vstack([np.column_stack([xs, np.full(nx, -half_width)]),
                                   np.column_stack([xs, np.full(nx, half_width)]),
                                   np.column_stack([np.full(ny, -behind), ys]),
@@ -153,6 +154,23 @@ class Footprint:
         gx = np.linspace(-behind, ahead, int(np.ceil((behind + ahead) / step)) + 1)
         gy = np.linspace(-half_width, half_width, int(np.ceil(2 * half_width / step)) + 1)
         self.interior = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+
+    def _approximate(self, xy: np.ndarray, theta: np.ndarray, near: float) -> np.ndarray:
+        """The distance transform's smallest value over the body outline at each pose, evaluated only where
+        it can be below `near`: a pose whose reference point is farther from the walls than the body reaches
+        (`reach`, the farthest outline point) + `near` + 3 pixels (more than the transform's error twice)
+        gets that lower bound instead, unless the smallest value of all is among those poses (then every
+        pose is evaluated). What the callers read (the poses below `near`, the smallest value) is the same
+        as evaluating every pose."""
+        slack = 3.0 * self.free.occ.resolution  # the interpolated transform is within 0.71 px of the distance
+        bound = self.free.distance(xy) - self.reach
+        maybe = bound < near + slack
+        clear = bound.copy()
+        if maybe.any():
+            clear[maybe] = self.free.distance(self._place(self.outline, xy[maybe], theta[maybe])).min(axis=1)
+        if maybe.all() or (maybe.any() and clear[maybe].min() < bound[~maybe].min() - slack):
+            return clear
+        return self.free.distance(self._place(self.outline, xy, theta)).min(axis=1)
 
     @staticmethod
     def _place(body: np.ndarray, xy: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -165,18 +183,17 @@ class Footprint:
         """Clearance (m) of the body at poses (xy, theta) to the walls, exact where the distance
         transform says it is below `near`, and the direction from the body to that wall point.
         A wall inside the body (or the body outside the map) is clearance 0."""
-        pts = self._place(self.outline, xy, theta)                  # (m, k, 2)
-        approx = self.free.distance(pts)
-        clear = approx.min(axis=1)
+        clear = self._approximate(xy, theta, near)
         direction = np.zeros((len(xy), 2))
         close = np.flatnonzero(clear < near)
         if len(close):
             # Exact distances only where the transform is within half a pixel of the pose's
             # smallest (it is off by less than that).
-            sub = approx[close]
+            pts = self._place(self.outline, xy[close], theta[close])
+            sub = self.free.distance(pts)
             rows, cols = np.nonzero(sub <= sub.min(axis=1, keepdims=True)
                                     + 0.5 * self.free.occ.resolution)
-            d, w = self.free.exact(pts[close][rows, cols])
+            d, w = self.free.exact(pts[rows, cols])
             full = np.full(sub.shape, np.inf)
             full[rows, cols] = d
             j = np.argmin(full, axis=1)
