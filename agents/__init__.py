@@ -1,2 +1,2 @@
 """Learning: networks, Behavioral Cloning, PPO and checkpoints; importing registers the agents."""
-from agents import lattice, policy, zero  # noqa: F401
+from agents import guarded, lattice, policy, zero  # noqa: F401

@@ -226,6 +226,12 @@ class LatticeAgent(Agent):
             self.tracker.reset()
         if self.closed_loop is not None:
             self.closed_loop.reset()
+        self.closed_loop_stats = {k: 0 for k in self.closed_loop_stats}
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Per-episode counters (episodes.csv `agent_*`): the closed-loop check's, when it is on."""
+        return {f"closed_loop_{k}": v for k, v in self.closed_loop_stats.items()} if self.closed_loop is not None else {}
 
     # ---------------------------------------------------------------- perception
 

@@ -121,6 +121,7 @@ def evaluate(exp, env: PathPlanningEnv, agent: Agent, out_dir: Path) -> list[dic
             row = {"episode": ep, "seed": seed, "track": env.track.name, "controller": exp.controller.name,
                    "agent": exp.agent.name, "obstacles": exp.obstacles.layout if exp.obstacles.layout != "random"
                    else f"random{len(reset_info['obstacles'])}", **stats,
+                   **{f"agent_{k}": v for k, v in getattr(agent, "stats", {}).items()},  # the agent's counters
                    **{f"dr_{k}": v for k, v in reset_info.get("randomize", {}).items()}}  # env.randomize's draws
             if log.columns is None:
                 log.columns = EPISODE_COLUMNS + [k for k in row if k not in EPISODE_COLUMNS]
