@@ -194,6 +194,18 @@ def test_replay_reproduces_the_simulators_drive_commands(sim, runtime):
                                       sim["records"].frames[4]["modified_path"])
 
 
+def replayed(tmp: Path) -> np.ndarray:
+    """The (steering angle, speed) commands of `pwl.replay` (numpy runtime) on tmp's bag and policy."""
+    import pandas as pd
+
+    out = tmp / "replay"
+    assert replay_cli.main([str(tmp / "run.mcap"), "--policy", str(tmp / "policy.onnx"), "--raceline",
+                            str(RACELINE), "-o", str(out), "--runtime", "numpy"]) == 0
+    table = pd.read_csv(out / "commands.csv", dtype=str)
+    return np.array([[np.float32(float(a)), np.float32(float(b))] for a, b in
+                     zip(table["steering_angle"], table["speed"])], dtype=np.float32)
+
+
 def test_raceline_speeds_reproduce_too(tmp_path):
     """env.speed null: the controller drives the raceline's speed (scaled by env.speed_scale) at each step's
     projection (bag and replay)."""
@@ -203,15 +215,7 @@ def test_raceline_speeds_reproduce_too(tmp_path):
     got = np.array([[d.drive.steering_angle, d.drive.speed] for _, d in bag["/drive"]], dtype=np.float32)
     np.testing.assert_array_equal(got, sim["calls"])
     assert np.ptp(got[:, 1]) > 0  # the speed command follows the raceline
-    out = tmp_path / "replay"
-    assert replay_cli.main([str(tmp_path / "run.mcap"), "--policy", str(tmp_path / "policy.onnx"), "--raceline",
-                            str(RACELINE), "-o", str(out), "--runtime", "numpy"]) == 0
-    import pandas as pd
-
-    table = pd.read_csv(out / "commands.csv", dtype=str)
-    cmds = np.array([[np.float32(float(a)), np.float32(float(b))] for a, b in
-                     zip(table["steering_angle"], table["speed"])], dtype=np.float32)
-    np.testing.assert_array_equal(cmds[:len(got)], sim["calls"])
+    np.testing.assert_array_equal(replayed(tmp_path)[:len(got)], sim["calls"])
 
 
 def test_dropouts_and_the_fill_filter_reproduce_too(tmp_path):
@@ -222,15 +226,7 @@ def test_dropouts_and_the_fill_filter_reproduce_too(tmp_path):
     bag = read_with_rosbags(tmp_path / "run.mcap")
     scans = np.array([s.ranges for _, s in bag["/scan"]])
     assert (scans >= 30.0).mean() > 0.05  # the holes are in the bag
-    out = tmp_path / "replay"
-    assert replay_cli.main([str(tmp_path / "run.mcap"), "--policy", str(tmp_path / "policy.onnx"), "--raceline",
-                            str(RACELINE), "-o", str(out), "--runtime", "numpy"]) == 0
-    import pandas as pd
-
-    table = pd.read_csv(out / "commands.csv", dtype=str)
-    cmds = np.array([[np.float32(float(a)), np.float32(float(b))] for a, b in
-                     zip(table["steering_angle"], table["speed"])], dtype=np.float32)
-    np.testing.assert_array_equal(cmds[:len(sim["calls"])], sim["calls"])
+    np.testing.assert_array_equal(replayed(tmp_path)[:len(sim["calls"])], sim["calls"])
 
 
 def test_the_single_track_model_is_integrated_exactly(tmp_path):

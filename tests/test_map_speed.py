@@ -22,7 +22,7 @@ def test_the_table_is_the_per_pixel_rule(dtype, full, negate, occ, free):
     img[1, :] = int(full) - np.arange(48)
     p = img.astype(float) / full if negate else (full - img.astype(float)) / full
     want_occ, want_unknown = p > occ, ~(p > occ) & (p >= free)
-    got_occ, got_unknown = maps._classify_by_table(img, full, negate, occ, free)
+    got_occ, got_unknown = maps._classify(img, full, negate, occ, free)
     np.testing.assert_array_equal(got_occ, want_occ)
     np.testing.assert_array_equal(got_unknown, want_unknown)
 

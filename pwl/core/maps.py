@@ -130,16 +130,8 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
     full = 65535.0 if img.dtype == np.uint16 else 255.0  # by the pixel type, never by the values
     if img.ndim == 3:  # colour or grey+alpha: ROS uses the mean of the colour channels
         img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
-    if img.dtype in (np.uint8, np.uint16) and mode != "raw":  # integer pixels: the rule below, as a table
-        occupied, unknown = _classify_by_table(img, full, negate, occupied_thresh, free_thresh)
-        if not occupied.any():
-            raise TrackError(f"{yaml_path}: no occupied cell: no pixel of {image_path.name} is "
-                             f"{'bright' if negate else 'dark'} enough for an occupancy probability above "
-                             f"occupied_thresh {occupied_thresh:g} (negate {negate}); a track map needs walls")
-        return OccupancyMap(occupied[::-1].copy(), resolution, (origin[0], origin[1], origin[2]), yaml_path,
-                            unknown[::-1].copy())
-    img = img.astype(float)
     if mode == "raw":
+        img = img.astype(float)
         value = np.floor(img) if full == 255.0 else np.rint(img / 257.0)
         if negate:
             value = 255.0 - value
@@ -150,9 +142,7 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
                              f"{image_path.name}{' negated' if negate else ''} has the value {RAW_OCCUPIED} "
                              "(0 = free, others unknown), and no pixel has it (is the map trinary?)")
     else:
-        occ_prob = img / full if negate else (full - img) / full
-        occupied = occ_prob > occupied_thresh
-        unknown = ~occupied & (occ_prob >= free_thresh)
+        occupied, unknown = _classify(img, full, negate, occupied_thresh, free_thresh)
         if not occupied.any():
             raise TrackError(f"{yaml_path}: no occupied cell: no pixel of {image_path.name} is "
                              f"{'bright' if negate else 'dark'} enough for an occupancy probability above "
@@ -161,15 +151,17 @@ def load_map(yaml_path: str | Path) -> OccupancyMap:
                         unknown[::-1].copy())
 
 
-def _classify_by_table(img: np.ndarray, full: float, negate: int, occupied_thresh: float, free_thresh: float
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """(occupied, unknown) of an integer image in trinary/scale mode: the float rule of `load_map` evaluated once
-    per possible pixel value (256 or 65,536) and looked up, the same cells as evaluating it per pixel."""
-    values = np.arange(256 if img.dtype == np.uint8 else 65536, dtype=float)
+def _classify(img: np.ndarray, full: float, negate: int, occupied_thresh: float, free_thresh: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(occupied, unknown) in trinary/scale mode: p = (full - value) / full (value / full with negate),
+    p > occupied_thresh occupied, p >= free_thresh otherwise unknown. Integer pixels (one channel) look the
+    rule up in a table of every possible value (256 or 65,536), the same cells as evaluating it per pixel."""
+    table = img.dtype in (np.uint8, np.uint16)
+    values = np.arange(256 if img.dtype == np.uint8 else 65536, dtype=float) if table else img.astype(float)
     occ_prob = values / full if negate else (full - values) / full
     occupied = occ_prob > occupied_thresh
     unknown = ~occupied & (occ_prob >= free_thresh)
-    return occupied[img], unknown[img]
+    return (occupied[img], unknown[img]) if table else (occupied, unknown)
 
 
 def _map_thresholds(yaml_path: Path, meta: dict, mode: str) -> tuple[float, float]:
