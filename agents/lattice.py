@@ -410,7 +410,6 @@ class LatticeAgent(Agent):
         p = self.params
         reach = p.lateral_range_m + self.front
         pts, small = self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
-        box_xy = pts[small] if self.closed_loop is not None else None
         s_pts, l_pts, S = self.frenet(pts, path)
         if self._stations is not None:  # the nominal stations (speed x predict_time): one cached basis
             s_pts = s_pts * (self._stations[-1] / max(S[-1], 1e-9))
@@ -419,6 +418,8 @@ class LatticeAgent(Agent):
         moving: list = []
         if self.tracker is not None:  # moving clusters out of the static points, planned against per speed
             s_pts, l_pts, small, moving = self._track(s_pts, l_pts, small, path, S, e, slope)
+            if moving:  # the moving clusters are planned against in space-time, not by the closed-loop check
+                pts = pts[self._static]
         ctx = self._context(s_pts, l_pts, small, S, e, slope)
         if not self.with_speed:
             best, A, cost, clear_w, clear_b = self._choose(ctx, moving, S, 1.0)
@@ -426,7 +427,7 @@ class LatticeAgent(Agent):
         else:
             best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S)
         if self.closed_loop is not None:
-            best = self._closed_loop(best, A, cost, clear_b, box_xy, path, ratio * S[-1] / self._predict_time)
+            best = self._closed_loop(best, A, cost, clear_b, pts[small], path, ratio * S[-1] / self._predict_time)
         self.prev_target = float(self._d[best])
         self.speed_ratio = ratio
         self.last = {"clearance": float(min(clear_w[best], clear_b[best])), "wall_clearance": float(clear_w[best]),
@@ -576,6 +577,7 @@ class LatticeAgent(Agent):
             return s_pts, l_pts, small, []
         moving = [(s_pts[ids == c], l_pts[ids == c], t) for c, t in zip(clusters, tracks) if t.moving]
         keep = ~np.isin(ids, moving_ids)
+        self._static = keep
         return s_pts[keep], l_pts[keep], small[keep], moving
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
