@@ -81,3 +81,18 @@ def test_its_counters_are_in_episodes_csv(tmp_path):
     table = pd.read_csv(tmp_path / "run" / "episodes.csv")
     assert {"agent_steps", "agent_fallbacks", "agent_monitored"} <= set(table.columns)
     assert (table["agent_fallbacks"] > 0).all() and (table["agent_steps"] == table["steps"]).all()
+
+
+def test_the_bench_reports_the_guarded_cost(tmp_path, capsys):
+    from pwl.app.bench.bench import main as bench_main
+
+    env = PathPlanningEnv(NUDGE)
+    raceline_student(tmp_path / "zero.pt", env.obs_spec)
+    assert bench_main(["--student", str(tmp_path / "zero.pt"), "--json", "--quick"]) == 0
+    import json
+
+    out = json.loads(capsys.readouterr().out)
+    assert {"lattice_plan_us", "lattice_closed_loop_plan_us", "student_act_us", "guarded_act_us"} <= set(out)
+    assert 0 < out["guarded_fallback_share"] < 1  # the raceline student is handed over near the boxes only
+    assert bench_main(["--student", str(tmp_path / "missing.pt")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -211,9 +211,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m pwl.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quick", action="store_true", help="shorter timing windows")
+    parser.add_argument("--student", metavar="POLICY.pt", help="only the planners' cost per step, with this trained "
+                        "student alone and guarded (agents/guarded.py)")
     args = parser.parse_args(argv)
-    res = run(args.quick)
-    if args.json:
+    if args.student is not None:
+        from pwl.app.bench.bench_planners import bench_student
+        from pwl.app.pipeline.errors import guarded
+
+        return guarded(lambda: _print(bench_student(args.student, 3 if args.quick else 5), args.json), False,
+                       (ValueError,))
+    return _print(run(args.quick), args.json)
+
+
+def _print(res: dict, as_json: bool) -> int:
+    if as_json:
         print(json.dumps(res, indent=2))
         return 0
     for key, value in res.items():

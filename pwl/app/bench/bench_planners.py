@@ -72,3 +72,28 @@ def bench_planners(rounds: int = 5) -> dict:
             "lattice_closed_loop_plan_us": checked_us,
             "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us,
             "policy_candidates_act_us": candidates_us, "lattice_vs_candidates_cost": lattice_us / candidates_us}
+
+
+def bench_student(checkpoint: str, rounds: int = 5) -> dict:
+    """A trained student (`python -m pwl.bench --student POLICY.pt`): its cost per planning step
+    (`student_act_us`), the guarded agent's with it (`guarded_act_us`, agents/guarded.py) and the share of
+    steps the guarded agent handed to the lattice (`guarded_fallback_share`), on the observations above,
+    beside both lattices'."""
+    from agents.guarded import GuardedAgent
+
+    observations, spec = record_observations()
+    student = BCAgent(spec, spec["horizon"], checkpoint=Path(checkpoint))
+    guarded = GuardedAgent(spec, spec["horizon"], checkpoint=Path(checkpoint))
+    out = {"lattice_plan_us": per_call_us(LatticeAgent(spec, spec["horizon"]).act, observations, rounds),
+           "lattice_closed_loop_plan_us": per_call_us(LatticeAgent(spec, spec["horizon"], **CLOSED_LOOP).act,
+                                                      observations, rounds)}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out["student_act_us"] = per_call_us(student.act, observations, rounds)
+        guarded.reset()
+        out["guarded_act_us"] = per_call_us(guarded.act, observations, rounds)
+    finally:
+        torch.set_num_threads(threads)
+    out["guarded_fallback_share"] = guarded.stats["fallbacks"] / max(guarded.stats["steps"], 1)
+    return out
