@@ -173,3 +173,33 @@ def test_generated_pool_paths_are_absolute(tmp_path, monkeypatch):
     assert all(tmp_path.resolve() / "cache" in f.parents for f in first)
     monkeypatch.chdir("/")
     assert tracks.generated_pool({"count": 2, "seed": 7}, tmp_path / "cache") == first and len(calls) == 1
+
+
+def edge_room(folder: Path) -> float:
+    """Smallest distance (m) from a raceline point to the nearer edge of the centerline's widths, by projecting
+    onto the centerline polyline (independent of the optimiser)."""
+    files = track_files(folder)
+    c = read_centerline_csv(files["centerline"])
+    xy = load_waypoints(files["raceline"])[0][:, :2]
+    a, b = c[:, :2], np.roll(c[:, :2], -1, axis=0)
+    d = b - a
+    t = np.clip(np.einsum("pkj,kj->pk", xy[:, None, :] - a[None], d) / np.einsum("kj,kj->k", d, d), 0.0, 1.0)
+    foot = a[None] + t[..., None] * d[None]
+    k = np.argmin(np.hypot(*(xy[:, None, :] - foot).transpose(2, 0, 1)), axis=1)
+    rel = xy - foot[np.arange(len(xy)), k]
+    left = np.sign(d[k, 0] * rel[:, 1] - d[k, 1] * rel[:, 0])  # + left of the centerline
+    lateral = left * np.hypot(rel[:, 0], rel[:, 1])
+    return float(np.min(np.where(lateral >= 0, c[k, 3] - lateral, c[k, 2] + lateral)))
+
+
+def test_raceline_margin_keeps_the_line_off_the_edges(generated, tmp_path):
+    """`raceline_margin` (pwl.raceline --margin) moves the line off the edges by that much more; the default is
+    pwl.raceline's own (the same track as before, byte for byte)."""
+    wide = GenerateParams(count=3, seed=5, length=(70.0, 90.0), raceline_margin=0.25)
+    folder = generate_one(tmp_path, wide.seed, 0, wide)
+    half_car = 0.155
+    assert edge_room(folder) >= half_car + 0.25 - 0.02
+    assert edge_room(generated[0]) < half_car + 0.25 - 0.05  # the default line uses more of the width
+    same = generate_one(tmp_path / "default", SMALL.seed, 0, GenerateParams(**{**SMALL.model_dump(), "raceline_margin": None}))
+    name = same.name
+    assert (same / f"{name}_raceline.csv").read_bytes() == (generated[0] / f"{name}_raceline.csv").read_bytes()

@@ -27,4 +27,4 @@ eval:
   episodes: 1
   video: false
   tracks:
-    generated: {generate: {count: 1, seed: 300}}
+    generated: {generate: {count: 1, seed: 300, raceline_margin: 0.15}}  # a line with room for the tracking error

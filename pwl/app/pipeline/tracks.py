@@ -26,6 +26,7 @@ import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pydantic
@@ -57,6 +58,9 @@ class GenerateParams(StrictModel):
     min_radius: float = pydantic.Field(3.0, gt=0)  # m, tightest centerline corner
     corners: tuple[int, int] = (5, 10)  # corners of the polygon-style loops, drawn uniformly (many: F1-like)
     resolution: float = pydantic.Field(0.05, ge=0.01, le=1.0)  # m per map pixel
+    # the raceline's clearance from the track edges (pwl.raceline --margin; None: its default, 0.05 m): racing
+    # at speed needs room for the tracking error of a dynamic car (docs/design.md §4a)
+    raceline_margin: Optional[float] = pydantic.Field(None, ge=0.0, le=1.0)
 
     @pydantic.field_validator("length", "width", "corners", mode="before")
     @classmethod
@@ -219,7 +223,8 @@ def occupancy_image(centerline: np.ndarray, resolution: float, pad: float = 1.0)
 # --------------------------------------------------------------------------- one track on disk
 
 
-def write_track(folder: Path, name: str, centerline: np.ndarray, resolution: float, psi_convention: str) -> dict:
+def write_track(folder: Path, name: str, centerline: np.ndarray, resolution: float, psi_convention: str,
+                margin: float | None = None) -> dict:
     """Map, centerline, raceline (pwl.raceline) and meta.json of one track into `folder`."""
     import cv2
 
@@ -233,7 +238,7 @@ def write_track(folder: Path, name: str, centerline: np.ndarray, resolution: flo
     (folder / f"{name}_map.yaml").write_text(
         f"image: {name}_map.png\nmode: trinary\nresolution: {resolution}\n"
         f"origin: [{origin[0]:.3f}, {origin[1]:.3f}, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n")
-    result = optimize_raceline(centerline)
+    result = optimize_raceline(centerline) if margin is None else optimize_raceline(centerline, margin=margin)
     write_raceline_csv(folder / f"{name}_raceline.csv", result.waypoints, accel=result.accel,
                        psi_convention=psi_convention,
                        comment=f"minimum-curvature raceline (pwl.raceline) of {name}_centerline.csv")
@@ -277,7 +282,7 @@ def generate_one(out: Path, seed: int, index: int, p: GenerateParams, tries: int
         if folder.exists():
             shutil.rmtree(folder)
         try:
-            meta = write_track(folder, name, centerline, p.resolution, psi)
+            meta = write_track(folder, name, centerline, p.resolution, psi, p.raceline_margin)
             lap = pure_pursuit_lap(folder)  # loads the track: the track check runs here
         except (TrackError, ValueError) as e:
             last = str(e).splitlines()[0]
@@ -350,7 +355,8 @@ def generated_pool(params: dict | GenerateParams, cache_dir: str | Path) -> list
     paths: a results folder's config.yaml, which lists them, runs again from anywhere). Generated in a
     temporary folder: a failure leaves nothing in the cache (nor the cache folders it made)."""
     p = params if isinstance(params, GenerateParams) else GenerateParams(**params)
-    key = hashlib.sha256((json.dumps(p.model_dump(mode="json"), sort_keys=True) + GENERATOR_VERSION).encode())
+    fields = p.model_dump(mode="json", exclude={"raceline_margin"} if p.raceline_margin is None else None)
+    key = hashlib.sha256((json.dumps(fields, sort_keys=True) + GENERATOR_VERSION).encode())  # (keys as before)
     root = Path(cache_dir).resolve() / f"gen{p.seed}_{p.count}_{key.hexdigest()[:12]}"
     if not (root / "done").is_file():
         with staging(root.parent) as tmp:
@@ -469,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--min-radius", type=float, default=3.0, help="tightest corner radius, m")
     gen.add_argument("--corners", default="5,10", help="corner count range lo,hi of the polygon-style loops "
                      "(default 5,10; e.g. 15,30 with --length 250,550 for F1-like circuits)")
+    gen.add_argument("--raceline-margin", type=float, help="the raceline's clearance from the track edges, m "
+                     "(default: pwl.raceline's 0.05; more for racing at speed)")
     gen.add_argument("--plot", type=Path, help="image (PNG) with a grid of the generated tracks")
     chk = sub.add_parser("check", help="run the load-time track checks on track folders")
     chk.add_argument("folders", nargs="+")
@@ -481,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         return check_folders(args.folders, args.raceline)
     try:  # the options and the plot's file name first: a bad one is refused before any work
         p = GenerateParams(count=args.count, seed=args.seed, length=args.length, width=args.width,
-                           min_radius=args.min_radius, corners=args.corners)
+                           min_radius=args.min_radius, corners=args.corners, raceline_margin=args.raceline_margin)
         if args.out.exists() and not args.out.is_dir():
             raise ValueError(f"{args.out} exists and is not a folder")
         plot = check_output_file(args.plot, "--plot", image=True,  # into OUT, which this makes
