@@ -383,3 +383,17 @@ def test_nudge_random_dr_is_nudge_random_with_randomisation_and_the_dropout_filt
     for key in ("name", "output"):
         a.pop(key), b.pop(key)
     assert a == b
+
+
+def test_nudge_random_classify_dr_is_the_classifier_with_the_same_randomisation():
+    from pwl.app.pipeline.config import load_experiment
+
+    dr = load_experiment("assets/experiments/nudge_random_classify_dr.yaml")
+    plain = load_experiment("assets/experiments/nudge_random_classify.yaml")
+    ppo_dr = load_experiment("assets/experiments/nudge_random_dr.yaml")
+    assert dr.env.randomize == ppo_dr.env.randomize and dr.env.lidar_filter == "fill_dropouts"
+    a, b = dr.model_dump(), plain.model_dump()
+    a["env"]["randomize"], a["env"]["lidar_filter"] = {}, "none"
+    for key in ("name", "output"):
+        a.pop(key), b.pop(key)
+    assert a == b
