@@ -130,7 +130,7 @@ class LatticeParams(StrictModel):
     # closed-loop check (agents/closed_loop.py): simulate Pure Pursuit on the cheapest plans near a box, take the
     # first whose car clears the box points by closed_loop_margin_m (0 plans: off, the model-only planner)
     closed_loop_checks: int = pydantic.Field(0, ge=0, le=1000, description="plans simulated in cost order near a box")
-    closed_loop_margin_m: float = pydantic.Field(0.05, ge=0, le=2, description="the simulated car's clearance to "
+    closed_loop_margin_m: float = pydantic.Field(0.15, ge=0, le=2, description="the simulated car's clearance to "
                                                  "box points a plan needs")
     closed_loop_trigger_m: float = pydantic.Field(0.6, ge=0, le=10, description="check when the chosen plan's "
                                                   "modelled box clearance is below this")
