@@ -23,6 +23,9 @@ from pwl.raceline.from_map import (centerline_from_map, direction_of_file, infer
 from pwl.raceline.optimizer import RacelineResult, optimize_raceline, write_raceline
 from pwl.raceline.options import QP_SOLVERS, RacelineOptions
 
+GRAVITY = 9.81  # m/s^2
+SINGLE_TRACK_MU = 1.0489  # envs/config.py VehicleConfig.mu (f1tenth_gym's F1TENTH parameters)
+
 
 def plot_raceline(result: RacelineResult, path: str | Path, occ: OccupancyMap | None = None) -> None:
     """Bounds, centerline and the raceline coloured by speed, to an image file (Agg backend)."""
@@ -63,20 +66,41 @@ def plot_raceline(result: RacelineResult, path: str | Path, occ: OccupancyMap | 
 
 
 def _options(parser: argparse.ArgumentParser) -> None:
-    for flag, name, text in (("--width-car", "width_car", "car width (m)"),
-                             ("--length-car", "length_car", "car length (m), body centred on the wheelbase"),
-                             ("--margin", "margin", "clearance between the car and the edge (m)"),
-                             ("--spacing", "spacing", "waypoint spacing (m)"),
-                             ("--v-max", "v_max", "top speed (m/s)"),
-                             ("--a-lat-max", "a_lat_max", "lateral acceleration limit (m/s^2)"),
-                             ("--a-long-max", "a_long_max", "acceleration limit (m/s^2)"),
-                             ("--a-brake-max", "a_brake_max", "braking limit (m/s^2)")):
+    for flags, name, text in ((("--width-car",), "width_car", "car width (m)"),
+                              (("--length-car",), "length_car", "car length (m), body centred on the wheelbase"),
+                              (("--margin",), "margin", "clearance between the car and the edge (m)"),
+                              (("--spacing",), "spacing", "waypoint spacing (m)"),
+                              (("--v-max",), "v_max", "top speed (m/s)"),
+                              (("--a-lat-max", "--ay-max"), "a_lat_max", "lateral acceleration limit (m/s^2)"),
+                              (("--a-long-max", "--ax-max"), "a_long_max", "acceleration limit (m/s^2)"),
+                              (("--a-brake-max",), "a_brake_max", "braking limit (m/s^2)")):
         default = getattr(RacelineOptions, name)
-        parser.add_argument(flag, type=float, default=default, help=f"{text}, default {default:.3g}")
+        friction = " (or from --mu)" if name.startswith("a_") else ""
+        parser.add_argument(*flags, dest=name, type=float, default=None,
+                            help=f"{text}, default {default:.3g}{friction}")
+    parser.add_argument("--mu", type=float, help="tyre-road friction coefficient: the friction ellipse's lateral "
+                        "and braking limits become mu x 9.81 m/s^2, the acceleration limit that or the car's "
+                        f"a_max {VehicleParams().max_accel:g} m/s^2, whichever is smaller (the single-track model's "
+                        f"mu is {SINGLE_TRACK_MU}); an explicit --a-*-max wins")
     parser.add_argument("--bounds", choices=("map", "csv", "both"),
                         help="lateral bounds from the map's free space, the centerline's widths, "
                              "or both (default: map when --map is given, else csv)")
     parser.add_argument("--qp-solver", choices=QP_SOLVERS, default="piqp", help="QP solver")
+
+
+def _option_values(args) -> dict:
+    """RacelineOptions' values from the command line: given ones, then --mu's friction limits, then defaults."""
+    values = {name: getattr(args, name) for name in ("width_car", "length_car", "margin", "spacing", "v_max",
+                                                     "a_lat_max", "a_long_max", "a_brake_max")}
+    if args.mu is not None:
+        if not 0 < args.mu < 10:
+            raise ValueError(f"--mu {args.mu:g}: a friction coefficient in (0, 10)")
+        grip = args.mu * GRAVITY
+        friction = {"a_lat_max": grip, "a_brake_max": grip, "a_long_max": min(grip, VehicleParams().max_accel)}
+        values.update({k: v for k, v in friction.items() if values[k] is None})
+    values = {k: v for k, v in values.items() if v is not None}
+    length = values.get("length_car", RacelineOptions.length_car)
+    return {**values, "rear_overhang": max(0.0, 0.5 * (length - VehicleParams().wheelbase))}
 
 
 def _inputs(args) -> dict[str, Path]:
@@ -147,12 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pwl.raceline: error: {problem}", file=sys.stderr)
         return 2
     try:  # options and output paths first: a bad one is refused before any work
-        opts = RacelineOptions(
-            width_car=args.width_car, length_car=args.length_car,
-            rear_overhang=max(0.0, 0.5 * (args.length_car - VehicleParams().wheelbase)),
-            margin=args.margin, spacing=args.spacing, v_max=args.v_max, a_lat_max=args.a_lat_max,
-            a_long_max=args.a_long_max, a_brake_max=args.a_brake_max,
-            bounds=args.bounds or "auto", qp_solver=args.qp_solver)
+        opts = RacelineOptions(**_option_values(args), bounds=args.bounds or "auto", qp_solver=args.qp_solver)
         output = check_output_file(args.output, "-o")
         plot = check_output_file(args.plot, "--plot", image=True) if args.plot else None
         check_distinct({"-o": output, "--plot": plot}, _inputs(args))
