@@ -175,6 +175,28 @@ def test_generated_pool_paths_are_absolute(tmp_path, monkeypatch):
     assert tracks.generated_pool({"count": 2, "seed": 7}, tmp_path / "cache") == first and len(calls) == 1
 
 
+def test_a_pool_generated_twice_at_once_keeps_the_first_in_place(tmp_path, monkeypatch):
+    """Two runs generating the same pool at once (a sweep's workers): the one that finishes second keeps the
+    first one's folders (which that run is reading) and discards its own copy."""
+    import pwl.app.pipeline.tracks as tracks
+
+    seen = {"calls": 0}
+
+    def fake_generate(out, p):
+        seen["calls"] += 1
+        (Path(out) / f"gen{p.seed}_000").mkdir(parents=True)
+        (Path(out) / f"gen{p.seed}_000" / "who").write_text(str(seen["calls"]))
+        if seen["calls"] == 1:  # while the first run generates, a second one generates the same pool and finishes
+            seen["second"] = tracks.generated_pool({"count": 1, "seed": 9}, tmp_path / "cache")
+
+    monkeypatch.setattr(tracks, "generate", fake_generate)
+    first = tracks.generated_pool({"count": 1, "seed": 9}, tmp_path / "cache")
+    assert first == seen["second"] and first[0].is_dir()
+    assert (first[0] / "who").read_text() == "2"  # the pool the second run moved in first, untouched
+    leftovers = [p.name for p in (tmp_path / "cache").iterdir() if p.name.endswith(".tmp")]
+    assert not leftovers
+
+
 def edge_room(folder: Path) -> float:
     """Smallest distance (m) from a raceline point to the nearer edge of the centerline's widths, by projecting
     onto the centerline polyline (independent of the optimiser)."""

@@ -363,9 +363,28 @@ def generated_pool(params: dict | GenerateParams, cache_dir: str | Path) -> list
             pool = tmp / root.name
             generate(pool, p)
             (pool / "done").write_text("ok\n")
-            shutil.rmtree(root, ignore_errors=True)
-            os.replace(pool, root)
+            with _cache_lock(root):  # another run may have generated the same pool meanwhile: keep theirs
+                if not (root / "done").is_file():
+                    shutil.rmtree(root, ignore_errors=True)  # an incomplete one (a run killed mid-move)
+                    os.replace(pool, root)
     return sorted(f for f in root.iterdir() if f.is_dir())
+
+
+@contextmanager
+def _cache_lock(root: Path):
+    """An exclusive lock of the cache entry `root` across processes (a `.lock` file beside it; POSIX flock,
+    none where fcntl is missing): runs that generate the same pool at once never replace a pool in use."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover (not POSIX)
+        yield
+        return
+    with open(root.parent / f".{root.name}.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def materialise_pools(exp, cache_dir: str | Path = Path("results") / ".cache" / "tracks") -> None:
