@@ -19,10 +19,9 @@ from typing import Any, Optional
 import numpy as np
 import pydantic
 
-from agents.closed_loop import ClosedLoop
 from agents.lattice import LatticeAgent
 from agents.policy import PolicyAgent
-from pwl.core.interfaces import Agent, StrictModel, VehicleParams
+from pwl.core.interfaces import Agent, StrictModel
 from pwl.core.registry import register
 
 
@@ -53,13 +52,8 @@ class GuardedAgent(Agent):
             from agents.lattice import LatticeError
 
             raise LatticeError("agent guarded plans offsets only (env.action offsets)")
-        if lat.closed_loop is None:  # the monitor's own rollouts
-            la = lat.params.tracking_lookahead_m if lat.params.tracking_lookahead_m > 0 else 0.8
-            self.check = ClosedLoop(VehicleParams.of(obs_spec["vehicle"]), la, 0.8 * lat._predict_time,
-                                    lat.params.closed_loop_dt, lat._dt)
-        else:
-            self.check = lat.closed_loop  # one estimate of the car's speed and steering for both
-        self._shared = lat.closed_loop is not None
+        self._shared = lat.closed_loop is not None  # one estimate of the car's speed and steering for both
+        self.check = lat.closed_loop if self._shared else lat.new_closed_loop()
         speed = obs_spec.get("speed")
         self._speed = float(speed) if speed else None
         self.stats = {"steps": 0, "fallbacks": 0, "monitored": 0}
@@ -76,10 +70,9 @@ class GuardedAgent(Agent):
         offsets = self.student.act(obs, deterministic)
         o = np.asarray(obs, dtype=float)
         path = o[lat._path].reshape(lat.H, 2)
-        reach = lat.params.lateral_range_m + lat.front
-        pts, small = lat.points(o[lat._lidar], (path.min(axis=0) - reach, path.max(axis=0) + reach))
+        pts, small = lat.path_points(o[lat._lidar], path)
         boxes = pts[small]
-        ego = float(o[lat._speed][0]) if lat._speed is not None else None
+        ego = lat.observed_speed(o)
         speed = self._speed if self._speed is not None else float(
             np.sum(np.hypot(*np.diff(path, axis=0).T)) / lat._predict_time)
         rows = self.check.rollout(path, offsets, speed, ego)

@@ -205,14 +205,26 @@ class LatticeAgent(Agent):
         self._speed = sl.get("ego_speed")  # observation ego_speed: the tracker's own motion from it
         self._ego_speed: float | None = None
         self.last_tracks: list = []
-        self.closed_loop = None
-        if p.closed_loop_checks > 0:
-            from agents.closed_loop import ClosedLoop
-
-            vehicle = VehicleParams.of(veh)
-            la = p.tracking_lookahead_m if p.tracking_lookahead_m > 0 else 0.8
-            self.closed_loop = ClosedLoop(vehicle, la, 0.8 * self._predict_time, p.closed_loop_dt, self._dt)
+        self.closed_loop = self.new_closed_loop() if p.closed_loop_checks > 0 else None
         self.closed_loop_stats = {"checked": 0, "rollouts": 0, "changed": 0}
+
+    def new_closed_loop(self):
+        """The closed-loop rollouts of this planner's car and Pure Pursuit (agents/closed_loop.py)."""
+        from agents.closed_loop import ClosedLoop
+
+        p = self.params
+        la = p.tracking_lookahead_m if p.tracking_lookahead_m > 0 else 0.8
+        return ClosedLoop(VehicleParams.of(self.obs_spec["vehicle"]), la, 0.8 * self._predict_time,
+                          p.closed_loop_dt, self._dt)
+
+    def path_points(self, ranges: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`points` of the scan near the car-frame horizon path (H, 2): what `plan` plans against."""
+        reach = self.params.lateral_range_m + self.front
+        return self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
+
+    def observed_speed(self, obs: np.ndarray) -> float | None:
+        """The car's own speed from the observation (`ego_speed`), None without it."""
+        return float(obs[self._speed][0]) if self._speed is not None else None
 
     @property
     def candidates(self) -> int:
@@ -407,9 +419,7 @@ class LatticeAgent(Agent):
 
     def plan(self, ranges: np.ndarray, path: np.ndarray) -> np.ndarray:
         """Offsets (H,) for a scan and a car-frame horizon path (H, 2)."""
-        p = self.params
-        reach = p.lateral_range_m + self.front
-        pts, small = self.points(ranges, (path.min(axis=0) - reach, path.max(axis=0) + reach))
+        pts, small = self.path_points(ranges, path)
         s_pts, l_pts, S = self.frenet(pts, path)
         if self._stations is not None:  # the nominal stations (speed x predict_time): one cached basis
             s_pts = s_pts * (self._stations[-1] / max(S[-1], 1e-9))
@@ -582,7 +592,7 @@ class LatticeAgent(Agent):
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         obs = np.asarray(obs, dtype=float)
-        self._ego_speed = float(obs[self._speed][0]) if self._speed is not None else None
+        self._ego_speed = self.observed_speed(obs)
         plan = self.plan(obs[self._lidar], obs[self._path].reshape(self.H, 2))
         self.prev = plan
         return np.append(plan, self.speed_ratio) if self.with_speed else plan
