@@ -13,6 +13,7 @@ inputs as in nudge_random.yaml. Single-threaded (torch 1 thread), like an env wo
 from __future__ import annotations
 
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,17 @@ from pwl.app.bench.timing import per_call_us
 CLOSED_LOOP = {"closed_loop_checks": 8, "closed_loop_margin_m": 0.15}  # the settings of docs/nudging.md
 NUDGE_ENV = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
              "obstacles": {"layout": "random", "count": 3}}
+
+
+@contextmanager
+def one_torch_thread():
+    """torch on one thread inside the block (an env worker's setting), the caller's count restored after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def record_observations(steps: int = 150, seed: int = 3) -> tuple[list[np.ndarray], dict]:
@@ -51,9 +63,7 @@ def bench_planners(rounds: int = 5) -> dict:
     lattice_us = per_call_us(lattice.act, observations, rounds)
     checked = LatticeAgent(spec, spec["horizon"], **CLOSED_LOOP)  # the closed-loop check (agents/closed_loop.py)
     checked_us = per_call_us(checked.act, observations, rounds)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         actor = Actor(spec["obs_dim"], spec["horizon"]).eval()
 
         @torch.no_grad()
@@ -66,8 +76,6 @@ def bench_planners(rounds: int = 5) -> dict:
             save_policy(Path(tmp) / "policy.pt", CandidateActor(spec["obs_dim"], spec).eval(), spec, "bc")
             classifier = BCAgent(spec, spec["horizon"], checkpoint=Path(tmp) / "policy.pt")
         candidates_us = per_call_us(classifier.act, observations, rounds)
-    finally:
-        torch.set_num_threads(threads)
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
             "lattice_closed_loop_plan_us": checked_us,
             "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us,
@@ -87,13 +95,9 @@ def bench_student(checkpoint: str, rounds: int = 5) -> dict:
     out = {"lattice_plan_us": per_call_us(LatticeAgent(spec, spec["horizon"]).act, observations, rounds),
            "lattice_closed_loop_plan_us": per_call_us(LatticeAgent(spec, spec["horizon"], **CLOSED_LOOP).act,
                                                       observations, rounds)}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         out["student_act_us"] = per_call_us(student.act, observations, rounds)
         guarded.reset()
         out["guarded_act_us"] = per_call_us(guarded.act, observations, rounds)
-    finally:
-        torch.set_num_threads(threads)
     out["guarded_fallback_share"] = guarded.stats["fallbacks"] / max(guarded.stats["steps"], 1)
     return out
