@@ -33,7 +33,7 @@ import pydantic
 
 from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, StrictModel, VehicleParams
-from pwl.core.planning import start_state
+from pwl.core.planning import candidate_offsets, start_state
 from pwl.core.registry import register
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
@@ -315,7 +315,7 @@ class LatticeAgent(Agent):
         P0, P1, P2 = self._basis(S)
         if rows is not None:
             P0, P1, P2 = P0[rows], P1[rows], P2[rows]
-        return np.clip(P0 + e * P1 + slope * P2, -self.max_offset, self.max_offset)
+        return candidate_offsets(P0, P1, P2, e, slope, self.max_offset)
 
     def path_candidates(self, path: np.ndarray, rows=None) -> np.ndarray:
         """The candidates' offsets for a car-frame horizon path (H, 2), as `plan` computes them."""

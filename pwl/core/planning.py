@@ -206,3 +206,11 @@ def start_state(path: np.ndarray) -> tuple[float, float]:
     e = float(path[0, 0] * t0[1] - path[0, 1] * t0[0])  # (car - p0) . left normal
     slope = min(max(math.tan(-math.atan2(t0[1], t0[0])), -1.0), 1.0)  # d e / d s, clipped to [-1, 1]
     return e, float(slope)
+
+
+def candidate_offsets(P0: np.ndarray, P1: np.ndarray, P2: np.ndarray, e: float, slope: float,
+                      max_offset: float) -> np.ndarray:
+    """The lattice's candidates (agents/lattice.py) from their tables and the start state (`start_state`):
+    clip(P0 + e P1 + slope P2, +-max_offset); the simulator's planner and the car's exported classifier
+    (pwl/ros/policy.py) both compute them here."""
+    return np.clip(P0 + e * P1 + slope * P2, -max_offset, max_offset)

@@ -29,7 +29,7 @@ import numpy as np
 
 from pwl.core.errors import UserError
 from pwl.core.mlp import mlp_forward
-from pwl.core.planning import start_state
+from pwl.core.planning import candidate_offsets, start_state
 
 FORMAT = "pwl-onnx/1"
 INPUT, OUTPUT = "obs", "offsets"
@@ -160,7 +160,7 @@ class OnnxPolicy:
                 k = int(np.argmax(x))
                 e, slope = start_state(np.asarray(obs, dtype=float)[self._path].reshape(self.horizon, 2))
                 P0, P1, P2 = self._cand
-                x = np.clip(P0[k] + e * P1[k] + slope * P2[k], -self.max_offset, self.max_offset)
+                x = candidate_offsets(P0[k], P1[k], P2[k], e, slope, self.max_offset)
             o = x.astype(np.float64)  # PolicyAgent.act, then the env's clip (float64, envs/path_env.py step)
             return np.minimum(np.maximum(o, -self.max_offset), self.max_offset)
         self._feed[0] = obs
