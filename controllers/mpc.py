@@ -1,5 +1,8 @@
 """Kinematic MPC (paper eq. 8-9): track the path with a linearised, sparse QP solved by OSQP.
 
+`model: steady_state` swaps the kinematic bicycle for the single-track car's steady cornering (understeer
+and the rear axle's slip; docs/design.md §4a), for racing speed on `env.vehicle.model: single_track`.
+
 The QP is built once with a fixed sparsity pattern; every solve only rewrites its numbers
 (`update(q, l, u, Ax)`) and warm starts from the previous plan shifted by one step.
 """
@@ -10,6 +13,8 @@ import math
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from typing import Literal
+
 from pydantic import Field, field_validator, model_validator
 
 from pwl.core.geometry import drop_repeated_points, path_heading
@@ -61,6 +66,15 @@ class MPCParams(StrictModel):
     eps_abs: float = Field(1e-4, gt=0)
     eps_rel: float = Field(1e-4, ge=0)
     polish: bool = False
+    model: Literal["kinematic", "steady_state"] = Field(
+        "kinematic", description="prediction model: the kinematic bicycle, or the single-track model's steady "
+        "cornering (understeer and the rear axle's slip, linear tyres; docs/design.md §4a)")
+    understeer_gradient: float | None = Field(
+        None, ge=-1, le=1, description="steady_state: K [rad per m/s^2], the circle's curvature tan(delta) / "
+        "(L + K v^2), < 0 oversteer; None = the env's car (0 outside an env, or on the kinematic car)")
+    rear_slip_gain: float | None = Field(
+        None, ge=0, le=1, description="steady_state: the rear axle's slip angle per m/s^2 of lateral "
+        "acceleration [rad s^2/m]; None = the env's car")
 
     @field_validator("Q", "Q_H")
     @classmethod
@@ -91,13 +105,14 @@ class MPCParams(StrictModel):
 
 
 def linearized_dynamics(v: np.ndarray, theta: np.ndarray, accel: np.ndarray, delta: np.ndarray,
-                        dt: float, wheelbase: float) -> tuple[np.ndarray, np.ndarray]:
+                        dt: float, wheelbase: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of the kinematic model linearised at (v, theta, a, delta).
 
     The state Jacobian J is nilpotent (J^3 = 0), so exp(J dt) = I + J dt + J^2 dt^2 / 2 and
     Gamma = int_0^dt exp(J s) ds = dt I + J dt^2 / 2 + J^2 dt^3 / 6 hold exactly: no Euler error,
     which at 2 m/s in a 1.25 m turn would misplace each 0.1 s prediction step by ~1.5 cm.
-    Vectorised over the N linearisation points. Returns the A/B values (N, 12) in
+    Vectorised over the N linearisation points (`wheelbase` a number or one per point: the steady-state
+    model's effective wheelbase L + K v^2, held constant over each step). Returns the A/B values (N, 12) in
     DYNAMIC_ENTRIES order (the rest of A is the identity) and the step Gamma f (N, 4) the
     linearised model takes from the linearisation point itself.
     """
@@ -165,6 +180,9 @@ class KinematicMPC(Controller):
         super().__init__(*args, **kwargs)
         p, veh = self.params, self.vehicle
         self.N = p.horizon
+        steady = p.model == "steady_state"
+        self.understeer = (p.understeer_gradient or 0.0) if steady else 0.0
+        self.rear_slip = (p.rear_slip_gain or 0.0) if steady else 0.0
         self.max_accel = p.max_accel if p.max_accel is not None else veh.max_accel
         self.max_steer = p.max_steer if p.max_steer is not None else veh.max_steer
         rate = p.max_steer_rate if p.max_steer_rate is not None else veh.max_steer_rate
@@ -195,6 +213,24 @@ class KinematicMPC(Controller):
         self.plan_u: np.ndarray | None = None   # (N, 2)
         self._y: np.ndarray | None = None       # duals of the last successful solve
         self._last_ref: np.ndarray | None = None
+
+    def wheelbase(self, v: np.ndarray | float) -> np.ndarray | float:
+        """The prediction model's wheelbase at speed v: L for the kinematic model, L + K v^2 (the steady
+        circle of the single-track model, curvature tan(delta) / (L + K v^2)) for `steady_state`."""
+        L = self.vehicle.wheelbase  # an oversteering car (K < 0): no shorter than L / 4 past its critical speed
+        return np.maximum(L + self.understeer * np.square(v), 0.25 * L)
+
+    def course(self, z: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """The state the prediction model moves: the rear axle's heading turned by its steady slip angle
+        (rear_slip x the lateral acceleration of the reference's first step, v^2 kappa), so that the
+        position moves along the angle; the kinematic model's angle is the heading itself."""
+        if self.rear_slip == 0.0:
+            return z
+        ds = float(np.hypot(*(ref[1, :2] - ref[0, :2])))
+        kappa = (ref[1, TH] - ref[0, TH]) / ds if ds > 1e-6 else 0.0
+        z = z.copy()
+        z[TH] -= self.rear_slip * float(z[V]) ** 2 * kappa
+        return z
 
     # ------------------------------------------------------------------ QP structure (once)
 
@@ -361,7 +397,7 @@ class KinematicMPC(Controller):
         ds = np.maximum(np.diff(s), 1e-6)
         u_ref = np.empty((self.N, NU))
         u_ref[:, A_] = np.diff(ref[:, V]) / p.dt_mpc
-        u_ref[:, D_] = np.arctan(self.vehicle.wheelbase * np.diff(ref[:, TH]) / ds)
+        u_ref[:, D_] = np.arctan(self.wheelbase(ref[:-1, V]) * np.diff(ref[:, TH]) / ds)
         np.clip(u_ref, self._u_lo, -self._u_lo, out=u_ref)
         return ref, u_ref
 
@@ -377,7 +413,7 @@ class KinematicMPC(Controller):
         """Write this call's numbers into the fixed-structure QP (deviation variables)."""
         N, p = self.N, self.params
         vals, step = linearized_dynamics(ref[:N, V], ref[:N, TH], u_ref[:, A_], u_ref[:, D_],
-                                         p.dt_mpc, self.vehicle.wheelbase)
+                                         p.dt_mpc, self.wheelbase(ref[:N, V]))
         self._Ax[self._dyn_slots] = -vals
         # Rate cost on u = u_ref + du: the reference's own input changes enter linearly.
         du_ref = np.diff(u_ref, axis=0)
@@ -423,6 +459,7 @@ class KinematicMPC(Controller):
 
     def _solve(self, z: np.ndarray) -> tuple[float, float]:
         ref, u_ref = self.reference(z)
+        z = self.course(z, ref)
         self._update_qp(z, ref, u_ref)
         shifted_z, shifted_u = self._shifted_plan(z, ref, u_ref)
         self._prob.warm_start(x=np.concatenate([(shifted_z - ref).ravel(), (shifted_u - u_ref).ravel()]),

@@ -351,6 +351,20 @@ class VehicleConfig(StrictModel):
                                  v_switch=self.v_switch, tyre=self.tyre, front=Pacejka(**pj.front.model_dump()),
                                  rear=Pacejka(**pj.rear.model_dump()))
 
+    def steady_cornering(self) -> dict[str, float]:
+        """The car's steady cornering for a controller's prediction model (controllers/mpc.py `steady_state`):
+        the understeer gradient K [rad per m/s^2] (the circle's curvature tan(delta) / (L + K v^2)) and the rear
+        axle's slip angle per m/s^2 of lateral acceleration, from the tyres' cornering stiffness per unit load
+        (linear: C_S; Pacejka: the slope at zero slip, B C D) with the static loads. Zeros for the kinematic car."""
+        if self.model == "kinematic":
+            return {"understeer_gradient": 0.0, "rear_slip_gain": 0.0}
+        if self.tyre == "linear":
+            front, rear = self.C_Sf, self.C_Sr
+        else:
+            front, rear = (t.B * t.C * t.D for t in (self.pacejka.front, self.pacejka.rear))
+        grip = self.mu * GRAVITY
+        return {"understeer_gradient": (1.0 / front - 1.0 / rear) / grip, "rear_slip_gain": 1.0 / (rear * grip)}
+
     def model_spec(self) -> dict | None:
         """What a policy's spec records of the model (`vehicle_model`): None for the kinematic model (specs
         from before the single-track model hold no such entry), else the model and all its parameters."""
@@ -358,6 +372,20 @@ class VehicleConfig(StrictModel):
             return None
         keep = ("model", "tyre", "mu", "C_Sf", "C_Sr", "h", "m", "I_z", "v_switch", "pacejka")
         return {k: v for k, v in self.model_dump().items() if k in keep}
+
+
+def controller_params(name: str, params: dict, speed: float | None, action: str, vehicle: VehicleConfig) -> dict:
+    """The parameters an env builds controller `name` with: `params`, plus what it left to the env (None):
+    `speed` = env.speed (with `action: offsets`; with offsets_speed the controller drives the path's scaled
+    speed), and a prediction model's car constants (`understeer_gradient`, `rear_slip_gain`) = the env's car."""
+    params = dict(params)
+    fields_ = getattr(registry.params_model("controller", name), "model_fields", {})
+    if params.get("speed") is None and speed is not None and "speed" in fields_ and action == "offsets":
+        params["speed"] = speed
+    for key, value in vehicle.steady_cornering().items():
+        if key in fields_ and params.get(key) is None:
+            params[key] = value
+    return params
 
 
 def vehicle_spec(vehicle: VehicleConfig) -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 
 from envs.compiled import compiled_substeps
 from envs.episode_stats import episode_stats
-from envs.config import PathEnvConfig, draw_count, parse_env_config, vehicle_spec
+from envs.config import PathEnvConfig, controller_params, draw_count, parse_env_config, vehicle_spec
 from envs.observations import Observation
 from envs.moving_boxes import MovingBoxes
 from envs.opponents import BoxInTheWay, OpponentError, Opponents
@@ -152,13 +152,10 @@ class PathPlanningEnv(gym.Env):
     # ------------------------------------------------------------------ set-up helpers
 
     def _make_controller(self):
-        """One speed: the controller tracks env.speed unless its own `speed` is set explicitly."""
+        """One speed: the controller tracks env.speed unless its own `speed` is set explicitly (envs/config.py
+        `controller_params`)."""
         cfg, ctrl = self.cfg.env, self.cfg.controller
-        params = dict(ctrl.params)
-        model = registry.params_model("controller", ctrl.name)
-        if params.get("speed") is None and cfg.speed is not None and "speed" in getattr(model, "model_fields", {}) \
-                and cfg.action == "offsets":  # offsets_speed: the controller drives the path's (scaled) speed
-            params["speed"] = cfg.speed
+        params = controller_params(ctrl.name, ctrl.params, cfg.speed, cfg.action, cfg.vehicle)
         return registry.make("controller", ctrl.name, vehicle=self.vehicle, dt=cfg.dt, **params)
 
     def _use_track(self, index: int) -> None:

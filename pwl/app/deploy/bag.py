@@ -62,17 +62,17 @@ def episode_file(run_dir: Path, episode: int | None) -> Path:
 
 
 def make_controller(cfg: dict, vehicle, dt: float):
-    """The run's controller as the env built it (envs/path_env.py `_make_controller`)."""
+    """The run's controller as the env built it (envs/config.py `controller_params`)."""
     import controllers  # noqa: F401  (registers them)
+    from envs.config import VehicleConfig, controller_params
     from pwl.core import registry
 
     section = dict(cfg.get("controller") or {})
     name = section.pop("name", "pure_pursuit")
     params = dict(section.pop("params", {}) or {}, **section)
-    model = registry.params_model("controller", name)
-    speed = (cfg.get("env") or {}).get("speed")
-    if params.get("speed") is None and speed is not None and "speed" in getattr(model, "model_fields", {}):
-        params["speed"] = speed
+    env = cfg.get("env") or {}
+    params = controller_params(name, params, env.get("speed"), env.get("action", "offsets"),
+                               VehicleConfig(**(env.get("vehicle") or {})))
     return registry.make("controller", name, vehicle=vehicle, dt=dt, **params)
 
 
