@@ -140,6 +140,14 @@ class EgoSpeed(Component):
         return np.array([self.env.model.v])
 
 
+def component_size(name: str, env_cfg) -> int:
+    """How many entries component `name` adds to the observation under an env config (no env needed)."""
+    c = env_cfg
+    sizes = {"lidar": c.lidar_beams, "horizon_path": 2 * c.horizon, "pose": 2, "prev_offsets": c.horizon,
+             "lidar_history": c.lidar_history * c.lidar_beams, "ego_speed": 1}
+    return int(sizes[name])
+
+
 COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory,
                                                                EgoSpeed)}
 

@@ -19,7 +19,7 @@ import numpy as np
 from envs.compiled import compiled_substeps
 from envs.episode_stats import episode_stats
 from envs.config import PathEnvConfig, controller_params, draw_count, parse_env_config, vehicle_spec
-from envs.observations import Observation
+from envs.observations import Observation, component_size
 from envs.moving_boxes import MovingBoxes
 from envs.opponents import BoxInTheWay, OpponentError, Opponents
 from envs.realism import SINGLE_TRACK_ONLY, Realism, draw, spec_entry
@@ -34,6 +34,19 @@ from pwl.core.planning import ReferencePath, modified_path, world_to_car
 from pwl.core.scans import fill_dropouts
 
 _warned: set[str] = set()  # the settings warned about (once per process)
+
+
+def obs_spec_of(cfg) -> dict[str, Any]:
+    """The obs spec of an env config (`PathPlanningEnv.obs_spec`; also what a run folder's config.yaml gives,
+    pwl/app/results/failures.py): every setting that changes what a policy sees or what its action means."""
+    return {"observation": list(cfg.observation), "obs_dim": sum(component_size(n, cfg) for n in cfg.observation),
+            "lidar_beams": cfg.lidar_beams, "lidar_fov_deg": cfg.lidar_fov_deg, "lidar_range": cfg.lidar_range,
+            "lidar_offset": cfg.lidar_offset, "horizon": cfg.horizon, "predict_time": cfg.predict_time,
+            "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
+            **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
+            **({"action": cfg.action, "min_speed_ratio": cfg.min_speed_ratio} if cfg.action != "offsets" else {}),
+            **({"lidar_filter": cfg.lidar_filter} if cfg.lidar_filter != "none" else {}),
+            **spec_entry(cfg), **({"lidar_history": cfg.lidar_history} if "lidar_history" in cfg.observation else {})}
 
 
 class PathPlanningEnv(gym.Env):
@@ -238,15 +251,7 @@ class PathPlanningEnv(gym.Env):
     @property
     def obs_spec(self) -> dict[str, Any]:
         """Every setting that changes what a policy sees or what its action means (checked on load)."""
-        cfg = self.cfg.env
-        return {"observation": list(cfg.observation), "obs_dim": int(self.observation_space.shape[0]),
-                "lidar_beams": cfg.lidar_beams, "lidar_fov_deg": cfg.lidar_fov_deg, "lidar_range": cfg.lidar_range,
-                "lidar_offset": cfg.lidar_offset, "horizon": cfg.horizon, "predict_time": cfg.predict_time,
-                "speed": cfg.speed, "max_offset": cfg.max_offset, "planner_hz": cfg.planner_hz,
-                **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
-                **({"action": cfg.action, "min_speed_ratio": cfg.min_speed_ratio} if cfg.action != "offsets" else {}),
-                **({"lidar_filter": cfg.lidar_filter} if cfg.lidar_filter != "none" else {}),
-                **spec_entry(cfg), **self.observe.spec_entry()}
+        return obs_spec_of(self.cfg.env)
 
     # ------------------------------------------------------------------ gym API
 

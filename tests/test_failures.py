@@ -46,7 +46,8 @@ class ConstAgent(Agent):
         return np.full(self.action_dim, self.params.offset)
 
 
-def _experiment(folder: Path, name: str, box_s: float, agent: dict, save_steps: bool = True) -> Path:
+def _experiment(folder: Path, name: str, box_s: float, agent: dict, save_steps: bool = True, env: dict | None = None
+                ) -> Path:
     m, rl = folder / "ring.yaml", folder / "ring_raceline.csv"
     ref = ReferencePath(Track.load(map=str(m), raceline=str(rl)).waypoints)
     box = ref.sample(np.array([box_s]))[0, :2]
@@ -55,7 +56,7 @@ def _experiment(folder: Path, name: str, box_s: float, agent: dict, save_steps: 
     exp = {"name": name, "output": str(folder / name), "track": {"map": str(m), "raceline": str(rl)},
            "obstacles": {"layout": "one", "file": str(folder / f"{name}_boxes.yaml"), "start_clearance_m": 0.5},
            "env": {"predict_time": 2.0, "random_start": False,
-                   "observation": ["lidar", "horizon_path", "prev_offsets"]},
+                   "observation": ["lidar", "horizon_path", "prev_offsets"], **(env or {})},
            "agent": agent, "eval": {"episodes": 1, "video": False, "save_steps": save_steps, "progress_bar": False}}
     path = folder / f"{name}.yaml"
     path.write_text(yaml.safe_dump(exp))
@@ -71,19 +72,53 @@ def runs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("failures")
     write_circle_track(folder)
     specs = {"box": (3.0, {"name": "zero"}, True), "far_side": (2.0, {"name": "test_failures_const"}, True),
-             "wall": (20.0, {"name": "test_failures_const"}, True), "nosteps": (3.0, {"name": "zero"}, False)}
+             "wall": (20.0, {"name": "test_failures_const"}, True), "nosteps": (3.0, {"name": "zero"}, False),
+             "lattice": (3.0, {"name": "lattice", "motion": True, "wall_margin_m": 0.12}, True)}
     logger = logging.getLogger("pwl")
     saved = logger.handlers[:]
     out = {}
     try:
         for name, (box_s, agent, steps) in specs.items():
-            path = _experiment(folder, name, box_s, agent, steps)
+            env = LATTICE_ENV if name == "lattice" else None
+            path = _experiment(folder, name, box_s, agent, steps, env)
             logger.handlers.clear()
             assert run_main([str(path)]) == 0
             out[name] = (path, folder / name)
     finally:
         logger.handlers[:] = saved
     return out
+
+
+# the overtaking recipes' inputs: the car's speed, a speed entry in the action, and lidar holes filled
+LATTICE_ENV = {"observation": ["lidar", "horizon_path", "ego_speed"], "action": "offsets_speed",
+               "lidar_filter": "fill_dropouts", "lidar_noise": {"dropout": 0.05}}
+
+
+def test_the_teacher_of_a_lattice_run_is_the_run_itself(runs):
+    """A run that evaluated the lattice with its own params, the car's speed in the observation, a speed entry
+    in the action and filled lidar holes: every observation rebuilt from the record is the env's, and the
+    analysis' teacher (the run's planner, its params) plans what the run drove at every step."""
+    from envs.path_env import PathPlanningEnv
+    from pwl.app.pipeline.config import load_experiment
+    from pwl.app.results.failures import make_teacher, student_offsets, teacher_plans
+    from pwl.app.results.steps import load_steps, read_run_config
+
+    path, run = runs["lattice"]
+    rec = load_steps(run / "steps" / "000.npz")
+    env = PathPlanningEnv(load_experiment(path).for_eval().env_config())
+    cfg = read_run_config(run)
+    spec = obs_spec_of(cfg)
+    assert spec == env.obs_spec and spec["action"] == "offsets_speed" and spec["lidar_filter"] == "fill_dropouts"
+    driver = make_teacher("lattice", cfg, spec)  # the run's planner again (the records keep no speed entry)
+    obs, _ = env.reset(seed=rec.meta["seed"])
+    for k, frame in enumerate(rec.frames):
+        assert np.array_equal(record_observation(rec.frames, k, spec), obs), k
+        action = driver.act(obs)
+        assert np.array_equal(np.clip(action[:-1], -spec["max_offset"], spec["max_offset"]), frame["offsets"]), k
+        obs, _, terminated, truncated, _ = env.step(action)
+    assert terminated or truncated
+    plans, _ = teacher_plans(rec.frames, make_teacher("lattice", cfg, spec), spec)
+    assert len(plans) > 50 and np.array_equal(plans, student_offsets(rec))
 
 
 def _analyse(run: Path, *args: str) -> list[dict[str, str]]:

@@ -83,24 +83,12 @@ COLUMNS = ["episode", "seed", "track", "steps", "crash_step", "t_s", "s_m", "x_m
 # --------------------------------------------------------------------------- observations and the teacher
 
 
-def component_sizes(env_cfg: dict[str, Any]) -> dict[str, int]:
-    h = int(env_cfg["horizon"])
-    return {"lidar": int(env_cfg["lidar_beams"]), "horizon_path": 2 * h, "pose": 2, "prev_offsets": h,
-            "lidar_history": int(env_cfg["lidar_beams"]) * int(env_cfg.get("lidar_history", 1))}
-
-
 def obs_spec_of(cfg: dict[str, Any]) -> dict[str, Any]:
     """The env's `obs_spec` from a run's config.yaml (its env section validated, defaults filled)."""
-    from envs.config import EnvConfig, vehicle_spec
+    from envs.config import EnvConfig
+    from envs.path_env import obs_spec_of as spec
 
-    env = EnvConfig(**cfg["env"])
-    sizes = component_sizes(env.model_dump())
-    return {"observation": list(env.observation), "obs_dim": sum(sizes[n] for n in env.observation),
-            "lidar_beams": env.lidar_beams, "lidar_fov_deg": env.lidar_fov_deg, "lidar_range": env.lidar_range,
-            "lidar_offset": env.lidar_offset, "horizon": env.horizon, "predict_time": env.predict_time,
-            "speed": env.speed, "max_offset": env.max_offset, "planner_hz": env.planner_hz,
-            **({"speed_scale": env.speed_scale} if env.speed_scale != 1.0 else {}), **vehicle_spec(env.vehicle),
-            **({"lidar_history": env.lidar_history} if "lidar_history" in env.observation else {})}
+    return spec(EnvConfig(**cfg["env"]))
 
 
 def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any]) -> np.ndarray:
@@ -108,11 +96,19 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
     (the frame is the step's decision state: its pose, scan and horizon path before the car moved)."""
     from pwl.core.planning import world_to_car
 
+    from pwl.core.scans import fill_dropouts
+
     f, h = frames[k], int(obs_spec["horizon"])
+    filtered = obs_spec.get("lidar_filter", "none") == "fill_dropouts"  # the records keep the sensed scan
+
+    def scan(frame):
+        ranges = np.asarray(frame["lidar"], dtype=float)
+        return fill_dropouts(ranges, float(obs_spec["lidar_range"])) if filtered else ranges
+
     parts = []
     for name in obs_spec["observation"]:
         if name == "lidar":
-            parts.append(np.asarray(f["lidar"], dtype=float))
+            parts.append(scan(f))
         elif name == "horizon_path":
             parts.append(world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"])).ravel())
         elif name == "pose":
@@ -120,8 +116,9 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
         elif name == "prev_offsets":
             parts.append(np.asarray(frames[k - 1]["offsets"], dtype=float) if k > 0 else np.zeros(h))
         elif name == "lidar_history":  # newest first; before the episode's first scan: the first scan
-            parts.extend(np.asarray(frames[max(k - j, 0)]["lidar"], dtype=float)
-                         for j in range(int(obs_spec["lidar_history"])))
+            parts.extend(scan(frames[max(k - j, 0)]) for j in range(int(obs_spec["lidar_history"])))
+        elif name == "ego_speed":  # the car's speed at the decision (the frame's v)
+            parts.append(np.array([f["v"]], dtype=float))
         else:
             raise ValueError(f"observation component {name!r} cannot be rebuilt from a steps record")
     return np.concatenate(parts, dtype=np.float32)
@@ -129,30 +126,36 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
 
 def make_teacher(name: str, cfg: dict[str, Any], obs_spec: dict[str, Any]):
     """The teacher agent: a registered agent that plans without a checkpoint; its params are the run's
-    own for it (train.dagger.expert_params, else train.collect.expert_params) when the run used it."""
+    own for it (the run's agent section when the run evaluated that planner, else train.dagger.expert_params,
+    else train.collect.expert_params) when the run used it."""
     from pwl.core import registry
 
     factory = registry.get("agent", name)
     if getattr(factory, "needs_checkpoint", False):
         raise ValueError(f"--teacher {name}: plays a checkpoint; give a planner (e.g. lattice)")
     params: dict[str, Any] = {}
+    agent = cfg.get("agent") or {}
+    if isinstance(agent, dict) and agent.get("name") == name:  # the run's own planner: its params as evaluated
+        params = {k: v for k, v in agent.items() if k not in ("name", "checkpoint", "init", "allow_model_mismatch")}
     train = cfg.get("train") or {}
-    for stage in ("dagger", "collect"):
+    for stage in () if params else ("dagger", "collect"):
         section = train.get(stage) if isinstance(train, dict) else None
         if isinstance(section, dict) and section.get("expert") == name:
             params = dict(section.get("expert_params") or {})
             break
-    return registry.make("agent", name, obs_spec=obs_spec, action_dim=int(obs_spec["horizon"]), **params)
+    speed_entry = obs_spec.get("action") == "offsets_speed"  # + the speed ratio (compared: the offsets only)
+    return registry.make("agent", name, obs_spec=obs_spec, action_dim=int(obs_spec["horizon"]) + speed_entry,
+                         **params)
 
 
 def teacher_plans(frames: list[dict[str, Any]], teacher, obs_spec: dict[str, Any]) -> tuple[np.ndarray, list]:
     """The teacher's offsets (n, H) on the episode's observations in order (clipped to ±max_offset, as the
     env would apply them) and its reported clearance per step (None where it reports none)."""
     teacher.reset()
-    m = float(obs_spec["max_offset"])
+    m, h = float(obs_spec["max_offset"]), int(obs_spec["horizon"])
     plans, clear = [], []
     for k in range(len(frames)):
-        plan = np.asarray(teacher.act(record_observation(frames, k, obs_spec), deterministic=True), dtype=float)
+        plan = np.asarray(teacher.act(record_observation(frames, k, obs_spec), deterministic=True), dtype=float)[:h]
         plans.append(np.clip(plan, -m, m))
         last = getattr(teacher, "last", None)
         clear.append(last.get("clearance") if isinstance(last, dict) else None)
