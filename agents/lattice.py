@@ -26,18 +26,20 @@ Everything is numpy over all candidates at once (0.78 ms per step on the 2-core 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-import pydantic
 
 from pwl.core.errors import UserError
-from pwl.core.interfaces import Agent, StrictModel, VehicleParams
+from pwl.core.interfaces import Agent, VehicleParams
 from pwl.core.planning import candidate_offsets, start_state
 from pwl.core.registry import register
+from agents.lattice_geometry import _segments, _sliding, quintic_basis, swerve_ratios
+from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
-COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}  # lidar: lidar_beams, horizon_path: 2 * horizon
+COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}
+PEAK_CURVATURE = 10.0 / math.sqrt(3.0)  # max |h0''| of the quintic transition (u = 1/2 -+ sqrt(3)/6)  # lidar: lidar_beams, horizon_path: 2 * horizon
 
 
 class LatticeError(UserError):
@@ -66,79 +68,6 @@ def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
     return out
 
 
-def quintic_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hermite quintic h0 (value 1 -> 0) and h1 (slope 1 -> 0), zero curvature at both ends, u in [0, 1]."""
-    u2, u3 = u * u, u * u * u
-    h0 = 1.0 - u3 * (10.0 - 15.0 * u + 6.0 * u2)
-    h1 = u - u3 * (6.0 - 8.0 * u + 3.0 * u2)
-    return h0, h1
-
-
-def _segments(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Segment lengths, unit directions and the stations (arc length) of the points of a polyline (H, 2)."""
-    seg = np.diff(path, axis=0)
-    seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
-    return seg_len, seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)])
-
-
-def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:
-    """op (np.minimum / np.maximum) over windows of n consecutive columns (out[:, j] covers j .. j+n-1)."""
-    out, width = x, 1
-    while width < n:
-        step = min(width, n - width)
-        out = op(out[:, :-step], out[:, step:])
-        width += step
-    return out
-
-
-class LatticeParams(StrictModel):
-    """Candidate set, collision model and cost weights of the lattice planner."""
-
-    margin_m: float = pydantic.Field(0.12, ge=0, description="clearance to obstacles below this is a collision")
-    wall_margin_m: float = pydantic.Field(0.08, description="clearance to walls below this is a collision")
-    cluster_gap_m: float = pydantic.Field(0.15, gt=0, description="hits closer than this (or 3 beam spacings) are one cluster")
-    occlusion_jump_m: float = pydantic.Field(0.1, ge=0, description="an obstacle is this much nearer than its neighbours")
-    obstacle_extent_m: float = pydantic.Field(0.8, gt=0, description="clusters of hits up to this long are obstacles")
-    soft_clearance_m: float = pydantic.Field(0.3, ge=0, description="clearance to obstacles below this costs")
-    max_lateral_m: float = pydantic.Field(0.9, gt=0, description="largest lateral target (<= max_offset)")
-    targets: int = pydantic.Field(19, ge=1, description="lateral targets in [-max_lateral, max_lateral]")
-    transitions: list[float] = [0.8, 1.4, 2.2]  # m of arc length to reach a target
-    holds: list[float] = [0.5, 1.5, 1e9]  # m held at the target before returning to 0 (1e9: no return)
-    tracking_lookahead_m: float = pydantic.Field(0.8, ge=0, description="clearance of where a Pure Pursuit car "
-                                                 "with this lookahead drives (0: of the plan itself)")
-    ds: float = pydantic.Field(0.15, gt=0, description="row spacing of the grid in s [m]")
-    dl: float = pydantic.Field(0.04, gt=0, description="lateral bin width of the grid [m]")
-    lateral_range_m: float = pydantic.Field(2.0, gt=0, description="|l| beyond this is ignored")
-    join_m: float = pydantic.Field(1.2, gt=0, description="join consecutive hits closer than this")
-    w_collision: float = 1000.0
-    w_clearance: float = 4.0
-    w_offset: float = 6.0
-    w_smooth: float = 20.0
-    w_consistency: float = 0.5
-    w_switch: float = 5.0  # changing the side of a pass (target sign) costs this
-    # moving objects (agents/tracking.py): track the obstacle clusters across scans, plan against where they
-    # will be (off by default: the planner of the static-box experiments, unchanged)
-    motion: bool = False
-    moving_length_m: float = pydantic.Field(0.6, gt=0, le=20, description="a moving object's length along the "
-                                            "track (its unseen part, e.g. a car seen from behind)")
-    # env.action offsets_speed: the speed levels (of the reference) tried when the full speed's plans collide
-    speed_levels: list[Annotated[float, pydantic.Field(gt=0, le=1)]] = [0.8, 0.6, 0.45, 0.3]
-    soft_wall_m: float = pydantic.Field(0.0, ge=0, description="beside a moving object, wall clearance below "
-                                        "this costs as box clearance does (w_clearance)")
-    lateral_spread_mps: float = pydantic.Field(0.0, ge=0, description="a moving object may turn: its lateral "
-                                               "extent widened by this x the time until the car meets it")
-    # closed-loop check (agents/closed_loop.py): simulate Pure Pursuit on the cheapest plans near a box, take the
-    # first whose car clears the box points by closed_loop_margin_m (0 plans: off, the model-only planner)
-    closed_loop_checks: int = pydantic.Field(0, ge=0, le=1000, description="plans simulated in cost order near a box")
-    closed_loop_margin_m: float = pydantic.Field(0.15, ge=0, le=2, description="the simulated car's clearance to "
-                                                 "box points a plan needs")
-    closed_loop_trigger_m: float = pydantic.Field(0.6, ge=0, le=10, description="check when the chosen plan's "
-                                                  "modelled box clearance is below this")
-    closed_loop_dt: float = pydantic.Field(0.02, gt=0, le=0.2, description="the rollouts' time step [s]")
-    w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
-    w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
-
-
 @register("agent", "lattice")
 class LatticeAgent(Agent):
     """Sampling local planner on the lidar scan and the horizon path (see the module docstring)."""
@@ -156,6 +85,9 @@ class LatticeAgent(Agent):
         self._lidar, self._path = sl["lidar"], sl["horizon_path"]
         self.H = int(obs_spec["horizon"])
         self.with_speed = obs_spec.get("action") == "offsets_speed"  # + a speed ratio (env.action)
+        if p.swerve_lat_accel_mps2 is not None and not self.with_speed:
+            raise LatticeError("agent lattice: swerve_lat_accel_mps2 sets the speed of a swerve, which needs a speed "
+                               "entry in the action (env.action: offsets_speed)")
         if self.H + self.with_speed != self.action_dim:
             raise LatticeError(f"horizon {self.H}{' + 1 speed entry' if self.with_speed else ''} != action_dim "
                                f"{self.action_dim}")
@@ -193,6 +125,7 @@ class LatticeAgent(Agent):
                                       [1e3]]).astype(np.float32)
         self._cache_key: tuple | None = None
         self._cache: tuple = ()
+        self._fine: tuple | None = None  # (stations, length, tables) of _fine_tables
         self._rows: np.ndarray | None = None
         self.prev: np.ndarray | None = None
         self.prev_target: float | None = None
@@ -326,20 +259,23 @@ class LatticeAgent(Agent):
         """Candidates are linear in the start state: offsets = P0 + e P1 + slope P2 (cached per stations)."""
         key = tuple(np.round(S, 2))
         if self._cache_key != key:
-            d, L, hold = self._d[:, None], self._L[:, None], self._hold[:, None]
-            s = np.asarray(key)[None, :]
-            h0, h1 = quintic_basis(np.clip(s / L, 0.0, 1.0))
-            ramp = s <= L + hold
-            back = quintic_basis(np.clip((s - L - hold) / L, 0.0, 1.0))[0]  # 1 -> 0
-            P0 = np.where(ramp, d * (1.0 - h0), d * back)
-            P1 = np.where(ramp, h0, 0.0) + 0.0 * d
-            P2 = np.where(ramp & (s < L), L * h1, 0.0)
+            P0, P1, P2 = self._tables(np.asarray(key))
             grid = self._grid(np.asarray(key))
             for k in ("M", "me", "ms"):  # the (candidates x rows) arithmetic in float32: half the memory traffic
                 grid[k] = grid[k].astype(np.float32)
             self._cache_key, self._cache = key, (P0.astype(np.float32), P1.astype(np.float32), P2.astype(np.float32),
                                                  grid)
         return self._cache[:3]
+
+    def _tables(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """P0, P1, P2 (C, len(S)) of the candidates at stations S (`_basis`)."""
+        d, L, hold = self._d[:, None], self._L[:, None], self._hold[:, None]
+        s = S[None, :]
+        h0, h1 = quintic_basis(np.clip(s / L, 0.0, 1.0))
+        ramp = s <= L + hold
+        back = quintic_basis(np.clip((s - L - hold) / L, 0.0, 1.0))[0]  # 1 -> 0
+        return (np.where(ramp, d * (1.0 - h0), d * back), np.where(ramp, h0, 0.0) + 0.0 * d,
+                np.where(ramp & (s < L), L * h1, 0.0))
 
     def _grid(self, S: np.ndarray) -> dict[str, Any]:
         """Rows of the occupancy grid and the linear map from the H offsets to every row's footprint."""
@@ -430,12 +366,14 @@ class LatticeAgent(Agent):
             s_pts, l_pts, small, moving = self._track(s_pts, l_pts, small, path, S, e, slope)
             if moving:  # the moving clusters are planned against in space-time, not by the closed-loop check
                 pts = pts[self._static]
-        ctx = self._context(s_pts, l_pts, small, S, e, slope)
+        ctx = self._context(s_pts, l_pts, small, S, e, slope, path)
         if not self.with_speed:
             best, A, cost, clear_w, clear_b = self._choose(ctx, moving, S, 1.0)
             ratio = 1.0
         else:
             best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S)
+        if ctx["swerve"] is not None:  # the chosen plan's own swerve speed
+            ratio = min(ratio, float(ctx["swerve"][best]))
         if self.closed_loop is not None:
             best = self._closed_loop(best, A, cost, clear_b, pts[small], path, ratio * S[-1] / self._predict_time)
         self.prev_target = float(self._d[best])
@@ -480,7 +418,7 @@ class LatticeAgent(Agent):
                 best_total, choice = total, (*out, ratio)
         return choice
 
-    def _context(self, s_pts, l_pts, small, S, e, slope) -> dict[str, Any]:
+    def _context(self, s_pts, l_pts, small, S, e, slope, path) -> dict[str, Any]:
         """What every speed level shares: the candidates, their swept footprints, the static obstacles' grids
         and the cost terms that do not depend on the moving objects (`_choose` adds them up in order)."""
         p = self.params
@@ -524,10 +462,23 @@ class LatticeAgent(Agent):
         if self.prev is not None:
             shifted = np.interp(S + self._step_m, S, self.prev)
             ctx["consistency_cost"] = p.w_consistency * np.abs(A - shifted[None, :]).mean(axis=1)
+        ctx["swerve"] = self._swerve_ratios(path, S, e, slope) if p.swerve_lat_accel_mps2 is not None else None
         ctx["switch_cost"] = None
         if self.prev_target is not None and abs(self.prev_target) >= 0.15:  # keep the side to pass on
             ctx["switch_cost"] = p.w_switch * ((self._d * self.prev_target < 0) & (np.abs(self._d) >= 0.15))
         return ctx
+
+    def _swerve_ratios(self, path: np.ndarray, S: np.ndarray, e: float, slope: float) -> np.ndarray:
+        """Per candidate (and the raceline, last: 1), the speed ratio for swerve_lat_accel_mps2 (agents/
+        lattice_geometry.py `swerve_ratios`) on 32 even stations over the horizon (their tables cached per length)."""
+        key = round(float(S[-1]), 2)
+        if self._fine is None or self._fine[1] != key:
+            s_f = np.linspace(0.0, key, 32)
+            self._fine = (s_f, key, self._tables(s_f))
+        P0, P1, P2 = self._fine[2]
+        offsets = np.clip(P0 + e * P1 + slope * P2, -self.max_offset, self.max_offset)
+        ratio = swerve_ratios(offsets, self._fine[0], path, S, self._predict_time, self.params.swerve_lat_accel_mps2)
+        return np.append(ratio, 1.0)
 
     def _cells(self, s_pts, l_pts, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Grid row and lateral bin of every point, and which lie on the grid."""
@@ -566,6 +517,8 @@ class LatticeAgent(Agent):
             cost += ctx["consistency_cost"]
         if ctx["switch_cost"] is not None:
             cost[:-1] += ctx["switch_cost"]
+        if ctx["swerve"] is not None:  # the speed a swerve gives up below this level's
+            cost += p.w_slow * (ratio - np.minimum(ratio, ctx["swerve"]))
         best = int(np.argmin(cost[:-1]))
         return best, A, cost, clear_w, clear_b
 
