@@ -1,4 +1,4 @@
-"""Test helpers: small synthetic ROS maps and racelines written to tmp folders."""
+"""Test helpers: small synthetic ROS maps and racelines written to tmp folders, and one episode of an agent."""
 from __future__ import annotations
 
 import math
@@ -65,3 +65,14 @@ def car_side_planner(tmp_path: Path, env, seed: int = 0):
     assert export_cli.main([str(tmp_path / "p.pt"), "-o", str(tmp_path / "p.onnx")]) == 0
     raceline = Path(__file__).resolve().parent.parent / "assets" / "tracks" / "skir" / "skir_raceline.csv"
     return Planner(OnnxPolicy(tmp_path / "p.onnx", runtime="numpy"), load_waypoints(raceline)[0])
+
+
+def run_episode(env, agent, seed: int) -> dict:
+    """One episode of `agent` in `env` from `seed` (the agent reset first); its episode_stats."""
+    obs, _ = env.reset(seed=seed)
+    agent.reset()
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        done = term or trunc
+    return info["episode_stats"]

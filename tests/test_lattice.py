@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents.lattice import LatticeAgent, LatticeError, observation_slices
+from helpers import run_episode
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
 
@@ -109,15 +110,10 @@ def test_laps_skir_with_random_boxes():
                            "obstacles": {"layout": "random", "count": 3}})
     agent = registry.make("agent", "lattice", obs_spec=env.obs_spec, action_dim=H)
     for seed in (7_777_001, 7_777_002):
-        obs, _ = env.reset(seed=seed)
-        agent.reset()
-        done = False
-        while not done:
-            obs, _, term, trunc, info = env.step(agent.act(obs))
-            done = term or trunc
-        assert info["episode_stats"]["lap_completed"], seed
-        assert info["episode_stats"]["lap_time_s"] < 1.10 * 15.59
-        assert math.isfinite(info["episode_stats"]["min_clearance_m"])
+        stats = run_episode(env, agent, seed)
+        assert stats["lap_completed"], seed
+        assert stats["lap_time_s"] < 1.10 * 15.59
+        assert math.isfinite(stats["min_clearance_m"])
 
 
 def test_smoothness_figure_and_reward_term():

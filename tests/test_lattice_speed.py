@@ -9,6 +9,7 @@ import pytest
 
 from agents.lattice import LatticeAgent, LatticeError
 from agents.lattice_geometry import swerve_ratios
+from helpers import run_episode
 from pwl.core import registry
 
 H, T = 10, 2.0
@@ -110,14 +111,9 @@ def test_at_racing_speed_the_swerve_speed_keeps_the_car_within_its_grip_and_off_
                               **({"swerve_lat_accel_mps2": limit} if limit else {}))
         laps, peaks = 0, []
         for seed in range(5_555_000, 5_555_008):
-            obs, _ = env.reset(seed=seed)
-            agent.reset()
-            done = False
-            while not done:
-                obs, _, term, trunc, info = env.step(agent.act(obs))
-                done = term or trunc
-            laps += bool(info["episode_stats"]["lap_completed"])
-            peaks.append(info["episode_stats"]["max_lat_accel_mps2"])
+            stats = run_episode(env, agent, seed)
+            laps += bool(stats["lap_completed"])
+            peaks.append(stats["max_lat_accel_mps2"])
         results[limit] = (laps, float(np.median(peaks)))
     assert results[None][1] > 20.0 and results[3.0][1] < 12.0
     assert results[3.0][0] >= 7 and results[3.0][0] > results[None][0]
