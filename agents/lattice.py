@@ -38,8 +38,7 @@ from agents.lattice_geometry import _segments, _sliding, quintic_basis, swerve_r
 from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
-COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}
-PEAK_CURVATURE = 10.0 / math.sqrt(3.0)  # max |h0''| of the quintic transition (u = 1/2 -+ sqrt(3)/6)  # lidar: lidar_beams, horizon_path: 2 * horizon
+COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}  # lidar: lidar_beams, horizon_path: 2 * horizon
 
 
 class LatticeError(UserError):
@@ -125,7 +124,7 @@ class LatticeAgent(Agent):
                                       [1e3]]).astype(np.float32)
         self._cache_key: tuple | None = None
         self._cache: tuple = ()
-        self._fine: tuple | None = None  # (stations, length, tables) of _fine_tables
+        self._fine: tuple | None = None  # (stations, length, tables) of _swerve_ratios
         self._rows: np.ndarray | None = None
         self.prev: np.ndarray | None = None
         self.prev_target: float | None = None
