@@ -9,12 +9,11 @@ The QP is built once with a fixed sparsity pattern; every solve only rewrites it
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from typing import Literal
-
 from pydantic import Field, field_validator, model_validator
 
 from pwl.core.geometry import drop_repeated_points, path_heading
