@@ -314,6 +314,7 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
     ({"agent": {"name": "lattice", "checkpoint": str(SKIR / "skir_map.yaml")}}, "agent 'lattice' loads no checkpoint"),
     ({"agent": {"name": "zero", "checkpoint": str(SKIR / "skir_map.yaml")}}, "agent 'zero' loads no checkpoint"),
     ({"agent": {"name": "zero", "init": str(SKIR / "skir_map.yaml")}}, "agent.init: only stage ppo starts from it"),
+    ({"agent": {"name": "lattice", "swerve_lat_accel_mps2": 3.0}}, "needs a speed entry in the action"),
     ({"env": {"planner_hz": 0.5, "time_limit_s": 0.5}}, "shorter than a planning period"),
     ({"env": {"predict_time": 20.0, "time_limit_s": 0.5}}, "longer than half the 31.0 m lap"),  # skir at 2 m/s
     ({"eval": {"tracks": {"h": {"pool": [str(ROOT / "assets" / "tracks" / "heldout")]}}, "obstacles": {"layout": "2obs"},
@@ -322,6 +323,17 @@ def test_other_tools_report_bad_folders_in_one_line(tmp_path, tool):
 ])
 def test_settings_that_would_be_ignored_or_fail_late_are_refused(tmp_path, capsys, sections, expect):
     assert_refused(capsys, experiment(tmp_path, **sections), expect=expect)
+
+
+def test_a_planners_refusal_comes_before_any_stage_runs(tmp_path, capsys):
+    """The dagger expert's option that its env cannot carry: refused at validation, not after collect and bc
+    have run for minutes (the run's folder would not show it: a run only moves into place when it completes)."""
+    train = {"collect": {"steps": 20, "expert": "lattice"}, "bc": {"samples": 100, "target": "expert"},
+             "dagger": {"rounds": 1, "steps": 10, "samples": 100, "expert_params": {"swerve_lat_accel_mps2": 3.0}}}
+    assert_refused(capsys, experiment(tmp_path, stages=["collect", "bc", "dagger"], train=train),
+                   expect="needs a speed entry in the action")
+    assert main([str(experiment(tmp_path, stages=["collect", "bc", "dagger"], train=train))]) == 2
+    assert "stage collect" not in capsys.readouterr().out
 
 
 def test_a_late_error_does_not_touch_an_earlier_run(tmp_path, capsys):

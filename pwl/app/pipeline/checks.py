@@ -71,6 +71,7 @@ def check_env(exp: Experiment, ctx) -> None:
         if not (np.all(np.isfinite(obs)) and math.isfinite(reward)):
             raise ConfigError("the env gives non-finite observations or rewards with these settings")
         check_checkpoints(exp, env)
+        check_planners(exp, env)
     finally:
         env.close()
     if exp.eval.obstacles is not None and "eval" in exp.stages:  # its layouts must be drawable as well
@@ -79,6 +80,21 @@ def check_env(exp: Experiment, ctx) -> None:
             env.reset(seed=exp.eval_seed0)
         finally:
             env.close()
+
+
+def check_planners(exp: Experiment, env) -> None:
+    """Build every planner the run will ask to plan (the eval agent when it needs no checkpoint, the collect
+    and dagger experts with their expert_params) against the env, so that what they refuse (e.g. a lattice
+    option the env's action cannot carry) is refused before any stage runs."""
+    planners = []
+    if "eval" in exp.stages and not needs_checkpoint(exp.agent.name):
+        planners.append((exp.agent.name, exp.agent.params))
+    for stage in ("collect", "dagger"):
+        params = exp.stage_params(stage) if stage in exp.stages else {}
+        if params.get("expert") is not None:
+            planners.append((params["expert"], params.get("expert_params") or {}))
+    for name, params in planners:
+        registry.make("agent", name, obs_spec=env.obs_spec, action_dim=env.action_space.shape[0], **params)
 
 
 def _check_heads(exp: Experiment) -> None:
