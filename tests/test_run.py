@@ -256,3 +256,15 @@ def test_resolved_config_with_path_params_is_plain_yaml(tmp_path):
     text = yaml.safe_dump(resolved_config(exp, Ctx(out_dir=tmp_path)))
     again = yaml.safe_load(text)["train"]
     assert again["bc"]["dataset"] == "d.npz" and again["ppo"]["bc_dataset"] == "e.npz"
+
+
+def test_every_shipped_experiment_validates():
+    """Every file in assets/experiments parses and validates (sweeps expanded): a recipe added or edited by hand
+    cannot ship with a key or value the runner would refuse."""
+    from pwl.app.pipeline.config import load_experiments
+
+    after = {"bc_pp_1m_heldout.yaml"}  # evaluates the policy bc_pp_1m.yaml writes: validated once that exists
+    files = sorted(p for p in (ROOT / "assets" / "experiments").glob("*.yaml") if p.name not in after)
+    assert len(files) >= 25
+    for path in files:
+        assert load_experiments(path), path
