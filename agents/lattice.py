@@ -475,7 +475,7 @@ class LatticeAgent(Agent):
             s_f = np.linspace(0.0, key, 32)
             self._fine = (s_f, key, self._tables(s_f))
         P0, P1, P2 = self._fine[2]
-        offsets = np.clip(P0 + e * P1 + slope * P2, -self.max_offset, self.max_offset)
+        offsets = candidate_offsets(P0, P1, P2, e, slope, self.max_offset)
         ratio = swerve_ratios(offsets, self._fine[0], path, S, self._predict_time, self.params.swerve_lat_accel_mps2)
         return np.append(ratio, 1.0)
 

@@ -95,7 +95,6 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
     """Planning step `k`'s observation rebuilt from the record: what the env's `Observation` gave the agent
     (the frame is the step's decision state: its pose, scan and horizon path before the car moved)."""
     from pwl.core.planning import world_to_car
-
     from pwl.core.scans import fill_dropouts
 
     f, h = frames[k], int(obs_spec["horizon"])
@@ -135,14 +134,15 @@ def make_teacher(name: str, cfg: dict[str, Any], obs_spec: dict[str, Any]):
         raise ValueError(f"--teacher {name}: plays a checkpoint; give a planner (e.g. lattice)")
     params: dict[str, Any] = {}
     agent = cfg.get("agent") or {}
+    train = cfg.get("train") or {}
     if isinstance(agent, dict) and agent.get("name") == name:  # the run's own planner: its params as evaluated
         params = {k: v for k, v in agent.items() if k not in ("name", "checkpoint", "init", "allow_model_mismatch")}
-    train = cfg.get("train") or {}
-    for stage in () if params else ("dagger", "collect"):
-        section = train.get(stage) if isinstance(train, dict) else None
-        if isinstance(section, dict) and section.get("expert") == name:
-            params = dict(section.get("expert_params") or {})
-            break
+    else:
+        for stage in ("dagger", "collect"):
+            section = train.get(stage) if isinstance(train, dict) else None
+            if isinstance(section, dict) and section.get("expert") == name:
+                params = dict(section.get("expert_params") or {})
+                break
     speed_entry = obs_spec.get("action") == "offsets_speed"  # + the speed ratio (compared: the offsets only)
     return registry.make("agent", name, obs_spec=obs_spec, action_dim=int(obs_spec["horizon"]) + speed_entry,
                          **params)
