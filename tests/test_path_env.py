@@ -49,6 +49,19 @@ def test_observation_layout():
     assert np.hypot(*np.diff(obs2.reshape(10, 2), axis=0).T).sum() == pytest.approx(4.0, rel=0.02)
 
 
+def test_the_obs_specs_size_of_every_component_is_the_observations():
+    """obs_spec's obs_dim comes from the config alone (envs/observations.py `component_size`, so a run folder's
+    config gives it without an env): each component's entry count equals what the env's observation holds."""
+    from envs.observations import COMPONENTS, component_size
+
+    for name in COMPONENTS:
+        history = {"lidar_history": 3} if name == "lidar_history" else {}
+        env = PathPlanningEnv({"env": {"observation": [name], "lidar_beams": 54, "horizon": 7, **history}})
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == env.observation_space.shape == (component_size(name, env.cfg.env),), name
+        assert env.obs_spec["obs_dim"] == obs.shape[0], name
+
+
 def test_prev_offsets_are_the_clipped_offsets_of_the_last_step():
     """`prev_offsets`: zeros after reset, then exactly the (clipped) offsets the env applied last."""
     env = PathPlanningEnv({"env": {"observation": ["prev_offsets", "horizon_path"], "max_offset": 0.5}})
