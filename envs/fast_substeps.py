@@ -74,6 +74,12 @@ class PurePursuitSubsteps:
         self.n = int(substeps)
         self._state = np.empty(6)
         self._out = np.empty((self.n, len(COLUMNS)))
+        self.clear = np.zeros(self.n, dtype=np.bool_)  # World.clear_substeps' flags of the last run
+
+    @property
+    def out(self) -> np.ndarray:
+        """The last run's rows as an array (n, columns): x, y, theta first."""
+        return self._out
 
     def run(self, path: np.ndarray, model) -> list[list[float]] | None:
         """The substep rows (`COLUMNS`) from the model's state along `path`, or None (the Python path)."""

@@ -381,13 +381,29 @@ class PathPlanningEnv(gym.Env):
         # The compiled controller + model substeps (envs/fast_substeps.py, the same numbers) where only the path
         # and the car move them (the world never does: a contact ends the episode): each row is the car's state
         # after that substep.
-        rows = None
+        rows = clear = None
         if self._compiled is not None and poses is None and actuate is None and controller is self._own_controller:
             rows = self._compiled.run(controller.path, model)
             if rows is not None and visited is not None:
                 visited = None  # the compiled clearance reads the rows (below)
-        k = -1
-        for k in range(self.substeps):
+            # Where the car is far from every wall and (static) box, the world's queries are skipped: they
+            # would find nothing (envs/free_space.py). All substeps clear: no loop at all.
+            if rows is not None and opponents is None and boxes is None:
+                n_clear = world.clear_substeps(self._compiled.out, self.substeps, self._compiled.clear)
+                if n_clear == self.substeps:
+                    world.pass_through(*rows[0][:3])
+                    if not world.car_in_solid():
+                        last = rows[-1]
+                        world.set_car_pose(last[0], last[1], last[2])
+                        if wall_poses is not None:
+                            wall_poses += self._compiled.out[:, :3].ravel().tolist()
+                        if trajectory is not None:
+                            trajectory += [(r[0], r[1]) for r in rows]
+                        survived = self.substeps
+                if n_clear:
+                    clear = self._compiled.clear.tolist()
+        k = -1 if survived == 0 else self.substeps - 1
+        for k in range(k + 1, self.substeps):
             if rows is None:
                 steer, speed = control(model.state)
                 if k == 0 and poses is not None:  # poses is a list exactly when record_frames
@@ -404,7 +420,11 @@ class PathPlanningEnv(gym.Env):
             else:
                 row = rows[k]
                 x, y, theta = row[0], row[1], row[2]
-            touching = move(x, y, theta)  # pose set, then the shape query (and the sweep's, World.drive_car)
+            if clear is not None and clear[k]:
+                world.pass_through(x, y, theta)
+                touching = False
+            else:
+                touching = move(x, y, theta)  # pose set, then the shape query (and the sweep's, World.drive_car)
             if touching:  # where the car met the wall or box: the new pose, or the contact in its sweep
                 x, y, theta = world.pose
                 if rows is None:
@@ -425,6 +445,8 @@ class PathPlanningEnv(gym.Env):
                 visited.append((x, y, theta))
             elif boxes is not None and have_obstacles:
                 self._stats["min_clearance"] = world.min_clearance_along([(x, y, theta)], self._stats["min_clearance"])
+        if clear is not None:  # the body where the last substep left the car (pass_through leaves it behind)
+            world.set_car_pose(*world.pose)
         if rows is not None:  # the car as the last substep left it (at the contact, if there was one)
             if have_obstacles and boxes is None:  # the clearance over the surviving substeps, as below
                 self._stats["min_clearance"] = self._compiled.box_clearance(world, survived,

@@ -9,6 +9,7 @@ its own World (no scan simulator shared between instances).
 from __future__ import annotations
 
 import math
+import os
 from collections import deque
 from itertools import repeat
 
@@ -16,6 +17,7 @@ import numpy as np
 import pymunk
 
 from envs.clearance import WallDistance, box_clearance_along, clearance_at
+from envs.free_space import WallField, clear_substeps
 from pwl.core.interfaces import VehicleParams
 
 try:  # the C library behind pymunk's queries (see Lidar.scan); the public API is the fallback
@@ -72,6 +74,7 @@ class Lidar:
         self.beams = int(beams)
         self.max_range = float(max_range)
         self.offset = float(offset)  # mounting point, metres ahead of the rear axle
+        self.scene, self._scene_shapes = None, -1  # `use_scene`
         self.angles = (np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1))
         self._angles = [float(a) for a in self.angles]
         if _cp is not None:
@@ -94,10 +97,28 @@ class Lidar:
                                                          "categories": LIDAR_FILTER.categories,
                                                          "mask": LIDAR_FILTER.mask})[0]
 
+    def use_scene(self, scene, shapes: int) -> None:
+        """Scan with `scene` (envs/lidar_kernel.py `StaticScene`: the same ranges, compiled) while the space holds
+        `shapes` shapes (the walls, static boxes and the car); any other count (opponents' cars, moving boxes:
+        pass -1) scans with pymunk's queries."""
+        self.scene, self._scene_shapes = scene, shapes
+        if not hasattr(self, "_scene_out"):
+            self._scene_out = np.empty(self.beams)
+            self._scene_ends = np.empty((self.beams, 2))
+
     def scan(self, x: float, y: float, theta: float) -> np.ndarray:
         """Ranges (beams,) in metres, `max_range` where nothing is hit."""
         ox, oy = x + self.offset * math.cos(theta), y + self.offset * math.sin(theta)
         r = self.max_range
+        if self.scene is not None and len(self.space._shapes) == self._scene_shapes:
+            ends = self._scene_ends  # the end points as below
+            phi = self.angles + theta
+            np.cos(phi, out=ends[:, 0])
+            np.sin(phi, out=ends[:, 1])
+            ends *= r
+            ends[:, 0] += ox
+            ends[:, 1] += oy
+            return self.scene.alphas(ox, oy, ends, self._scene_out) * r
         if _cp is not None:
             # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus the
             # wrapper's per-call conversions and result objects. It writes alpha = 1 when nothing is hit.
@@ -196,7 +217,13 @@ class World:
         self._init_sweep()
         self._occupancy = occupancy
         self._wall_distance = None  # WallDistance, built on first use (`min_wall_clearance`)
+        self._wall_field = None  # WallField, built on first use (`clear_substeps`)
         self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
+        self._wall_count = len(wall_shapes)
+        if _cp is not None and os.environ.get("PWL_JIT", "1") != "0":  # compiled scans of the static scene
+            from envs.lidar_kernel import StaticScene
+
+            self.lidar.use_scene(StaticScene(wall_shapes), self._wall_count + 1)
 
     def _init_sweep(self) -> None:
         """The shape `_sweep_hits` queries (a hull of two footprints, rounded) and `drive_car`'s thresholds."""
@@ -308,6 +335,9 @@ class World:
             self.obstacle_shapes.append(box)
         if self.obstacle_shapes:
             self.space.add(*self._box_bodies, *self.obstacle_shapes)
+        if self.lidar.scene is not None:  # moving boxes: pymunk's scans
+            self.lidar.scene.set_boxes([] if moving else self.obstacle_shapes)
+            self.lidar.use_scene(self.lidar.scene, -1 if moving else self._wall_count + len(self.obstacle_shapes) + 1)
 
     def move_obstacles(self, centres: np.ndarray) -> None:
         """Move the boxes of `set_obstacles(..., moving=True)` to `centres` (k, 2): bodies, spatial index, the
@@ -393,6 +423,23 @@ class World:
             return touching
         self.set_car_pose(px + t * dx, py + t * dy, math.pi - (math.pi - (pth + t * turn)) % (2.0 * math.pi))
         return True
+
+    def clear_substeps(self, rows: np.ndarray, n: int, out: np.ndarray) -> int:
+        """Which of the substep poses rows[:n, :3], driven from the car's pose in turn, certainly touch no wall
+        and no static box (envs/free_space.py): out[k] (bool), and how many. For those, `drive_car` would find
+        nothing: `pass_through` stands in for it. Only for a space holding the walls, static boxes and the car
+        (no opponents' cars, no moving boxes)."""
+        if self._wall_field is None:
+            self._wall_field = WallField(self.walls)
+        f = self._wall_field
+        px, py, pth = self._pose
+        return clear_substeps(rows, n, px, py, pth, f.cm, f.ox, f.oy, 1.0 / f.h, self._obstacle_arr,
+                              self._box_radius, self._front, self._rear, self._half_w, self._body_radius, out)
+
+    def pass_through(self, x: float, y: float, theta: float) -> None:
+        """`drive_car` to a pose `clear_substeps` found clear: the pose recorded, the body left where it was
+        (`set_car_pose` moves it before the next query)."""
+        self._pose = (x, y, theta)
 
     def _sweep_contact(self, px: float, py: float, pth: float, dx: float, dy: float, turn: float,
                        d: float) -> float | None:
