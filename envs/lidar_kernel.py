@@ -49,9 +49,9 @@ def segment_data(segments) -> np.ndarray:
     return out
 
 
-def poly_planes(poly) -> np.ndarray:
-    """(count, 4) v0.x, v0.y, n.x, n.y of a pymunk Poly on the static body (radius 0), as `SetVerts` and
-    `cpPolyShapeCacheData` make them."""
+def poly_planes(poly, static: bool = True) -> np.ndarray:
+    """(count, 4) v0.x, v0.y, n.x, n.y of a pymunk Poly (radius 0), as `SetVerts` makes them, then (on the
+    static body) as `cpPolyShapeCacheData` transforms them; `static=False`: in the body's frame."""
     verts = [(v.x, v.y) for v in poly.get_vertices()]
     count = len(verts)
     out = np.empty((count, 4))
@@ -60,8 +60,8 @@ def poly_planes(poly) -> np.ndarray:
         bx, by = verts[i]
         vx, vy = by - ay, -(bx - ax)  # cpvrperp(cpvsub(b, a))
         inv = 1.0 / (math.sqrt(vx * vx + vy * vy) + _TINY)
-        out[i, 0:2] = _point(bx, by)
-        out[i, 2:4] = _vect(vx * inv, vy * inv)
+        out[i, 0:2] = _point(bx, by) if static else (bx, by)
+        out[i, 2:4] = _vect(vx * inv, vy * inv) if static else (vx * inv, vy * inv)
     return out
 
 
@@ -187,10 +187,21 @@ def _in_poly(planes, first, count, px, py):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def scan_alphas(ox, oy, ends, segs, start, items, gox, goy, g, gnx, gny, planes, box_first, box_count, stamp,
-                base, out):
+                base, local, poses, n_static, out):
     """out[j] = the first hit's alpha of the beam from (ox, oy) to ends[j] (module docstring). `stamp` (one per
     segment) marks the segments a beam has tested with base + j: `base` grows by the beams every scan."""
     n = ends.shape[0]
+    # the moving boxes' planes (rows n_static on of `planes`) at their bodies' poses, as cpBodySetAngle's
+    # transform (cos, sin, -sin, cos, x, y) and cpPolyShapeCacheData make them
+    for b in range(poses.shape[0]):
+        c, s = math.cos(poses[b, 2]), math.sin(poses[b, 2])
+        x, y = poses[b, 0], poses[b, 1]
+        for q in range(box_first[n_static + b], box_first[n_static + b] + box_count[n_static + b]):
+            p = local[q - box_first[n_static]]
+            planes[q, 0] = c * p[0] + -s * p[1] + x
+            planes[q, 1] = s * p[0] + c * p[1] + y
+            planes[q, 2] = c * p[2] + -s * p[3]
+            planes[q, 3] = s * p[2] + c * p[3]
     # the origin on a wall or in a box: every beam's query answers 0 (the shape at the origin is tested first)
     c0, r0 = int(math.floor((ox - gox) / g)), int(math.floor((oy - goy) / g))
     inside = False
@@ -270,27 +281,44 @@ def scan_alphas(ox, oy, ends, segs, start, items, gox, goy, g, gnx, gny, planes,
 
 
 class StaticScene:
-    """The walls (a `SegmentGrid`) and the static boxes the beams of `Lidar.scan` meet, for `scan_alphas`."""
+    """The walls (a `SegmentGrid`), the static boxes and the moving boxes (other cars, moving obstacles) the
+    beams of `Lidar.scan` meet, for `scan_alphas`."""
 
     def __init__(self, wall_shapes):
         self.segs = segment_data(wall_shapes)
         self.grid = SegmentGrid(self.segs)
         self._stamp = np.full(len(self.segs), -1, dtype=np.int64)
         self._base = 0
-        self.set_boxes([])
+        self._static: list[np.ndarray] = []
+        self._movers: list[np.ndarray] = []  # local planes (body frame) of each moving box
+        self.poses = np.zeros((0, 3))
+        self._pack()
 
     def set_boxes(self, polys) -> None:
         """The static boxes (pymunk Polys on the static body) the beams meet from now on."""
-        planes = [poly_planes(p) for p in polys]
+        self._static = [poly_planes(p) for p in polys]
+        self._pack()
+
+    def set_movers(self, polys) -> None:
+        """The moving boxes (pymunk Polys on kinematic bodies, local vertices): their poses go in `poses`
+        (rows x, y, angle, as the bodies were set) before each scan."""
+        self._movers = [poly_planes(p, static=False) for p in polys]
+        self.poses = np.zeros((len(polys), 3))
+        self._pack()
+
+    def _pack(self) -> None:
+        planes = self._static + self._movers
         self._planes = np.concatenate(planes) if planes else np.zeros((0, 4))
         counts = np.array([len(p) for p in planes], dtype=np.int64)
         self._box_count = counts
         self._box_first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64) if len(counts) else counts
+        self._local = np.concatenate(self._movers) if self._movers else np.zeros((0, 4))
 
     def alphas(self, ox: float, oy: float, ends: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out (beams,) = each beam's first-hit alpha from (ox, oy) to ends (beams, 2)."""
         g = self.grid
         scan_alphas(ox, oy, ends, self.segs, g.start, g.items, g.ox, g.oy, g.g, g.nx, g.ny, self._planes,
-                    self._box_first, self._box_count, self._stamp, self._base, out)
+                    self._box_first, self._box_count, self._stamp, self._base, self._local, self.poses,
+                    len(self._static), out)
         self._base += len(ends)
         return out

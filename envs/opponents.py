@@ -143,6 +143,11 @@ class Opponent:
             self.body.angle = theta
             self.space.reindex_shapes_for_body(self.body)
 
+    @property
+    def lidar_pose(self) -> tuple[float, float, float]:
+        """The pose its body was given (`World.add_lidar_mover`)."""
+        return self.x, self.y, self.theta
+
     def offsets_at(self, s: np.ndarray) -> np.ndarray:
         """Its lateral offset off its line at line stations s: the box bumps, plus the block offset."""
         out = np.full(len(s), self.block)
@@ -212,6 +217,7 @@ class Opponents:
             # its controller and model steps of a planning step, compiled (or None: in `substep`, in Python)
             car.compiled = compiled_substeps(ctrl, model, env.cfg.env.substeps // self.every)
             car.set_pose(1e6 + 10.0 * i, 1e6, 0.0)  # parked far away until drawn
+            env.world.add_lidar_mover(car.shape, car)  # the compiled lidar sees it where its body is
             cars.append(car)
         data = {"line": line, "room": room, "cars": cars, "checker": checker}
         self._per_track[k] = data

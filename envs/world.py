@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
-from itertools import repeat
 
 import numpy as np
 import pymunk
@@ -20,19 +18,13 @@ from envs.clearance import WallDistance, box_clearance_along, clearance_at
 from envs.free_space import WallField, clear_substeps
 from pwl.core.interfaces import VehicleParams
 
+from envs.lidar import CAT_CAR, CAT_OPPONENT, CAT_WORLD, CAR_FILTER, LIDAR_FILTER, WORLD_FILTER, Lidar  # noqa: F401
+
 try:  # the C library behind pymunk's queries (see Lidar.scan); the public API is the fallback
     from pymunk._chipmunk import ffi as _ffi, lib as _cp
 except ImportError:  # pragma: no cover
     _ffi = _cp = None
 
-# Collision categories: the lidar and the car see the world and the opponent cars (envs/opponents.py), never
-# the car itself.
-CAT_WORLD = 0b001
-CAT_CAR = 0b010
-CAT_OPPONENT = 0b100
-WORLD_FILTER = pymunk.ShapeFilter(categories=CAT_WORLD, mask=CAT_CAR)
-CAR_FILTER = pymunk.ShapeFilter(categories=CAT_CAR, mask=CAT_WORLD | CAT_OPPONENT)
-LIDAR_FILTER = pymunk.ShapeFilter(mask=CAT_WORLD | CAT_OPPONENT)
 
 # The footprints at two consecutive substep poses cover the footprint's sweep between them except for
 # slivers at the corners while the car turns (and a gap once it moves more than half its length). A
@@ -58,103 +50,6 @@ def box_polygons(centres: np.ndarray, size) -> np.ndarray:
     return np.asarray(centres, dtype=float).reshape(-1, 1, 2) + d[None]
 
 
-class Lidar:
-    """A planar 2D lidar made of pymunk segment queries.
-
-    Beam i of n points at -fov/2 + i * fov / (n - 1) from the car's heading (docs/design.md §4). Only
-    the configured beams are cast. `scan` returns ranges; `points` the Cartesian hits in the car
-    frame (paper eq. 1, S = T_p^c S_p).
-    """
-
-    def __init__(self, space: pymunk.Space, beams: int = 108, fov: float = math.radians(270.0),
-                 max_range: float = 30.0, offset: float = 0.0):
-        if beams < 1:
-            raise ValueError(f"lidar needs at least one beam, got {beams}")
-        self.space = space
-        self.beams = int(beams)
-        self.max_range = float(max_range)
-        self.offset = float(offset)  # mounting point, metres ahead of the rear axle
-        self.scene, self._scene_shapes = None, -1  # `use_scene`
-        self.angles = (np.linspace(-fov / 2, fov / 2, beams) if beams > 1 else np.zeros(1))
-        self._angles = [float(a) for a in self.angles]
-        if _cp is not None:
-            # Every beam's query arguments live in C memory allocated once: the end points are written
-            # by numpy in one go (a view of the cpVect array), the hits land in one cpSegmentQueryInfo
-            # each, read back as a strided numpy view of their alphas. The per-beam Python work is then
-            # the C call alone (no tuple -> struct conversions, no result objects).
-            n = self.beams
-            self._ends = _ffi.new(f"cpVect[{n}]")
-            self._ends_xy = np.frombuffer(_ffi.buffer(self._ends), dtype=np.float64).reshape(n, 2)
-            self._infos = _ffi.new(f"cpSegmentQueryInfo[{n}]")
-            size, at = _ffi.sizeof("cpSegmentQueryInfo"), _ffi.offsetof("cpSegmentQueryInfo", "alpha")
-            self._alphas = np.ndarray((n,), np.float64, np.frombuffer(_ffi.buffer(self._infos), np.uint8),
-                                      offset=at, strides=(size,))
-            self._beam_ends = [self._ends[i] for i in range(n)]
-            self._beam_infos = [self._infos + i for i in range(n)]
-            self._origin = _ffi.new("cpVect *")
-            self._shift = np.zeros(2)
-            self._filter = _ffi.new("cpShapeFilter *", {"group": LIDAR_FILTER.group,
-                                                         "categories": LIDAR_FILTER.categories,
-                                                         "mask": LIDAR_FILTER.mask})[0]
-
-    def use_scene(self, scene, shapes: int) -> None:
-        """Scan with `scene` (envs/lidar_kernel.py `StaticScene`: the same ranges, compiled) while the space holds
-        `shapes` shapes (the walls, static boxes and the car); any other count (opponents' cars, moving boxes:
-        pass -1) scans with pymunk's queries."""
-        self.scene, self._scene_shapes = scene, shapes
-        if not hasattr(self, "_scene_out"):
-            self._scene_out = np.empty(self.beams)
-            self._scene_ends = np.empty((self.beams, 2))
-
-    def scan(self, x: float, y: float, theta: float) -> np.ndarray:
-        """Ranges (beams,) in metres, `max_range` where nothing is hit."""
-        ox, oy = x + self.offset * math.cos(theta), y + self.offset * math.sin(theta)
-        r = self.max_range
-        if self.scene is not None and len(self.space._shapes) == self._scene_shapes:
-            ends = self._scene_ends  # the end points as below
-            phi = self.angles + theta
-            np.cos(phi, out=ends[:, 0])
-            np.sin(phi, out=ends[:, 1])
-            ends *= r
-            ends[:, 0] += ox
-            ends[:, 1] += oy
-            return self.scene.alphas(ox, oy, ends, self._scene_out) * r
-        if _cp is not None:
-            # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus the
-            # wrapper's per-call conversions and result objects. It writes alpha = 1 when nothing is hit.
-            # End points ox + r cos(theta + a), oy + r sin(theta + a): the same float operations as one
-            # beam at a time (numpy's float64 cos/sin agree with math's here; tests/test_world_fast.py).
-            ends, phi = self._ends_xy, self.angles + theta
-            np.cos(phi, out=ends[:, 0])
-            np.sin(phi, out=ends[:, 1])
-            ends *= r
-            o, shift = self._origin, self._shift
-            shift[0], shift[1] = ox, oy
-            ends += shift  # x + ox, y + oy
-            o.x, o.y = ox, oy
-            # one query per beam, through map (no Python loop body; consumed by a zero-length deque)
-            deque(map(_cp.cpSpaceSegmentQueryFirst, repeat(self.space._space), repeat(o[0]), self._beam_ends,
-                      repeat(0.0), repeat(self._filter), self._beam_infos), maxlen=0)
-            return self._alphas * r
-        origin = (ox, oy)
-        out = []
-        append = out.append
-        query = self.space.segment_query_first
-        for a in self._angles:
-            phi = theta + a
-            hit = query(origin, (ox + r * math.cos(phi), oy + r * math.sin(phi)), 0.0, LIDAR_FILTER)
-            append(r if hit is None else hit.alpha * r)
-        return np.array(out)
-
-    def points(self, ranges: np.ndarray) -> np.ndarray:
-        """Polar ranges -> Cartesian points (beams, 2) in the car (rear-axle) frame (paper eq. 1).
-
-        S = T_p^c S_p: beam i with range r_i at angle a_i from the heading, from a scanner `offset` m
-        ahead of the rear axle, is the point (offset + r_i cos a_i, r_i sin a_i).
-        """
-        return np.column_stack([self.offset + ranges * np.cos(self.angles), ranges * np.sin(self.angles)])
-
-
 class _SolidGrid:
     """Point lookups in an occupancy grid (pwl.core.track.OccupancyMap): occupied or off the map."""
 
@@ -171,6 +66,18 @@ class _SolidGrid:
         if 0 <= row < self.rows and 0 <= col < self.cols:
             return self.cells[row * self.cols + col] != 0
         return True
+
+
+class _BoxPose:
+    """A moving box's body pose for the compiled lidar (`World.move_obstacles` sets its position only)."""
+
+    def __init__(self, world: "World", index: int):
+        self.world, self.index = world, index
+
+    @property
+    def lidar_pose(self) -> tuple[float, float, float]:
+        x, y = self.world._obstacle_xy[self.index]
+        return x, y, 0.0
 
 
 class World:
@@ -220,6 +127,7 @@ class World:
         self._wall_field = None  # WallField, built on first use (`clear_substeps`)
         self.lidar = Lidar(self.space, lidar_beams, lidar_fov, lidar_range, lidar_offset)
         self._wall_count = len(wall_shapes)
+        self._lidar_movers: list = []  # (shape, owner) of `add_lidar_mover`
         if _cp is not None and os.environ.get("PWL_JIT", "1") != "0":  # compiled scans of the static scene
             from envs.lidar_kernel import StaticScene
 
@@ -335,9 +243,27 @@ class World:
             self.obstacle_shapes.append(box)
         if self.obstacle_shapes:
             self.space.add(*self._box_bodies, *self.obstacle_shapes)
-        if self.lidar.scene is not None:  # moving boxes: pymunk's scans
-            self.lidar.scene.set_boxes([] if moving else self.obstacle_shapes)
-            self.lidar.use_scene(self.lidar.scene, -1 if moving else self._wall_count + len(self.obstacle_shapes) + 1)
+        self._sync_scene()
+
+    def add_lidar_mover(self, shape: pymunk.Poly, owner) -> None:
+        """A box on a kinematic body in the space that the lidar sees (an opponent's car, envs/opponents.py):
+        `owner.lidar_pose` is the pose its body was given, (x, y, angle)."""
+        self._lidar_movers.append((shape, owner))
+        self._sync_scene()
+
+    def _sync_scene(self) -> None:
+        """The compiled lidar's scene (`Lidar.use_scene`): static boxes, then the movers: the cars added, then
+        moving boxes (`_BoxPose`)."""
+        scene = self.lidar.scene
+        if scene is None:
+            return
+        moving = bool(self._box_bodies)
+        scene.set_boxes([] if moving else self.obstacle_shapes)
+        movers = self._lidar_movers + ([(shape, _BoxPose(self, i)) for i, shape in enumerate(self.obstacle_shapes)]
+                                       if moving else [])
+        scene.set_movers([shape for shape, _ in movers])
+        shapes = self._wall_count + len(self.obstacle_shapes) + len(self._lidar_movers) + 1
+        self.lidar.use_scene(scene, shapes, [owner for _, owner in movers])
 
     def move_obstacles(self, centres: np.ndarray) -> None:
         """Move the boxes of `set_obstacles(..., moving=True)` to `centres` (k, 2): bodies, spatial index, the

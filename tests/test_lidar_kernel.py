@@ -1,8 +1,8 @@
 """The compiled lidar (envs/lidar_kernel.py) against pymunk's own queries, bit for bit: random scans in rooms
 with walls on the grid's cell lines, beams through vertices, a zero-length segment, origins on walls and in
 boxes (against Chipmunk's bounding-box tree), on skir and the held-out map with boxes (against the world's own
-spatial-hash queries too); and pymunk's queries wherever the space holds more than the static scene (another
-car, moving boxes) or PWL_JIT=0."""
+spatial-hash queries too), moving boxes and opponents' cars where their bodies are; and pymunk's queries
+wherever the space holds a shape the scene does not know, or PWL_JIT=0."""
 import math
 
 import numpy as np
@@ -133,13 +133,39 @@ def test_any_other_shape_in_the_space_is_scanned_by_pymunk():
     np.testing.assert_array_equal(w.lidar.scan(-5.0, 0.0, 0.0), free)
 
 
-def test_moving_boxes_are_scanned_by_pymunk():
+def test_moving_boxes_are_seen_where_their_bodies_are():
     w = World(_tricky_walls())
-    w.set_obstacles(np.array([[-3.0, 0.0]]), moving=True)
-    w.move_obstacles(np.array([[-2.0, 0.0]]))
+    w.set_obstacles(np.array([[-3.0, 0.0], [2.0, -4.0]]), moving=True)
+    w.move_obstacles(np.array([[-2.0, 0.0], [2.5, -4.2]]))
+    assert len(w.space.shapes) == w.lidar._scene_shapes  # the compiled scene
     seen = w.lidar.scan(-5.0, 0.0, 0.0)
     assert seen[len(seen) // 2] == pytest.approx(3.0 - 0.175, abs=2e-3)
-    np.testing.assert_array_equal(seen, _pymunk_scan(w, -5.0, 0.0, 0.0))
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        w.move_obstacles(rng.uniform(-5.0, 5.0, size=(2, 2)))
+        x, y, th = *rng.uniform(-5.8, 5.8, size=2), rng.uniform(-math.pi, math.pi)
+        np.testing.assert_array_equal(w.lidar.scan(x, y, th), _pymunk_scan(w, x, y, th))
+
+
+def test_opponents_cars_are_seen_where_their_bodies_are():
+    """envs/opponents.py registers each car (World.add_lidar_mover): scans in traffic equal pymunk's."""
+    env = PathPlanningEnv({"opponents": {"count": 2, "speed": {"ratio": [0.5, 0.7]}, "gap_m": [2.0, 5.0]},
+                           "obstacles": {"layout": "random", "count": 2},
+                           "env": {"observation": ["lidar", "horizon_path", "ego_speed"], "action": "offsets_speed"}})
+    rng = np.random.default_rng(2)
+    env.reset(seed=2)
+    w, m = env.world, env.model
+    assert len(w.space.shapes) == w.lidar._scene_shapes
+    sees_a_car = 0
+    for k in range(300):
+        action = np.concatenate([rng.uniform(-0.3, 0.3, env.cfg.env.horizon), [1.0]])
+        _, _, term, trunc, _ = env.step(action)
+        np.testing.assert_array_equal(w.lidar.scan(m.x, m.y, m.theta), _pymunk_scan(w, m.x, m.y, m.theta))
+        car = env.opponents.cars[0]
+        sees_a_car += math.hypot(car.x - m.x, car.y - m.y) < 8.0
+        if term or trunc:
+            env.reset(seed=int(rng.integers(1 << 30)))
+    assert sees_a_car > 50
 
 
 def test_pwl_jit_0_scans_with_pymunk(monkeypatch):
