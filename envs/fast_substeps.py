@@ -75,6 +75,7 @@ class PurePursuitSubsteps:
         self._state = np.empty(6)
         self._out = np.empty((self.n, len(COLUMNS)))
         self.clear = np.zeros(self.n, dtype=np.bool_)  # World.clear_substeps' flags of the last run
+        self.margin = np.zeros(self.n)  # ... and its margins
 
     @property
     def out(self) -> np.ndarray:

@@ -69,9 +69,10 @@ class WallField:
 
 
 @numba.njit(cache=True, nogil=True)
-def clear_substeps(rows, n, px, py, pth, cm, ox, oy, inv_h, boxes, box_r, front, rear, half_w, reach, out):
+def clear_substeps(rows, n, px, py, pth, cm, ox, oy, inv_h, boxes, box_r, front, rear, half_w, reach, out, margin):
     """out[k] = whether substep k (pose rows[k, :3], after the pose before it) is certainly clear (module
-    docstring); the count of clear substeps."""
+    docstring); margin[k] = how far beyond the footprint at rows[k] its queries reach, travel (1 + turn / 8)
+    + 1 mm; the count of clear substeps."""
     length = front + rear
     piece = length / DISCS
     rho = math.sqrt((0.5 * piece) ** 2 + half_w * half_w)
@@ -83,7 +84,8 @@ def clear_substeps(rows, n, px, py, pth, cm, ox, oy, inv_h, boxes, box_r, front,
         turn = th - pth
         turn = math.pi - (math.pi - turn) % (2.0 * math.pi)
         travel = math.sqrt(dx * dx + dy * dy) + reach * abs(turn)
-        need = rho + travel * (1.0 + abs(turn) / 8.0) + EPS_M
+        margin[k] = travel * (1.0 + abs(turn) / 8.0) + EPS_M
+        need = rho + margin[k]
         c, s = math.cos(th), math.sin(th)
         ok = True
         for i in range(DISCS):

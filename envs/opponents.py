@@ -292,6 +292,10 @@ class Opponents:
                        "collisions": 0}
         self._min_gate = 1.5 + math.hypot(ego_front, env.vehicle.width) + math.hypot(self.vehicle.length,
                                                                                      self.vehicle.width)
+        # `clear_of`: the farthest body points from the rear axles, the ego's and an opponent's (+ rounding)
+        opp = self.vehicle
+        self._clear_pad = env.world._body_radius + math.hypot(max(opp.length - opp.rear_overhang, opp.rear_overhang),
+                                                              0.5 * opp.width) + 1e-9
 
     def _bumps(self, car: Opponent, boxes: np.ndarray, box_size, room: Room) -> np.ndarray:
         """Offsets that take the opponent's line round each box near it, on the side with room."""
@@ -421,6 +425,62 @@ class Opponents:
                 f = (j + 1) / every
                 turn = math.pi - (math.pi - (m.theta - th0)) % (2.0 * math.pi)
                 car.set_pose(x0 + f * (m.x - x0), y0 + f * (m.y - y0), th0 + f * turn)
+
+    def advance_far(self, start: tuple, rows: list, n: int) -> bool:
+        """All `n` substeps of a planning step at once, as `substep` n times, where no car can come within
+        `_min_gate` of the ego in them: the ego's compiled rows (`rows`, axle x, y first) and each car's (from
+        `plan`) stay within their largest distance from where they start, and the two starts are farther
+        apart than the gate plus both. Then `substep` never observes the clearance nor interpolates a body:
+        only the model steps and the bodies' moves to the model poses remain. False (nothing done) otherwise,
+        or where a car's steps are not compiled."""
+        ex, ey = start[0], start[1]
+        reach = 0.0
+        for r in rows[:n]:
+            reach = max(reach, math.hypot(r[0] - ex, r[1] - ey))
+        for car in self.cars:
+            if car.rows is None:
+                return False
+            cx, cy = car.x, car.y
+            own = math.hypot(car.model.x - cx, car.model.y - cy)
+            for r in car.rows:
+                own = max(own, math.hypot(r[0] - cx, r[1] - cy))
+            if math.hypot(cx - ex, cy - ey) - reach - own <= self._min_gate + 1e-9:
+                return False
+        # substep k steps the model at k % every == 0 (row (k - _k0) // every) and moves the body to the model's
+        # pose at k % every == every - 1: only the last of each is seen (nothing queries in between)
+        every, k0 = self.every, self._k
+        steps = [k for k in range(k0, k0 + n) if k % every == 0]
+        moves = [k for k in range(k0, k0 + n) if every == 1 or k % every == every - 1]
+        self._k = k0 + n
+        for car in self.cars:
+            m = car.model
+            pose = (m.x, m.y, m.theta)  # the model's before this step's rows
+            body = None
+            if moves:  # the model's pose at the last move: the row of the last step at or before it
+                done = [k for k in steps if k <= moves[-1]]
+                body = tuple(car.rows[(done[-1] - self._k0) // every][:3]) if done else pose
+            if steps:
+                if len(steps) > 1:
+                    pose = tuple(car.rows[(steps[-2] - self._k0) // every][:3])
+                car.from_pose = pose
+                row = car.rows[(steps[-1] - self._k0) // every]
+                car.compiled.set_model(m, row)
+                car.controller.debug["lookahead_point"] = (row[6], row[7])
+            if body is not None:
+                car.set_pose(*body)
+        return True
+
+    def clear_of(self, x: float, y: float, margin: float) -> bool:
+        """Whether every car (where its body is now) is farther from the ego's rear axle at (x, y) than both
+        bodies reach from their axles plus `margin` (`World.clear_substeps`): then the ego's queries of this
+        substep cannot meet a car."""
+        r = self._clear_pad + margin
+        r2 = r * r
+        for car in self.cars:
+            dx, dy = car.x - x, car.y - y
+            if dx * dx + dy * dy <= r2:
+                return False
+        return True
 
     def observe_clearance(self) -> None:
         """The running minimum of `clearance`, over the reset and every substep the ego survived (`substep` takes

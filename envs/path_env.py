@@ -24,7 +24,7 @@ from envs.moving_boxes import MovingBoxes
 from envs.opponents import BoxInTheWay, OpponentError, Opponents
 from envs.realism import SINGLE_TRACK_ONLY, Realism, draw, spec_entry
 from envs.obstacles import check_layouts, load_layouts, random_layout, start_is_clear
-from pwl.core.track import Track, TrackError, expand_pool, load_track_folder
+from pwl.core.track import Track, TrackError, draw_weights, expand_pool, load_track_folder
 from pwl.core.trackcheck import FootprintChecker, check_track
 from envs.single_track import SingleTrackModel
 from envs.vehicle import BicycleModel
@@ -102,7 +102,7 @@ class PathPlanningEnv(gym.Env):
             self.tracks = [dataclasses.replace(t, waypoints=t.waypoints * [1.0, 1.0, cfg.speed_scale, 1.0, 1.0])
                            for t in self.tracks]
         self._resets = -1  # resets so far that drew a track (order: cycle)
-        self._draw_p = self._track_weights(tc.weights)
+        self._draw_p = draw_weights(self.tracks, tc.weights)
         self._checkers = [FootprintChecker(t.occupancy, self.vehicle) if t.occupancy is not None else None
                           for t in self.tracks]
         for t, checker in zip(self.tracks, self._checkers):
@@ -234,19 +234,6 @@ class PathPlanningEnv(gym.Env):
         return random_layout(self.ref, count, rng, start_s, oc.min_spacing_m, oc.start_clearance_m,
                              oc.lateral_jitter_m, walls=self.track.walls, size=self._obstacle_size, lane=lane,
                              occluded=oc.occlusion)
-
-    def _track_weights(self, weights: dict[str, float]) -> np.ndarray | None:
-        """track.weights -> the pool's draw probabilities (None: uniform, the draws of before)."""
-        if not weights:
-            return None
-        names = [t.name for t in self.tracks]
-        unknown = sorted(set(weights) - set(names))
-        if unknown:
-            raise TrackError(f"track.weights: {', '.join(unknown)} not in the pool ({', '.join(names[:4])}, ...)")
-        w = np.array([weights.get(n, 1.0) for n in names], dtype=float)
-        if w.sum() <= 0:
-            raise TrackError("track.weights: every track has weight 0")
-        return w / w.sum()
 
     @property
     def obs_spec(self) -> dict[str, Any]:
@@ -386,22 +373,17 @@ class PathPlanningEnv(gym.Env):
             rows = self._compiled.run(controller.path, model)
             if rows is not None and visited is not None:
                 visited = None  # the compiled clearance reads the rows (below)
-            # Where the car is far from every wall and (static) box, the world's queries are skipped: they
-            # would find nothing (envs/free_space.py). All substeps clear: no loop at all.
-            if rows is not None and opponents is None and boxes is None:
-                n_clear = world.clear_substeps(self._compiled.out, self.substeps, self._compiled.clear)
-                if n_clear == self.substeps:
-                    world.pass_through(*rows[0][:3])
-                    if not world.car_in_solid():
-                        last = rows[-1]
-                        world.set_car_pose(last[0], last[1], last[2])
-                        if wall_poses is not None:
-                            wall_poses += self._compiled.out[:, :3].ravel().tolist()
-                        if trajectory is not None:
-                            trajectory += [(r[0], r[1]) for r in rows]
-                        survived = self.substeps
+            # Where the car is far from every wall, (static) box and other car, the world's queries are skipped:
+            # they would find nothing (envs/free_space.py). All substeps clear and every other car far off (the
+            # opponents then advance in one go, `Opponents.advance_far`): no loop at all.
+            if rows is not None and boxes is None:
+                n_clear = world.clear_substeps(self._compiled.out, self.substeps, self._compiled.clear,
+                                               self._compiled.margin)
+                if n_clear == self.substeps and self._all_clear(rows, wall_poses, trajectory):
+                    survived = self.substeps
                 if n_clear:
                     clear = self._compiled.clear.tolist()
+                    margin = self._compiled.margin.tolist()
         k = -1 if survived == 0 else self.substeps - 1
         for k in range(k + 1, self.substeps):
             if rows is None:
@@ -420,7 +402,7 @@ class PathPlanningEnv(gym.Env):
             else:
                 row = rows[k]
                 x, y, theta = row[0], row[1], row[2]
-            if clear is not None and clear[k]:
+            if clear is not None and clear[k] and (opponents is None or opponents.clear_of(x, y, margin[k])):
                 world.pass_through(x, y, theta)
                 touching = False
             else:
@@ -508,6 +490,25 @@ class PathPlanningEnv(gym.Env):
             info["episode_stats"] = self.episode_stats(collided, lap_completed)
             self._ended = True
         return obs, reward, terminated, truncated, info
+
+    def _all_clear(self, rows: list, wall_poses: list | None, trajectory: list | None) -> bool:
+        """A step whose substeps `World.clear_substeps` found clear, in one go: unless the first leaves the car
+        in a wall (`car_in_solid`) or an opponent may come near (`Opponents.advance_far`, which then advances
+        them); the car's body at the last pose, the poses recorded."""
+        world, opponents = self.world, self.opponents
+        start = world.pose
+        world.pass_through(*rows[0][:3])
+        solid = world.car_in_solid()
+        world.pass_through(*start)
+        if solid or not (opponents is None or opponents.advance_far(start, rows, self.substeps)):
+            return False
+        last = rows[-1]
+        world.set_car_pose(last[0], last[1], last[2])
+        if wall_poses is not None:
+            wall_poses += self._compiled.out[:, :3].ravel().tolist()
+        if trajectory is not None:
+            trajectory += [(r[0], r[1]) for r in rows]
+        return True
 
     def episode_stats(self, collided: bool, lap_completed: bool) -> dict[str, Any]:
         """The per-episode figures of episodes.csv (envs/episode_stats.py)."""

@@ -350,17 +350,21 @@ class World:
         self.set_car_pose(px + t * dx, py + t * dy, math.pi - (math.pi - (pth + t * turn)) % (2.0 * math.pi))
         return True
 
-    def clear_substeps(self, rows: np.ndarray, n: int, out: np.ndarray) -> int:
+    def clear_substeps(self, rows: np.ndarray, n: int, out: np.ndarray, margin: np.ndarray | None = None) -> int:
         """Which of the substep poses rows[:n, :3], driven from the car's pose in turn, certainly touch no wall
-        and no static box (envs/free_space.py): out[k] (bool), and how many. For those, `drive_car` would find
-        nothing: `pass_through` stands in for it. Only for a space holding the walls, static boxes and the car
-        (no opponents' cars, no moving boxes)."""
+        and no static box (envs/free_space.py): out[k] (bool), and how many; margin[k]: how far past the
+        footprint at rows[k] `drive_car`'s queries of that substep reach. Where no other car is within that
+        (envs/opponents.py `Opponents.clear_of`), `drive_car` would find nothing: `pass_through` stands in for
+        it. Static boxes only (moving boxes are not in the bound)."""
+        if margin is None:
+            margin = np.empty(n)
         if self._wall_field is None:
             self._wall_field = WallField(self.walls)
         f = self._wall_field
         px, py, pth = self._pose
         return clear_substeps(rows, n, px, py, pth, f.cm, f.ox, f.oy, 1.0 / f.h, self._obstacle_arr,
-                              self._box_radius, self._front, self._rear, self._half_w, self._body_radius, out)
+                              self._box_radius, self._front, self._rear, self._half_w, self._body_radius, out,
+                              margin)
 
     def pass_through(self, x: float, y: float, theta: float) -> None:
         """`drive_car` to a pose `clear_substeps` found clear: the pose recorded, the body left where it was

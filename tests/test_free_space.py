@@ -72,20 +72,28 @@ def test_every_substep_found_clear_is_one_drive_car_finds_clear():
 @pytest.mark.parametrize("config,scale", [
     ({"obstacles": {"layout": "random", "count": 6}}, 0.7),
     ({"obstacles": {"layout": "random", "count": 3}, "env": {"dt": 0.05, "speed": 5.0, "lidar_offset": 0.27}}, 0.3),
+    ({"opponents": {"count": 1, "speed": {"ratio": [0.3, 0.5]}, "gap_m": [2.0, 4.0]},
+      "env": {"dt": 0.05, "speed": 5.0}}, 0.3),
     ({"track": {"pool": ["assets/tracks/heldout"]}, "obstacles": {"layout": "random", "count": 8},
       "env": {"speed": None, "vehicle": {"model": "single_track"}, "predict_time": 1.0}}, 0.3),
+    ({"opponents": {"count": [1, 2], "speed": {"ratio": [0.5, 0.7]}, "gap_m": [2.0, 6.0], "behaviour": "block"},
+      "obstacles": {"layout": "random", "count": 2},
+      "env": {"observation": ["lidar", "horizon_path", "ego_speed"], "action": "offsets_speed"}}, 0.5),
 ])
 def test_episodes_with_the_skip_equal_those_without_bit_for_bit(config, scale):
     def run(skip: bool) -> list:
         env = PathPlanningEnv(config)
         if not skip:
             for _, world in env._built.values():
-                world.clear_substeps = lambda rows, n, out: (out.fill(False), 0)[1]
+                world.clear_substeps = lambda rows, n, out, margin=None: (out.fill(False), 0)[1]
         space, rng = env.action_space, np.random.default_rng(3)
         obs, _ = env.reset(seed=3)
         log = [obs]
         for _ in range(600):
-            obs, reward, term, trunc, info = env.step(rng.uniform(space.low, space.high) * scale)
+            action = rng.uniform(space.low, space.high) * scale
+            if env.cfg.env.action == "offsets_speed":
+                action[-1] = rng.uniform(0.5, 1.0)
+            obs, reward, term, trunc, info = env.step(action)
             log.append(np.concatenate([obs, [reward, term, trunc, *env.world.pose, env.model.v]]))
             if term or trunc:
                 log.append(np.array([v for v in info["episode_stats"].values() if isinstance(v, float)]))

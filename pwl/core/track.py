@@ -413,3 +413,17 @@ def load_track_folder(folder: str | Path, speed: float | None = None) -> Track:
     files = track_files(folder)
     return Track.load(map=files["map"], raceline=files["raceline"], centerline=files["centerline"],
                       name=Path(folder).name, speed=speed)
+
+
+def draw_weights(tracks: list, weights: dict[str, float]) -> np.ndarray | None:
+    """track.weights -> a pool's draw probabilities (None: uniform, the draws of before)."""
+    if not weights:
+        return None
+    names = [t.name for t in tracks]
+    unknown = sorted(set(weights) - set(names))
+    if unknown:
+        raise TrackError(f"track.weights: {', '.join(unknown)} not in the pool ({', '.join(names[:4])}, ...)")
+    w = np.array([weights.get(n, 1.0) for n in names], dtype=float)
+    if w.sum() <= 0:
+        raise TrackError("track.weights: every track has weight 0")
+    return w / w.sum()
