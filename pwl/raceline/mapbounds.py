@@ -12,6 +12,9 @@ distance transform says it is close.
 """
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -21,6 +24,51 @@ from scipy.spatial import cKDTree
 
 from pwl.core.track import OccupancyMap, TrackError
 from pwl.raceline.corridor import feasible_run
+
+
+def cores() -> int:
+    """The cores this process may run on (at most 8): the map lookups below split their points over them."""
+    try:
+        return max(1, min(8, len(os.sched_getaffinity(0))))
+    except AttributeError:  # pragma: no cover (not Linux)
+        return max(1, min(8, os.cpu_count() or 1))
+
+
+_POOL: ThreadPoolExecutor | None = None
+_SPLIT = 50_000  # points: below this one thread does the lookups
+_IN_PART = threading.local()
+
+
+def split_rows(fn, n: int, *arrays, per_row: int = 1):
+    """fn(*arrays) row by row (arrays of `n` rows; fn returns one array, or a tuple of them, of as many rows),
+    over the cores for many rows (n x per_row points): numpy, scipy's lookups and the k-d tree release the
+    GIL, and every row's result depends on that row alone, so the result is the same bit for bit. Within a
+    part (a nested call) it runs in the calling thread."""
+    global _POOL
+    k = cores()
+    if n * per_row < _SPLIT or k == 1 or n < k or getattr(_IN_PART, "on", False):
+        return fn(*arrays)
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(k)
+    cuts = np.linspace(0, n, k + 1).astype(int)
+
+    def run(i: int):
+        _IN_PART.on = True
+        try:
+            return fn(*(a[cuts[i]:cuts[i + 1]] for a in arrays))
+        finally:
+            _IN_PART.on = False
+
+    parts = list(_POOL.map(run, range(k)))
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate(p) for p in zip(*parts))
+    return np.concatenate(parts)
+
+
+def bilinear(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """`map_coordinates(image, [rows, cols], order=1)` (flat coordinate arrays), over the cores for many
+    points (`split_rows`)."""
+    return split_rows(lambda r, c: map_coordinates(image, [r, c], order=1), len(rows), rows, cols)
 
 
 def distance_transform(occupied: np.ndarray) -> np.ndarray:
@@ -41,7 +89,7 @@ class FreeSpace:
         """Distance (m) from points (..., 2) to the nearest wall pixel's edge (outside the image:
         wall). Exact for walls along the grid; up to 0.21 pixel too large diagonally."""
         cr = self.occ.world_to_pixel(xy) - 0.5
-        d = map_coordinates(self.dt, [cr[..., 1].ravel(), cr[..., 0].ravel()], order=1)
+        d = bilinear(self.dt, cr[..., 1].ravel(), cr[..., 0].ravel())
         return (d * self.occ.resolution - 0.5 * self.occ.resolution).reshape(np.shape(xy)[:-1])
 
     def excess(self, q: np.ndarray, feet=None) -> tuple[np.ndarray, None]:
@@ -102,6 +150,9 @@ class FreeSpace:
         """Exact distance (m) from points (m, 2) to the union of the wall pixels' squares, and
         the unit direction (world) from each point to its nearest wall point. Points inside a
         wall pixel get distance 0."""
+        return split_rows(lambda part: self._exact(part, k), len(xy), np.asarray(xy, dtype=float))
+
+    def _exact(self, xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         tree, centres = self._boundary
         pc = self.occ.world_to_pixel(xy)
         _, idx = tree.query(pc, k=k)
@@ -167,10 +218,22 @@ class Footprint:
         maybe = bound < near + slack
         clear = bound.copy()
         if maybe.any():
-            clear[maybe] = self.free.distance(self._place(self.outline, xy[maybe], theta[maybe])).min(axis=1)
+            pts, sub = self._outline_distances(xy[maybe], theta[maybe])
+            clear[maybe] = sub.min(axis=1)
+            self._outline = (np.flatnonzero(maybe), pts, sub)
         if maybe.all() or (maybe.any() and clear[maybe].min() < bound[~maybe].min() - slack):
             return clear
-        return self.free.distance(self._place(self.outline, xy, theta)).min(axis=1)
+        pts, sub = self._outline_distances(xy, theta)
+        self._outline = (np.arange(len(xy)), pts, sub)
+        return sub.min(axis=1)
+
+    def _outline_distances(self, xy: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The outline placed at the poses (m, points, 2) and the transform's distance at each point (m, points),
+        over the cores for many poses (`split_rows`)."""
+        def part(a, b):
+            pts = self._place(self.outline, a, b)
+            return pts, self.free.distance(pts)
+        return split_rows(part, len(xy), xy, theta, per_row=len(self.outline))
 
     @staticmethod
     def _place(body: np.ndarray, xy: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -183,14 +246,20 @@ class Footprint:
         """Clearance (m) of the body at poses (xy, theta) to the walls, exact where the distance
         transform says it is below `near`, and the direction from the body to that wall point.
         A wall inside the body (or the body outside the map) is clearance 0."""
+        self._outline = None
         clear = self._approximate(xy, theta, near)
         direction = np.zeros((len(xy), 2))
         close = np.flatnonzero(clear < near)
         if len(close):
             # Exact distances only where the transform is within half a pixel of the pose's
-            # smallest (it is off by less than that).
-            pts = self._place(self.outline, xy[close], theta[close])
-            sub = self.free.distance(pts)
+            # smallest (it is off by less than that). The outline's points and distances as
+            # `_approximate` computed them (every pose below `near` is among those it evaluated).
+            evaluated, placed, distances = self._outline
+            at = np.minimum(np.searchsorted(evaluated, close), len(evaluated) - 1)
+            if np.array_equal(evaluated[at], close):
+                pts, sub = placed[at], distances[at]
+            else:  # pragma: no cover (a pose below `near` has its outline evaluated)
+                pts, sub = self._outline_distances(xy[close], theta[close])
             rows, cols = np.nonzero(sub <= sub.min(axis=1, keepdims=True)
                                     + 0.5 * self.free.occ.resolution)
             d, w = self.free.exact(pts[rows, cols])
