@@ -39,7 +39,7 @@ train:
     steps: 15000
     samples: 1000000
   ppo:  # fine-tuning a good policy: small steps (with lr 3e-4 the first actor update collapsed it, docs/nudging.md)
-    total_steps: 300000
+    total_steps: 900000  # 300k kept the DAgger policy; 900k improves on it (docs/nudging.md, "A longer PPO stage")
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
