@@ -1,6 +1,6 @@
-"""The lidar's beams against the static scene, compiled: Chipmunk's own segment-query arithmetic, without the
-per-beam call into pymunk (envs/world.py `Lidar.scan` uses it where the space holds only the walls, static
-boxes and the car, which the beams never see).
+"""The lidar's beams against the scene, compiled: Chipmunk's own segment-query arithmetic, without the per-beam
+call into pymunk (envs/lidar.py `Lidar.scan` uses it where the space holds only the walls, the boxes, the other
+cars `World.add_lidar_mover` registered, and the car, which the beams never see).
 
 A beam from a to b returns, as `cpSpaceSegmentQueryFirst` does, the smallest alpha in [0, 1) over the shapes it
 hits, 1 where it hits none, and 0 for every beam when a lies on a wall or in a box (`cpShapeSegmentQuery`'s
@@ -11,7 +11,9 @@ planes (its hull's vertices and the normals `SetVerts` computes from them). Whic
 only difference: Chipmunk walks its spatial hash, this module a uniform grid of its own (cells listing the
 segments that pass within a padding of them, walked cell by cell along the beam until the best hit lies before
 the next cell); both test every shape the beam hits first, so the ranges are the same bit for bit
-(tests/test_lidar_kernel.py: random scans on generated tracks, maps and boxes against the pymunk queries).
+(tests/test_lidar_kernel.py: random scans in rooms, on skir and the held-out map, among boxes, moving boxes and
+opponents' cars, against the pymunk queries). Moving boxes and cars are boxes whose planes `scan_alphas`
+transforms to their bodies' poses first, with the transform `cpBodySetAngle` builds.
 """
 from __future__ import annotations
 
