@@ -29,6 +29,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from threadpoolctl import threadpool_limits
 
+from pwl.core.threads import usable_cores
+
 try:  # gymnasium depends on cloudpickle: env factories may be closures or lambdas
     import cloudpickle
 except ImportError:  # pragma: no cover
@@ -41,7 +43,7 @@ def free_cores(window_s: float = 0.2) -> float:
     The load average would lag by minutes (a job that just finished still counts); where
     /proc/stat is missing, usable cores minus the 1-minute load average.
     """
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     try:
         i0, t0 = _idle_total()
         time.sleep(window_s)

@@ -381,7 +381,7 @@ class PathPlanningEnv(gym.Env):
                                                self._compiled.margin)
                 if n_clear == self.substeps and self._all_clear(rows, wall_poses, trajectory):
                     survived = self.substeps
-                if n_clear:
+                elif n_clear:  # the loop below skips the clear substeps' queries
                     clear = self._compiled.clear.tolist()
                     margin = self._compiled.margin.tolist()
         k = -1 if survived == 0 else self.substeps - 1
@@ -496,11 +496,9 @@ class PathPlanningEnv(gym.Env):
         in a wall (`car_in_solid`) or an opponent may come near (`Opponents.advance_far`, which then advances
         them); the car's body at the last pose, the poses recorded."""
         world, opponents = self.world, self.opponents
-        start = world.pose
-        world.pass_through(*rows[0][:3])
-        solid = world.car_in_solid()
-        world.pass_through(*start)
-        if solid or not (opponents is None or opponents.advance_far(start, rows, self.substeps)):
+        if world.car_in_solid(rows[0][0], rows[0][1]):
+            return False
+        if opponents is not None and not opponents.advance_far(world.pose, rows, self.substeps):
             return False
         last = rows[-1]
         world.set_car_pose(last[0], last[1], last[2])

@@ -453,9 +453,12 @@ class World:
             return False
         return bool(self.space.shape_query(self.car_shape))  # pragma: no cover
 
-    def car_in_solid(self) -> bool:
-        """True if the rear axle lies on an occupied cell of the occupancy grid or off the map."""
-        return self._solid is not None and self._solid.occupied(self._pose[0], self._pose[1])
+    def car_in_solid(self, x: float | None = None, y: float | None = None) -> bool:
+        """True if the rear axle (at the car's pose, or at (x, y)) lies on an occupied cell of the occupancy grid
+        or off the map."""
+        if x is None:
+            x, y = self._pose[0], self._pose[1]
+        return self._solid is not None and self._solid.occupied(x, y)
 
     def min_wall_clearance(self, poses) -> float:
         """The smallest distance (m) from the car footprint to an occupied cell of the track's map over the

@@ -55,7 +55,7 @@ def test_the_body_clearance_skips_only_what_nobody_reads(half_free):
     fp = Footprint(free, 0.1249, 0.4551, 0.155, spacing=0.02)
     for near in (0.1, 0.3):
         full = every_pose(fp, poses, theta)
-        fast = fp._approximate(poses, theta, near)
+        fast, _ = fp._approximate(poses, theta, near)
         close = full < near
         np.testing.assert_array_equal(fast < near, close)
         np.testing.assert_array_equal(fast[close], full[close])

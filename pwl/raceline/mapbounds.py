@@ -12,7 +12,6 @@ distance transform says it is close.
 """
 from __future__ import annotations
 
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -22,16 +21,14 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
+from pwl.core.threads import usable_cores
 from pwl.core.track import OccupancyMap, TrackError
 from pwl.raceline.corridor import feasible_run
 
 
 def cores() -> int:
     """The cores this process may run on (at most 8): the map lookups below split their points over them."""
-    try:
-        return max(1, min(8, len(os.sched_getaffinity(0))))
-    except AttributeError:  # pragma: no cover (not Linux)
-        return max(1, min(8, os.cpu_count() or 1))
+    return max(1, min(8, usable_cores()))
 
 
 _POOL: ThreadPoolExecutor | None = None
@@ -206,26 +203,26 @@ class Footprint:
         gy = np.linspace(-half_width, half_width, int(np.ceil(2 * half_width / step)) + 1)
         self.interior = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
 
-    def _approximate(self, xy: np.ndarray, theta: np.ndarray, near: float) -> np.ndarray:
+    def _approximate(self, xy: np.ndarray, theta: np.ndarray, near: float) -> tuple[np.ndarray, tuple | None]:
         """The distance transform's smallest value over the body outline at each pose, evaluated only where
         it can be below `near`: a pose whose reference point is farther from the walls than the body reaches
         (`reach`, the farthest outline point) + `near` + 3 pixels (more than the transform's error twice)
         gets that lower bound instead, unless the smallest value of all is among those poses (then every
         pose is evaluated). What the callers read (the poses below `near`, the smallest value) is the same
-        as evaluating every pose."""
+        as evaluating every pose. Also the outline it evaluated: (pose indices, placed points, their distances),
+        None where no pose needed it."""
         slack = 3.0 * self.free.occ.resolution  # the interpolated transform is within 0.71 px of the distance
         bound = self.free.distance(xy) - self.reach
         maybe = bound < near + slack
-        clear = bound.copy()
+        clear, outline = bound.copy(), None
         if maybe.any():
             pts, sub = self._outline_distances(xy[maybe], theta[maybe])
             clear[maybe] = sub.min(axis=1)
-            self._outline = (np.flatnonzero(maybe), pts, sub)
+            outline = (np.flatnonzero(maybe), pts, sub)
         if maybe.all() or (maybe.any() and clear[maybe].min() < bound[~maybe].min() - slack):
-            return clear
+            return clear, outline
         pts, sub = self._outline_distances(xy, theta)
-        self._outline = (np.arange(len(xy)), pts, sub)
-        return sub.min(axis=1)
+        return sub.min(axis=1), (np.arange(len(xy)), pts, sub)
 
     def _outline_distances(self, xy: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The outline placed at the poses (m, points, 2) and the transform's distance at each point (m, points),
@@ -246,20 +243,16 @@ class Footprint:
         """Clearance (m) of the body at poses (xy, theta) to the walls, exact where the distance
         transform says it is below `near`, and the direction from the body to that wall point.
         A wall inside the body (or the body outside the map) is clearance 0."""
-        self._outline = None
-        clear = self._approximate(xy, theta, near)
+        clear, outline = self._approximate(xy, theta, near)
         direction = np.zeros((len(xy), 2))
         close = np.flatnonzero(clear < near)
         if len(close):
             # Exact distances only where the transform is within half a pixel of the pose's
             # smallest (it is off by less than that). The outline's points and distances as
-            # `_approximate` computed them (every pose below `near` is among those it evaluated).
-            evaluated, placed, distances = self._outline
-            at = np.minimum(np.searchsorted(evaluated, close), len(evaluated) - 1)
-            if np.array_equal(evaluated[at], close):
-                pts, sub = placed[at], distances[at]
-            else:  # pragma: no cover (a pose below `near` has its outline evaluated)
-                pts, sub = self._outline_distances(xy[close], theta[close])
+            # `_approximate` computed them (a pose below `near` is one it evaluated: its bound is below too).
+            evaluated, placed, distances = outline
+            at = np.searchsorted(evaluated, close)
+            pts, sub = placed[at], distances[at]
             rows, cols = np.nonzero(sub <= sub.min(axis=1, keepdims=True)
                                     + 0.5 * self.free.occ.resolution)
             d, w = self.free.exact(pts[rows, cols])

@@ -28,7 +28,7 @@ from pathlib import Path
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
-from pwl.core.threads import limit_threads
+from pwl.core.threads import limit_threads, usable_cores
 from pwl.core.paths import ASSETS
 
 log = logging.getLogger("pwl")
@@ -50,11 +50,7 @@ class VariantResult:
 
 def default_workers(n_variants: int) -> int:
     """The cores this process may use, capped by the number of variants."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, n_variants))
+    return max(1, min(usable_cores(), n_variants))
 
 
 @contextlib.contextmanager
