@@ -1,6 +1,7 @@
 """The car footprint's exact distances: to a map's walls over many poses (`WallDistance`, the episode statistic
 `min_wall_clearance_m`, built once per track by `envs/world.py`'s World), and to the boxes (`clearance_at`,
-`box_clearance_along`, compiled with numba: the statistic `min_clearance_m`, `World.obstacle_clearance`)."""
+`box_clearance_along`, compiled with numba: the statistic `min_clearance_m`, `World.obstacle_clearance`), and between
+two cars (`footprint_distance`: the ego and an opponent, envs/opponents.py)."""
 from __future__ import annotations
 
 import math
@@ -248,3 +249,25 @@ def box_clearance_along(poses, count, boxes, lowest, near, pad, half_len, half_w
                 lowest = d if d < lowest else lowest
                 break
     return lowest
+
+
+def footprint_distance(a, a_front: float, a_rear: float, a_half: float, b, b_front: float, b_rear: float,
+                       b_half: float) -> float:
+    """Distance (m) between two car footprints (rectangles about their rear axles at poses a, b): the
+    smallest distance of a corner of one to the other, exact while they do not overlap (the distance of
+    two convex polygons is attained at a vertex of one), 0 if a corner lies inside the other. Overlaps are
+    the collision query's business (`Opponents.touching`)."""
+    best = math.inf
+    for (px, py, pth, pf, pr, ph), (qx, qy, qth, qf, qr, qh) in (
+            ((*a, a_front, a_rear, a_half), (*b, b_front, b_rear, b_half)),
+            ((*b, b_front, b_rear, b_half), (*a, a_front, a_rear, a_half))):
+        c, s = math.cos(qth), math.sin(qth)
+        cp, sp = math.cos(pth), math.sin(pth)
+        mid = 0.5 * (qf - qr)
+        for u, v in ((pf, ph), (-pr, ph), (-pr, -ph), (pf, -ph)):
+            x, y = px + cp * u - sp * v - qx, py + sp * u + cp * v - qy
+            lx, ly = c * x + s * y - mid, -s * x + c * y
+            ex, ey = abs(lx) - 0.5 * (qf + qr), abs(ly) - qh
+            d = math.hypot(max(ex, 0.0), max(ey, 0.0))
+            best = min(best, d)
+    return best

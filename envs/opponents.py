@@ -26,7 +26,9 @@ import numpy as np
 import pymunk
 
 from envs.compiled import compiled_substeps
+from envs.clearance import footprint_distance
 from envs.config import OpponentError, OpponentsConfig, draw_count
+from envs.fast_project import reference_path
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath, modified_path
@@ -181,6 +183,7 @@ class Opponents:
             self.every -= 1
         self._k = 0
         self._k0 = 0  # _k at the last plan
+        self._far_patterns: dict[tuple[int, int], tuple] = {}  # advance_far: (k0 % every, n) -> _far_pattern
         self._stats: dict = {}
 
     # ---------------------------------------------------------------- per track
@@ -231,7 +234,7 @@ class Opponents:
             wp = track.waypoints.copy()
             wp[:, 0] -= cfg.lane_offset_m * np.sin(wp[:, 3])
             wp[:, 1] += cfg.lane_offset_m * np.cos(wp[:, 3])
-            return ReferencePath(_dedupe(wp))
+            return reference_path(_dedupe(wp))
         from pwl.core.track import load_waypoints
 
         file = cfg.line_file
@@ -243,7 +246,7 @@ class Opponents:
                                     "the raceline, or opponents.line_file")
             file = found[0]
         wp, _ = load_waypoints(file)
-        return ReferencePath(wp)
+        return reference_path(wp)
 
     # ---------------------------------------------------------------- reset
 
@@ -449,21 +452,23 @@ class Opponents:
         # substep k steps the model at k % every == 0 (row (k - _k0) // every) and moves the body to the model's
         # pose at k % every == every - 1: only the last of each is seen (nothing queries in between)
         every, k0 = self.every, self._k
-        steps = [k for k in range(k0, k0 + n) if k % every == 0]
-        moves = [k for k in range(k0, k0 + n) if every == 1 or k % every == every - 1]
+        pattern = self._far_patterns.get((k0 % every, n))
+        if pattern is None:
+            pattern = self._far_patterns[(k0 % every, n)] = _far_pattern(k0 % every, n, every)
+        steps, last_done, has_moves = pattern  # offsets from k0
         self._k = k0 + n
+        base = k0 - self._k0
         for car in self.cars:
             m = car.model
             pose = (m.x, m.y, m.theta)  # the model's before this step's rows
             body = None
-            if moves:  # the model's pose at the last move: the row of the last step at or before it
-                done = [k for k in steps if k <= moves[-1]]
-                body = tuple(car.rows[(done[-1] - self._k0) // every][:3]) if done else pose
+            if has_moves:  # the model's pose at the last move: the row of the last step at or before it
+                body = tuple(car.rows[(base + last_done) // every][:3]) if last_done is not None else pose
             if steps:
                 if len(steps) > 1:
-                    pose = tuple(car.rows[(steps[-2] - self._k0) // every][:3])
+                    pose = tuple(car.rows[(base + steps[-2]) // every][:3])
                 car.from_pose = pose
-                row = car.rows[(steps[-1] - self._k0) // every]
+                row = car.rows[(base + steps[-1]) // every]
                 car.compiled.set_model(m, row)
                 car.controller.debug["lookahead_point"] = (row[6], row[7])
             if body is not None:
@@ -555,6 +560,16 @@ class Opponents:
                          for c in self.cars], dtype=float).reshape(-1, 7)
 
 
+def _far_pattern(phase: int, n: int, every: int) -> tuple[list[int], int | None, bool]:
+    """For `n` substeps from one whose index is `phase` mod `every`: the offsets of those that step the model
+    (index % every == 0), the offset of the last of them at or before the last body move (None: none), and
+    whether a move happens (index % every == every - 1, or every substep when every == 1) in them."""
+    steps = [d for d in range(n) if (phase + d) % every == 0]
+    moves = [d for d in range(n) if every == 1 or (phase + d) % every == every - 1]
+    done = [d for d in steps if moves and d <= moves[-1]]
+    return steps, (done[-1] if done else None), bool(moves)
+
+
 def _opponent_filter() -> pymunk.ShapeFilter:
     from envs.world import CAT_CAR, CAT_OPPONENT
 
@@ -567,25 +582,3 @@ def _dedupe(wp: np.ndarray) -> np.ndarray:
     d = np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)
     keep[1:] = d[:-1] > 1e-6
     return wp[keep]
-
-
-def footprint_distance(a, a_front: float, a_rear: float, a_half: float, b, b_front: float, b_rear: float,
-                       b_half: float) -> float:
-    """Distance (m) between two car footprints (rectangles about their rear axles at poses a, b): the
-    smallest distance of a corner of one to the other, exact while they do not overlap (the distance of
-    two convex polygons is attained at a vertex of one), 0 if a corner lies inside the other. Overlaps are
-    the collision query's business (`Opponents.touching`)."""
-    best = math.inf
-    for (px, py, pth, pf, pr, ph), (qx, qy, qth, qf, qr, qh) in (
-            ((*a, a_front, a_rear, a_half), (*b, b_front, b_rear, b_half)),
-            ((*b, b_front, b_rear, b_half), (*a, a_front, a_rear, a_half))):
-        c, s = math.cos(qth), math.sin(qth)
-        cp, sp = math.cos(pth), math.sin(pth)
-        mid = 0.5 * (qf - qr)
-        for u, v in ((pf, ph), (-pr, ph), (-pr, -ph), (pf, -ph)):
-            x, y = px + cp * u - sp * v - qx, py + sp * u + cp * v - qy
-            lx, ly = c * x + s * y - mid, -s * x + c * y
-            ex, ey = abs(lx) - 0.5 * (qf + qr), abs(ly) - qh
-            d = math.hypot(max(ex, 0.0), max(ey, 0.0))
-            best = min(best, d)
-    return best

@@ -18,6 +18,7 @@ import numpy as np
 
 from envs.compiled import compiled_substeps
 from envs.episode_stats import episode_stats
+from envs.fast_project import reference_path
 from envs.config import PathEnvConfig, controller_params, draw_count, parse_env_config, vehicle_spec
 from envs.observations import Observation, component_size
 from envs.moving_boxes import MovingBoxes
@@ -184,7 +185,7 @@ class PathPlanningEnv(gym.Env):
                           cfg.lidar_range, cfg.lidar_offset, occupancy=self.track.occupancy)
             # a dynamic model's rear axle slides sideways: World.drive_car's gap bound then takes that in
             world.side_slip = getattr(cfg.vehicle, "model", "kinematic") != "kinematic"
-            self._built[index] = (ReferencePath(self.track.waypoints), world)
+            self._built[index] = (reference_path(self.track.waypoints), world)
         self.ref, self.world = self._built[index]
         # The time limit follows the speed actually driven (the controller's, see _make_controller).
         reference = cfg.speed if cfg.speed is not None else float(np.mean(self.track.waypoints[:, 2]))

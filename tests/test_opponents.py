@@ -11,7 +11,8 @@ import pytest
 from agents.lattice import LatticeAgent
 from agents.tracking import MotionTracker, space_time_points
 from envs.config import EnvConfigError
-from envs.opponents import OpponentError, footprint_distance
+from envs.clearance import footprint_distance
+from envs.opponents import OpponentError
 from envs.path_env import PathPlanningEnv
 from envs.world import WORLD_FILTER
 from tests.helpers import write_circle_track
