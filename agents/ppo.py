@@ -66,6 +66,16 @@ TRAIN_COLUMNS = ["global_step", "episodic_return", "episodic_length", "lap_rate"
 CHECKPOINT_FORMAT = "pwl-ppo-train/1"
 CHECKPOINT_NAME = "ppo_checkpoint.pt"
 POLICY_NAME, CSV_NAME = "policy.pt", "train.csv"  # the run's final policy and PPO's log
+SNAPSHOTS = "snapshots"  # train.ppo.snapshot_every: snapshots/policy_<global step>.pt
+
+
+class SelectParams(StrictModel):
+    """`train.ppo.select`: after training, the stage's policy.pt is the snapshot (`snapshot_every`) with the most
+    clean laps on `episodes` validation episodes (seeds `seed` + k, the eval section's env; ties: the shorter
+    mean lap time, then the later snapshot); pwl/app/pipeline/select.py."""
+
+    episodes: int = pydantic.Field(200, ge=1)
+    seed: int = pydantic.Field(3_000_000, ge=0)  # kept apart from the eval seeds the docs report
 
 
 class PPOParams(StrictModel):
@@ -108,6 +118,8 @@ class PPOParams(StrictModel):
     # its worker, no round trip per step); the numbers depend on num_envs and groups, not on vector/workers
     groups: int = pydantic.Field(2, ge=1)
     checkpoint_every: int = pydantic.Field(10, ge=1)  # updates between checkpoints
+    snapshot_every: int = pydantic.Field(0, ge=0)  # planning steps between policy snapshots (0: none), + the last
+    select: Optional[SelectParams] = None  # the policy chosen among the snapshots on validation episodes
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
     log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True
@@ -122,6 +134,12 @@ class PPOParams(StrictModel):
     @classmethod
     def _log(cls, v: list[str]) -> list[str]:
         return check_backends(v)
+
+    @pydantic.model_validator(mode="after")
+    def _select_needs_snapshots(self) -> "PPOParams":
+        if self.select is not None and self.snapshot_every == 0:
+            raise ValueError("train.ppo.select chooses among snapshots: set train.ppo.snapshot_every (planning steps)")
+        return self
 
 
 # ---------------------------------------------------------------------------------------------------- checkpoints
@@ -390,16 +408,18 @@ def log_row(run: Run, episodes: list[dict], stats: dict, batch: Batch, lr: float
     }
 
 
-def save(run: Run, out: Path, exp) -> None:
-    """ppo_checkpoint.pt (to continue) and policy.pt (the actor, for eval), both atomic. policy.pt
-    records the experiment without `train.ppo.resume` (how it was run, not what): a resumed run's
-    policy.pt is the uninterrupted run's, byte for byte."""
+def save(run: Run, out: Path, exp, snapshot: bool = False) -> None:
+    """ppo_checkpoint.pt (to continue) and policy.pt (the actor, for eval), both atomic; `snapshot`: the actor
+    also as snapshots/policy_<global step>.pt. policy.pt records the experiment without `train.ppo.resume`
+    (how it was run, not what): a resumed run's policy.pt is the uninterrupted run's, byte for byte."""
     save_checkpoint(out / CHECKPOINT_NAME, run.agent, run.optimizer, run.state())
     config = exp.model_dump(mode="json")
     if isinstance(config.get("train", {}).get("ppo"), dict):
         config["train"]["ppo"].pop("resume", None)
-    save_policy(out / POLICY_NAME, run.agent.actor, run.obs_spec, "ppo", config,
-                update=run.update, global_step=run.global_step, init=run.init)
+    for path in (out / POLICY_NAME, *([out / SNAPSHOTS / f"policy_{run.global_step:09d}.pt"] if snapshot else [])):
+        path.parent.mkdir(exist_ok=True)
+        save_policy(path, run.agent.actor, run.obs_spec, "ppo", config,
+                    update=run.update, global_step=run.global_step, init=run.init)
 
 
 def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
@@ -469,8 +489,11 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
                                     warmup="y" if warmup else "n")
                     if on_update is not None:
                         on_update(run.update, run.agent)
-                    if run.update % p.checkpoint_every == 0 or run.global_step >= p.total_steps:
-                        save(run, out, exp)
+                    every = p.snapshot_every
+                    snap = every > 0 and (run.global_step // every > steps_before // every
+                                          or run.global_step >= p.total_steps)
+                    if snap or run.update % p.checkpoint_every == 0 or run.global_step >= p.total_steps:
+                        save(run, out, exp, snapshot=snap)
                     if interrupts.requested:
                         raise Stop
         except Stop:

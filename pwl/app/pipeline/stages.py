@@ -34,6 +34,7 @@ from agents.policy import CheckpointError, save_policy
 from agents.ppo import CHECKPOINT_NAME, CSV_NAME, POLICY_NAME, PPOParams, is_finished, train
 from pwl.core.interfaces import StrictModel
 from pwl.core.registry import register
+from pwl.app.pipeline.select import SELECTION_CSV, select_snapshot
 from pwl.app.pipeline.workers import build_worker_env, stream_envs
 from pwl.core.results import CsvLog, atomic_write_bytes
 
@@ -205,6 +206,15 @@ def ppo_stage(exp, ctx) -> None:
         log.info(f"ppo: BC term x{params.bc_coef} on {len(demos[0])} expert-labelled observations of {dataset}")
     ctx.checkpoint = train(exp, ctx, params, env_fns=env_fns, demos=demos)
     log.info(f"ppo: policy -> {ctx.checkpoint}")
+    if params.select is not None:  # policy.pt: the snapshot that laps the validation episodes best
+        ctx.checkpoint = select_snapshot(exp, ctx, params.select)
+
+
+def _ppo_done(exp, out_dir: Path) -> bool:
+    """Trained to the budget, and (with `train.ppo.select`) the snapshot chosen."""
+    params = exp.stage_params("ppo")
+    return is_finished(out_dir, params["total_steps"]) and (not params.get("select")
+                                                           or (out_dir / SELECTION_CSV).is_file())
 
 
 BC_POLICY, BC_CSV = "bc_policy.pt", "bc_train.csv"
@@ -214,7 +224,7 @@ STAGES = {stage.name: stage for stage in (
           done=_bc_done),
     Stage("ppo", ppo_stage, PPOParams, outputs=(POLICY_NAME, CSV_NAME, CHECKPOINT_NAME),
           produces={"checkpoint": POLICY_NAME},
-          done=lambda exp, out: is_finished(out, exp.stage_params("ppo")["total_steps"])),
+          done=_ppo_done),
     Stage("eval", eval_stage, EvalStageParams, outputs=("episodes.csv",), resumable=False),
 )}
 from pwl.app.pipeline.stage_dagger import (DAGGER_CSV, DAGGER_DEMOS, DAGGER_POLICY, DaggerParams,  # noqa: E402
