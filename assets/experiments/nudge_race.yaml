@@ -4,7 +4,9 @@
 # 20-30 m/s^2: the teacher drives each plan at the speed ratio that keeps its lateral acceleration within
 # 3 m/s^2 (agents/lattice.py swerve_lat_accel_mps2), so the action has a speed entry (env.action:
 # offsets_speed) and the student sees its own speed. The reward pays progress, not time survived (with a
-# speed entry, survival pays for crawling). docs/nudging.md, "At racing speed".
+# speed entry, survival pays for crawling). PPO keeps a snapshot every 100k steps and policy.pt is the one with
+# the most clean laps on 200 validation episodes (seeds 3,000,000 + k; later snapshots lap faster, and on some
+# training seeds crash more). docs/nudging.md, "At racing speed".
 # python -m pwl.run assets/experiments/nudge_race.yaml
 name: nudge_race
 seed: 0
@@ -47,8 +49,10 @@ train:
     steps: 15000
     samples: 1000000
     expert_params: {swerve_lat_accel_mps2: 3.0}
-  ppo:  # nudge_random.yaml's fine-tuning
-    total_steps: 300000
+  ppo:  # nudge_random.yaml's fine-tuning, 900k steps; policy.pt: the snapshot that laps validation seeds best
+    total_steps: 900000
+    snapshot_every: 100000
+    select: {episodes: 200, seed: 3000000}
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
