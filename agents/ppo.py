@@ -270,6 +270,8 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
     else:
         if p.resume:
             log.info(f"ppo: resume requested but {ckpt} does not exist; starting fresh")
+        for stale in (out / SNAPSHOTS).glob("policy_*.pt"):  # an earlier run's snapshots are not this run's
+            stale.unlink()
         init = exp.agent.init or ctx.checkpoint
         if init is not None and Path(init).resolve() == (out / POLICY_NAME).resolve():
             init = _keep_init_policy(Path(init), out)

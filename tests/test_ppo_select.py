@@ -86,6 +86,12 @@ def test_snapshots_then_the_validated_pick_becomes_policy_pt(tmp_path):
     before = (out / "selection.csv").stat().st_mtime_ns
     assert main([str(exp_file), "--set", "train.ppo.resume=true"]) == 0
     assert (out / "selection.csv").stat().st_mtime_ns == before
+    # a fresh run into the same folder chooses among its own snapshots only
+    (out / "snapshots" / "policy_999999999.pt").write_bytes(snaps[0].read_bytes())
+    assert main([str(exp_file), "--set", "train.ppo.total_steps=200"]) == 0
+    with open(out / "selection.csv") as f:
+        assert [r["snapshot"] for r in csv.DictReader(f)] == [p.name for p in sorted((out / "snapshots").glob("*.pt"))]
+    assert not (out / "snapshots" / "policy_999999999.pt").exists()
 
 
 def test_without_select_no_snapshots_are_written(tmp_path):
