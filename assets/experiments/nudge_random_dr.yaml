@@ -47,7 +47,9 @@ train:
     steps: 15000
     samples: 1000000
   ppo:  # fine-tuning a good policy: small steps (with lr 3e-4 the first actor update collapsed it, docs/nudging.md)
-    total_steps: 900000  # 300k kept the DAgger policy; 900k improves on it (docs/nudging.md, "A longer PPO stage")
+    total_steps: 1800000  # 300k kept the DAgger policy; 900k and 1.8M improve on it (docs/nudging.md, "A longer PPO stage")
+    snapshot_every: 300000  # policy.pt: the snapshot with the most clean laps on validation seeds 3,000,000 + k
+    select: {episodes: 200, seed: 3000000}
     num_envs: 8
     num_steps: 256
     num_minibatches: 4
