@@ -418,8 +418,11 @@ def save(run: Run, out: Path, exp, snapshot: bool = False) -> None:
     config = exp.model_dump(mode="json")
     if isinstance(config.get("train", {}).get("ppo"), dict):
         config["train"]["ppo"].pop("resume", None)
-    for path in (out / POLICY_NAME, *([out / SNAPSHOTS / f"policy_{run.global_step:09d}.pt"] if snapshot else [])):
-        path.parent.mkdir(exist_ok=True)
+    paths = [out / POLICY_NAME]
+    if snapshot:
+        (out / SNAPSHOTS).mkdir(exist_ok=True)
+        paths.append(out / SNAPSHOTS / f"policy_{run.global_step:09d}.pt")
+    for path in paths:
         save_policy(path, run.agent.actor, run.obs_spec, "ppo", config,
                     update=run.update, global_step=run.global_step, init=run.init)
 

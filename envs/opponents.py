@@ -18,6 +18,7 @@ without opponents draws exactly what it drew before.
 """
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -183,7 +184,6 @@ class Opponents:
             self.every -= 1
         self._k = 0
         self._k0 = 0  # _k at the last plan
-        self._far_patterns: dict[tuple[int, int], tuple] = {}  # advance_far: (k0 % every, n) -> _far_pattern
         self._stats: dict = {}
 
     # ---------------------------------------------------------------- per track
@@ -452,10 +452,7 @@ class Opponents:
         # substep k steps the model at k % every == 0 (row (k - _k0) // every) and moves the body to the model's
         # pose at k % every == every - 1: only the last of each is seen (nothing queries in between)
         every, k0 = self.every, self._k
-        pattern = self._far_patterns.get((k0 % every, n))
-        if pattern is None:
-            pattern = self._far_patterns[(k0 % every, n)] = _far_pattern(k0 % every, n, every)
-        steps, last_done, has_moves = pattern  # offsets from k0
+        steps, last_done, has_moves = _far_pattern(k0 % every, n, every)  # offsets from k0
         self._k = k0 + n
         base = k0 - self._k0
         for car in self.cars:
@@ -560,14 +557,15 @@ class Opponents:
                          for c in self.cars], dtype=float).reshape(-1, 7)
 
 
-def _far_pattern(phase: int, n: int, every: int) -> tuple[list[int], int | None, bool]:
+@functools.lru_cache(maxsize=None)
+def _far_pattern(phase: int, n: int, every: int) -> tuple[tuple[int, ...], int | None, bool]:
     """For `n` substeps from one whose index is `phase` mod `every`: the offsets of those that step the model
     (index % every == 0), the offset of the last of them at or before the last body move (None: none), and
     whether a move happens (index % every == every - 1, or every substep when every == 1) in them."""
     steps = [d for d in range(n) if (phase + d) % every == 0]
     moves = [d for d in range(n) if every == 1 or (phase + d) % every == every - 1]
     done = [d for d in steps if moves and d <= moves[-1]]
-    return steps, (done[-1] if done else None), bool(moves)
+    return tuple(steps), (done[-1] if done else None), bool(moves)
 
 
 def _opponent_filter() -> pymunk.ShapeFilter:

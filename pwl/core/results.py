@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import io
 import math
 import os
 import re
@@ -59,6 +60,15 @@ class CsvLog:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def csv_text(rows: Iterable[dict[str, Any]], columns: list[str]) -> str:
+    """The CSV text CsvLog would write for `rows` (the same formatting), for files written whole and atomically."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows([_fmt(r.get(c, "")) for c in columns] for r in rows)
+    return buf.getvalue()
 
 
 def open_for_writing(path: Path, append: bool = False):

@@ -10,8 +10,6 @@ the validation range of docs/nudging.md).
 """
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 from pathlib import Path
@@ -20,7 +18,7 @@ from tqdm import tqdm
 
 from agents.policy import CheckpointError
 from agents.ppo import POLICY_NAME, SNAPSHOTS, SelectParams
-from pwl.core.results import atomic_write_bytes
+from pwl.core.results import atomic_write_bytes, csv_text
 
 log = logging.getLogger("pwl")
 SELECTION_CSV = "selection.csv"
@@ -67,11 +65,8 @@ def select_snapshot(exp, ctx, params: SelectParams) -> Path:
     for i, r in enumerate(rows):
         r["chosen"] = i == pick
     atomic_write_bytes(out / POLICY_NAME, found[pick].read_bytes())
-    text = io.StringIO()  # written last and whole: a stage interrupted before it is not complete
-    writer = csv.DictWriter(text, COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_bytes(out / SELECTION_CSV, text.getvalue().encode())
+    # written last and whole: a stage interrupted before it is not complete
+    atomic_write_bytes(out / SELECTION_CSV, csv_text(rows, COLUMNS).encode())
     r = rows[pick]
     log.info(f"select: {found[pick].name} ({r['laps']}/{r['episodes']} clean laps on validation seeds "
              f"{params.seed}+k, of {len(rows)} snapshots; the last: {rows[-1]['laps']}) -> {out / POLICY_NAME}")
