@@ -262,9 +262,12 @@ class WeightParams(StrictModel):
     kind replan: 1 + gain where the label changed its plan since the previous planning step of the
                  same episode, max_i |label_i - previous label shifted along the horizon by one
                  planning step| > threshold_m (the first step of an episode: 1).
-    The loss of a minibatch is sum(w * per-sample loss) / sum(w); the validation loss stays unweighted."""
+    kind slow:   1 + gain where the label slows the car (its speed entry, env.action offsets_speed,
+                 below 1): the rare states where the teacher follows or brakes (threshold_m unused).
+    bend and replan read the H offsets only (not a speed entry). The loss of a minibatch is
+    sum(w * per-sample loss) / sum(w); the validation loss stays unweighted."""
 
-    kind: Literal["none", "bend", "replan"] = "none"
+    kind: Literal["none", "bend", "replan", "slow"] = "none"
     threshold_m: float = pydantic.Field(0.3, gt=0, le=10)
     gain: float = pydantic.Field(4.0, ge=0, le=1000)
 
@@ -296,12 +299,21 @@ def replan_size(labels: np.ndarray, episode_step: np.ndarray, shift: float) -> n
 
 
 def sample_weights(labels: np.ndarray, params: WeightParams, episode_step: np.ndarray | None = None,
-                   shift: float = 0.0, what: str = "train.bc.weight") -> np.ndarray | None:
-    """The per-sample weights of `params` (None for kind none: the unweighted loss)."""
+                   shift: float = 0.0, what: str = "train.bc.weight", offsets: int | None = None) -> np.ndarray | None:
+    """The per-sample weights of `params` (None for kind none: the unweighted loss). `offsets`: how many of a
+    label's entries are offsets (the horizon H; a last entry after them is the speed ratio); None: all."""
     if params.kind == "none":
         return None
+    labels = np.asarray(labels, dtype=float)
+    h = labels.shape[1] if offsets is None else int(offsets)
+    if params.kind == "slow":
+        if labels.shape[1] != h + 1:
+            raise CheckpointError(f"{what} kind slow weighs the labels that slow the car: needs env.action "
+                                  f"offsets_speed (labels of {h} + 1 entries; these have {labels.shape[1]})")
+        return np.where(labels[:, h] < 1.0 - 1e-6, 1.0 + params.gain, 1.0).astype(np.float32)
+    labels = labels[:, :h]
     if params.kind == "bend":
-        size = np.abs(np.asarray(labels, dtype=float)).max(axis=1)
+        size = np.abs(labels).max(axis=1)
     else:
         if episode_step is None:
             raise CheckpointError(f"{what} kind replan needs the episode steps of the demonstrations "

@@ -130,8 +130,9 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
     X, Y = obs, labels  # the union so far
+    h = int(env.obs_spec["horizon"])  # a label's offsets; a speed entry follows them (env.action offsets_speed)
     if params.weight.kind == "replan" and episode_step is None:
-        sample_weights(labels, params.weight, None, shift, "train.dagger.weight")  # the one-line refusal
+        sample_weights(labels, params.weight, None, shift, "train.dagger.weight", h)  # the one-line refusal
     steps = episode_step
     table = getattr(actor, "table", None)  # a candidates head: train on the indices of the expert's choices
     if (table is not None) != (params.head.kind == "candidates"):
@@ -147,7 +148,7 @@ def dagger(actor: Actor, obs: np.ndarray, labels: np.ndarray, env, expert: Agent
             classes = np.concatenate([classes, table.labels(new_obs, new_lab, what)])
         if steps is not None:
             steps = np.concatenate([steps, stats["episode_step"]])
-        weights = sample_weights(Y, params.weight, steps, shift, "train.dagger.weight")
+        weights = sample_weights(Y, params.weight, steps, shift, "train.dagger.weight", h)
         bc = BCParams(samples=params.samples, target="expert", loss=params.loss, lr=params.lr,
                       batch_size=params.batch_size, eval_every=params.samples, eval_episodes=params.eval_episodes,
                       head=params.head, progress_bar=params.progress_bar)

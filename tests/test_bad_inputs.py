@@ -121,6 +121,15 @@ def test_replan_weights_need_the_episode_steps_of_the_dataset(tmp_path, capsys):
     assert np.load(demos)["obs"].shape[0] == 20
 
 
+@pytest.mark.parametrize("stage", ["bc", "dagger"])
+def test_slow_weights_need_a_speed_entry(tmp_path, capsys, stage):
+    """train.<stage>.weight kind slow without env.action offsets_speed: refused before anything is written."""
+    path = experiment(tmp_path, stages=["collect", "bc", "dagger"],
+                      train={"collect": {"expert": "lattice"}, stage: {"weight": {"kind": "slow"}}},
+                      env={"observation": ["lidar", "horizon_path"]})
+    assert_refused(capsys, path, expect=f"train.{stage}.weight kind slow")
+
+
 def test_mpc_weights_must_be_finite(tmp_path, capsys):
     path = experiment(tmp_path, controller={"name": "mpc", "Q": [1.0, float("nan"), 1.0, 1.0]})
     assert_refused(capsys, path, expect="Q")

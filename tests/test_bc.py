@@ -151,6 +151,26 @@ def test_replan_size_and_weights_by_hand():
         sample_weights(labels, WeightParams(kind="replan"), None)
 
 
+def test_slow_weights_and_offsets_only_with_a_speed_entry():
+    """Labels of env.action offsets_speed (H offsets + a speed ratio): kind slow weighs the samples whose speed
+    entry is below 1; bend and replan read the offsets only (the speed entry 1.0 is not a bend of 1 m)."""
+    from agents.bc import WeightParams, sample_weights
+
+    labels = np.array([[0.0, 0.1, 1.0],    # H = 2 offsets, then the speed ratio
+                       [0.0, 0.5, 1.0],    # bends 0.5 m, full speed
+                       [0.0, 0.0, 0.45],   # slows down (follows)
+                       [0.2, 0.2, 0.999]], np.float32)
+    w = sample_weights(labels, WeightParams(kind="slow", gain=9.0), offsets=2)
+    assert w.tolist() == [1.0, 1.0, 10.0, 10.0]
+    w = sample_weights(labels, WeightParams(kind="bend", threshold_m=0.3, gain=2.0), offsets=2)
+    assert w.tolist() == [1.0, 3.0, 1.0, 1.0]  # without offsets=2 every row would "bend" by its 1.0
+    steps = np.array([0, 1, 2, 3])
+    w = sample_weights(labels, WeightParams(kind="replan", threshold_m=0.3, gain=4.0), steps, 0.0, offsets=2)
+    assert w.tolist() == [1.0, 5.0, 5.0, 1.0]  # |0.5 - 0.1|, then |0 - 0.5|, then |0.2 - 0|: the offsets' changes
+    with pytest.raises(CheckpointError, match="offsets_speed"):  # labels without a speed entry
+        sample_weights(labels[:, :2], WeightParams(kind="slow"), offsets=2)
+
+
 def test_weighted_loss_by_hand():
     from agents.bc import weighted_loss
 

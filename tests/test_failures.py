@@ -281,6 +281,31 @@ def test_contact_geometry_closed_forms():
     assert (hit["hit"], hit["side"], hit["depth"]) == ("box", "front", 0.0) and hit["gap"] == pytest.approx(0.05)
 
 
+def test_contact_with_an_opponent_car_closed_forms():
+    """An opponent car (x, y, theta, front, rear, half width) overlapping the car: hit "opponent", the side of
+    the car it touches; a rotated opponent whose corner alone pokes into the car's flank; apart: its gap."""
+    no_walls: list = []
+    none = np.zeros((0, 2))
+    # an opponent 2 cm into the car's nose, heading the same way (its rear at FRONT - 0.02)
+    ahead = np.array([[FRONT - 0.02 + 0.1, 0.0, 0.0, 0.4, 0.1, 0.15]])
+    hit = contact((0.0, 0.0, 0.0), CAR, none, (0.35, 0.35), no_walls, ahead)
+    assert (hit["hit"], hit["box"], hit["side"]) == ("opponent", 0, "front")
+    assert FRONT - 0.02 - 1e-9 <= hit["point"][0] <= FRONT + 1e-9 and abs(hit["point"][1]) <= 0.15 + 1e-9
+    assert classify(hit, {}) == "opponent"
+    # beside on the right, overlapping 3 cm, the car's own edges wholly inside it along x
+    beside = np.array([[0.0, -(HALF + 0.15 - 0.03), 0.0, 0.5, 0.2, 0.15]])
+    hit = contact((0.0, 0.0, 0.0), CAR, none, (0.35, 0.35), no_walls, beside)
+    assert (hit["hit"], hit["side"]) == ("opponent", "right")
+    # a second opponent far away does not change the pick; its index is the touching one's
+    two = np.vstack([[10.0, 10.0, 1.0, 0.4, 0.1, 0.15], beside[0]])
+    assert contact((0.0, 0.0, 0.0), CAR, none, (0.35, 0.35), no_walls, two)["box"] == 1
+    # 5 cm apart behind the car: nothing overlaps, the gap is the distance of the two rectangles
+    behind = np.array([[-REAR - 0.05 - 0.4, 0.0, 0.0, 0.4, 0.1, 0.15]])
+    hit = contact((0.0, 0.0, 0.0), CAR, none, (0.35, 0.35), no_walls, behind)
+    assert (hit["hit"], hit["side"], hit["depth"]) == ("opponent", "rear", 0.0)
+    assert hit["gap"] == pytest.approx(0.05)
+
+
 class _OneStation:
     """Stations stand-in: every step's plan is read at its first offset, the box always within the horizon."""
 
@@ -382,3 +407,37 @@ def test_command_alias(runs, tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "save_steps" in run.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_an_eval_track_set_folder_and_an_opponent_crash(tmp_path):
+    """`pwl.failures RUN/eval_<set>` (an `eval.tracks` set: no config.yaml of its own) reads its run's config
+    with that set's track, and a rear-end crash into a slow opponent car is kind `opponent`."""
+    from pwl.app.pipeline.run import main as run_main
+    from pwl.app.results.steps import has_run_config, read_run_config
+
+    write_circle_track(tmp_path)
+    ring = {"map": str(tmp_path / "ring.yaml"), "raceline": str(tmp_path / "ring_raceline.csv")}
+    exp = {"name": "opp", "output": str(tmp_path / "opp"), "track": ring,
+           "opponents": {"count": 1, "speed": {"ratio": [0.3, 0.3]}, "gap_m": [2.0, 2.0]},
+           "env": {"predict_time": 2.0, "random_start": False, "observation": ["lidar", "horizon_path"]},
+           "agent": {"name": "zero"},
+           "eval": {"episodes": 1, "video": False, "save_steps": True, "progress_bar": False,
+                    "tracks": {"again": ring}}}
+    path = tmp_path / "opp.yaml"
+    path.write_text(yaml.safe_dump(exp))
+    logger = logging.getLogger("pwl")
+    saved = logger.handlers[:]
+    try:
+        logger.handlers.clear()
+        assert run_main([str(path)]) == 0
+    finally:
+        logger.handlers[:] = saved
+    sub = tmp_path / "opp" / "eval_again"
+    assert has_run_config(sub) and not (sub / "config.yaml").exists()
+    cfg = read_run_config(sub)
+    assert cfg["track"]["raceline"] == read_run_config(tmp_path / "opp")["eval"]["tracks"]["again"]["raceline"]
+    assert not has_run_config(tmp_path / "opp" / "steps")  # not an eval set's folder
+    for run in (tmp_path / "opp", sub):
+        (row,) = _analyse(run)
+        assert (row["hit"], row["kind"], row["box"]) == ("opponent", "opponent", "0")
+        assert row["side"] == "front"

@@ -123,6 +123,10 @@ def check_checkpoints(exp: Experiment, env) -> None:
     source = None  # the stage that wrote the latest demonstrations so far
     spec = env.obs_spec
     for stage in exp.stages:
+        if stage in ("bc", "dagger") and exp.stage_params(stage)["weight"]["kind"] == "slow" \
+                and spec.get("action", "offsets") != "offsets_speed":
+            raise ConfigError(f"train.{stage}.weight kind slow weighs the labels that slow the car: needs env.action "
+                              f"offsets_speed (has {spec.get('action', 'offsets')})")
         if stage == "eval" and "checkpoint" not in produced and exp.agent.checkpoint is not None \
                 and needs_checkpoint(exp.agent.name):
             _load_policy(exp.agent.checkpoint, spec, "agent.checkpoint", exp.agent.allow_model_mismatch)

@@ -154,7 +154,8 @@ def bc_stage(exp, ctx) -> None:
     weights = None
     if params.weight.kind != "none":  # on the labels in episode order, then the same samples as obs
         full = labels if keep is None else data["expert_path"]
-        weights = sample_weights(full, params.weight, data.get("episode_step"), plan_shift(env.obs_spec))
+        weights = sample_weights(full, params.weight, data.get("episode_step"), plan_shift(env.obs_spec),
+                                 offsets=int(env.obs_spec["horizon"]))
         weights = weights if keep is None else weights[keep]
         log.info(f"bc: weight {params.weight.kind}: {float((weights > 1).mean()):.1%} of the samples weigh "
                  f"{1 + params.weight.gain:g}")

@@ -51,12 +51,14 @@ def _rect_segment_distance(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: n
     return best
 
 
-def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_size, walls: list[np.ndarray]
-            ) -> dict[str, Any]:
-    """What the car's footprint at `pose` touches: `hit` ("box" or "wall"), `box` (its index), `side` of the
-    car (front, left, right, rear: the car edge nearest to the centre of what lies inside the footprint),
-    `point` (world x, y), `also` (the other kind of object touching too, or ""), `depth` (length of the
-    object's outline inside the footprint, 0 when nothing overlaps: then the nearest object, `gap` away)."""
+def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_size, walls: list[np.ndarray],
+            opponents: np.ndarray | None = None) -> dict[str, Any]:
+    """What the car's footprint at `pose` touches: `hit` ("box", "wall" or "opponent"), `box` (its index;
+    for an opponent, the opponent's), `side` of the car (front, left, right, rear: the car edge nearest to
+    the centre of what lies inside the footprint), `point` (world x, y), `also` (the other kinds of object
+    touching too, or ""), `depth` (length of the object's outline inside the footprint, 0 when nothing
+    overlaps: then the nearest object, `gap` away). `opponents` (k, 6): each opponent car's x, y, theta
+    (rear axle), front, rear and half width, as the step records keep them."""
     x, y, th = (float(v) for v in pose)
     c, s = math.cos(th), math.sin(th)
     front, rear, half = vehicle.length - vehicle.rear_overhang, vehicle.rear_overhang, vehicle.width / 2
@@ -71,6 +73,14 @@ def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_si
     for i, (bx, by) in enumerate(np.asarray(boxes, dtype=float).reshape(-1, 2)):
         corners = local([[bx - hx, by - hy], [bx + hx, by - hy], [bx + hx, by + hy], [bx - hx, by + hy]])
         objects.append(("box", i, corners, np.roll(corners, -1, axis=0)))
+    rects: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per opponent: its outline (world), its frame's axes
+    for k, (ox, oy, oth, ofront, orear, ohalf) in enumerate(np.asarray(
+            opponents if opponents is not None else np.zeros((0, 6)), dtype=float).reshape(-1, 6)):
+        axes = np.array([[math.cos(oth), math.sin(oth)], [-math.sin(oth), math.cos(oth)]])
+        outline = np.array([[ofront, ohalf], [-orear, ohalf], [-orear, -ohalf], [ofront, -ohalf]]) @ axes + (ox, oy)
+        rects[k] = (outline, axes)
+        corners = local(outline)
+        objects.append(("opponent", k, corners, np.roll(corners, -1, axis=0)))
     if walls:
         a = np.vstack([local(w) for w in walls])
         b = np.vstack([local(np.roll(np.asarray(w, dtype=float), -1, axis=0)) for w in walls])
@@ -80,11 +90,16 @@ def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_si
         p, q, inside = _clip_to_rect(a, b, lo, hi)
         pts = [p[inside], q[inside]]
         lengths = np.hypot(*(q[inside] - p[inside]).T)
-        if kind == "box":  # car corners inside the box count too (a box edge may lie wholly outside the car)
+        if kind in ("box", "opponent"):  # car corners inside it count too (its edges may lie wholly outside the car)
             car = np.array([[front, half], [-rear, half], [-rear, -half], [front, -half]])
             world = np.column_stack([x + c * car[:, 0] - s * car[:, 1], y + s * car[:, 0] + c * car[:, 1]])
-            bx, by = np.asarray(boxes, dtype=float).reshape(-1, 2)[index]
-            within = (np.abs(world[:, 0] - bx) <= hx) & (np.abs(world[:, 1] - by) <= hy)
+            if kind == "box":
+                bx, by = np.asarray(boxes, dtype=float).reshape(-1, 2)[index]
+                within = (np.abs(world[:, 0] - bx) <= hx) & (np.abs(world[:, 1] - by) <= hy)
+            else:
+                ox, oy, _, ofront, orear, ohalf = np.asarray(opponents, dtype=float).reshape(-1, 6)[index]
+                u = (world - (ox, oy)) @ rects[index][1].T  # the car's corners in the opponent's frame
+                within = (u[:, 0] >= -orear) & (u[:, 0] <= ofront) & (np.abs(u[:, 1]) <= ohalf)
             pts.append(car[within])
         pts = np.vstack(pts)
         depth = float(lengths.sum()) + 1e-3 * len(pts)
@@ -108,7 +123,7 @@ def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_si
     edges = {"front": front - u, "left": half - v, "right": v + half, "rear": u + rear}
     side = min(edges, key=lambda k: abs(edges[k]))
     also = sorted({sc[2] for sc in touching if sc[2] != kind})
-    return {"hit": kind, "box": index if kind == "box" else None, "side": side,
+    return {"hit": kind, "box": index if kind in ("box", "opponent") else None, "side": side,
             "point": (x + c * u - s * v, y + s * u + c * v), "also": ",".join(also), "depth": depth, "gap": gap}
 
 
@@ -211,6 +226,8 @@ def box_pass(stations: Stations, crash: int, s_b: float, l_b: float, need: float
 def classify(hit: dict[str, Any], passing: dict[str, Any], late_steps: int = LATE_STEPS) -> str:
     """The failure kind (module docstring) from `contact`'s hit and `box_pass`'s comparison (or, for a wall,
     `passing["far_side"]`)."""
+    if hit["hit"] == "opponent":
+        return "opponent"
     if hit["hit"] == "wall":
         return "wall_far_side" if passing.get("far_side") else "other"
     if not passing or passing["teacher_side"] is None:

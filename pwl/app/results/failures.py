@@ -31,6 +31,7 @@ that had the box within their horizon path):
 - `clip_corner`: the same side, the car touching the box with a flank or its plan clearing it in
   time: less lateral margin than the teacher's;
 - `wall_far_side`: a wall contact beside or within PASSED_M behind a box, on the side the car passed it;
+- `opponent`: a contact with an opponent car (`opponents:`; the step records keep where each one was);
 - `other`: anything else (a wall contact with no box near, a box the teacher cannot be compared on).
 
 Columns of failures.csv beyond the above: `teacher_margin_m` / `student_margin_m`, the largest planned
@@ -61,12 +62,12 @@ import numpy as np
 from pwl.app.results.crashes import (GAP_STEPS, LATE_STEPS, Stations, box_extent, box_pass, classify, contact, divergence,
                              signed_ahead)
 from pwl.app.pipeline.errors import error_types, report
-from pwl.app.results.steps import load_steps, open_run
+from pwl.app.results.steps import has_run_config, load_steps, open_run
 from pwl.core.cli import Parser
 from pwl.core.outputs import check_output_file, write_outputs
 from pwl.core.results import PARTIAL_HELP, check_complete
 
-KINDS = ("late_reaction", "wrong_side", "clip_corner", "wall_far_side", "other")
+KINDS = ("late_reaction", "wrong_side", "clip_corner", "wall_far_side", "opponent", "other")
 THRESHOLD_M = 0.1  # max |student - teacher| offset above which the plans differ
 BEND_M = 0.1  # --all: a teacher's plan whose largest |offset| reaches this bends (else: keeps to the raceline)
 PASSED_M = 3.0  # a wall contact up to this far (rear axle past the box centre, along the raceline) is "after it"
@@ -172,6 +173,18 @@ def crash_pose(frame: dict[str, Any]) -> tuple[float, float, float]:
     return float(frame["x"]), float(frame["y"]), float(frame["theta"])
 
 
+def crash_opponents(frame: dict[str, Any]) -> np.ndarray | None:
+    """The opponent cars at the crash (k, 6): x, y, theta after the step's last substep, front, rear, half
+    width (None in an episode without opponents)."""
+    opp = frame.get("opponents")
+    if opp is None or not len(opp):
+        return None
+    opp = np.asarray(opp, dtype=float).reshape(-1, 7)
+    sub = frame.get("opponent_substeps")
+    pose = np.asarray(sub, dtype=float)[-1, :, :3] if sub is not None and len(sub) else opp[:, :3]
+    return np.column_stack([pose, opp[:, 4:7]])
+
+
 def crash_step(records) -> int | None:
     return next((k for k, f in enumerate(records.frames) if f.get("collided")), None)
 
@@ -203,7 +216,7 @@ def analyse_episode(records, track, vehicle, obs_spec, teacher, threshold: float
     stations = Stations(ref, frames)
     pose = crash_pose(frames[crash])
     s_car, _, l_car = ref.project(pose[:2])
-    hit = contact(pose, vehicle, records.obstacles, records.obstacle_size, track.walls)
+    hit = contact(pose, vehicle, records.obstacles, records.obstacle_size, track.walls, crash_opponents(frames[crash]))
     need_car = vehicle.width / 2
     passing: dict[str, Any] = {}
     box_s = box_l = None
@@ -483,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--late-steps {args.late_steps}: give 1 or more")
         if not args.run.is_dir():
             raise ValueError(f"{args.run}: not a folder (give an evaluated run folder)")
-        if not (args.run / "config.yaml").is_file():
+        if not has_run_config(args.run):
             raise ValueError(f"{args.run} has no config.yaml (not a pwl results folder)")
         if not args.partial:
             check_complete(args.run)

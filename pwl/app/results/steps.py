@@ -212,9 +212,35 @@ class RunSetup:
         return self.tracks[folder.name]
 
 
+def has_run_config(run_dir: str | Path) -> bool:
+    """Whether `run_dir` is a results folder with a config: its own config.yaml, or an eval track set's
+    folder (`<run>/eval_<name>`, `eval.tracks`) inside one."""
+    return (Path(run_dir) / "config.yaml").is_file() or eval_set_of(run_dir) is not None
+
+
+def eval_set_of(run_dir: str | Path) -> tuple[Path, str] | None:
+    """(the run, the set's name) for an eval track set's folder `<run>/eval_<name>` (no config.yaml of its
+    own, its run's names `name` in eval.tracks); None otherwise."""
+    d = Path(run_dir)
+    if (d / "config.yaml").is_file() or not d.name.startswith("eval_") or not (d.parent / "config.yaml").is_file():
+        return None
+    return d.parent, d.name[len("eval_"):]
+
+
 def read_run_config(run_dir: str | Path) -> dict[str, Any]:
     """A results folder's config.yaml as a dict; invalid YAML, an empty file or anything but a mapping
-    at the top is a ValueError naming the file (FileNotFoundError if there is none)."""
+    at the top is a ValueError naming the file (FileNotFoundError if there is none). An eval track set's
+    folder (`eval_<name>`) reads its run's config with that set's track (and the eval's obstacles and
+    opponents, if set), as its episodes ran."""
+    found = eval_set_of(run_dir)
+    if found is not None:
+        cfg = read_run_config(found[0])
+        ev = cfg.get("eval") if isinstance(cfg.get("eval"), dict) else {}
+        sets = ev.get("tracks") if isinstance(ev.get("tracks"), dict) else {}
+        if found[1] not in sets:
+            raise ValueError(f"{run_dir}: {found[0] / 'config.yaml'} has no eval track set {found[1]!r}")
+        return {**cfg, "track": sets[found[1]],
+                **{k: ev[k] for k in ("obstacles", "opponents") if ev.get(k) is not None}}
     cfg_path = Path(run_dir) / "config.yaml"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{run_dir} has no config.yaml (not a pwl results folder)")
