@@ -35,7 +35,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Any, Literal, Optional, Union
 
 import gymnasium as gym
 import numpy as np
@@ -120,6 +120,9 @@ class PPOParams(StrictModel):
     checkpoint_every: int = pydantic.Field(10, ge=1)  # updates between checkpoints
     snapshot_every: int = pydantic.Field(0, ge=0)  # planning steps between policy snapshots (0: none), + the last
     select: Optional[SelectParams] = None  # the policy chosen among the snapshots on validation episodes
+    # the training envs' obstacles.count (random layouts; None: the experiment's): harder episodes than the
+    # experiment's; validation (select) and eval keep theirs
+    obstacles_count: Optional[Union[int, list[int], dict[str, Any]]] = None
     resume: bool = False  # continue from results/<name>/ppo_checkpoint.pt
     log: list[str] = ["csv"]  # + tensorboard: CleanRL's scalars in <run>/tensorboard (agents/train_log.py)
     progress_bar: bool = True

@@ -100,3 +100,53 @@ def test_without_select_no_snapshots_are_written(tmp_path):
     assert main([str(tiny_yaml(tmp_path, ""))]) == 0
     assert not (tmp_path / "out" / "snapshots").exists()
     assert not (tmp_path / "out" / "selection.csv").exists()
+
+
+def test_obstacles_count_sets_the_training_envs_boxes_only(tmp_path, monkeypatch):
+    """train.ppo.obstacles_count: the PPO envs draw that many boxes (4 here, against the experiment's 2);
+    the experiment's own count stays for eval; without it the experiment is unchanged (the same object)."""
+    from envs.path_env import PathPlanningEnv
+    from pwl.app.pipeline import stages
+    from pwl.app.pipeline.config import load_experiment
+    from pwl.app.pipeline.run import main
+
+    built = []
+
+    def spy(config, *args, **kwargs):
+        built.append(config)
+        return real(config, *args, **kwargs)
+
+    real = stages.build_worker_env
+    monkeypatch.setattr(stages, "build_worker_env", spy)
+    exp_file = tiny_yaml(tmp_path, ", obstacles_count: 4, vector: sync")
+    assert main([str(exp_file)]) == 0
+    assert built and {c.obstacles.count for c in built} == {4}
+    env = PathPlanningEnv(built[0])
+    assert all(len(env.reset(seed=s)[1]["obstacles"]) == 4 for s in range(3))
+    exp = load_experiment(exp_file)
+    assert exp.obstacles.count == 2 and exp.for_eval().obstacles.count == 2
+    assert exp.with_obstacles_count(None) is exp
+    assert exp.with_obstacles_count([3, 4]).obstacles.count == [3, 4]
+
+
+@pytest.mark.parametrize("extra, expect", [
+    (", obstacles_count: -1", "train.ppo.obstacles_count -1"),
+    (", obstacles_count: {choices: []}", "train.ppo.obstacles_count"),
+])
+def test_bad_obstacles_count_is_refused_in_one_line(tmp_path, capsys, extra, expect):
+    from pwl.app.pipeline.run import main
+
+    assert main([str(tiny_yaml(tmp_path, extra))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_obstacles_count_needs_random_layouts(tmp_path, capsys):
+    from pwl.app.pipeline.run import main
+
+    path = tiny_yaml(tmp_path, ", obstacles_count: 3")
+    path.write_text(path.read_text().replace("obstacles: {layout: random, count: 2}", "obstacles: {layout: none}"))
+    assert main([str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs obstacles.layout: random" in err[0], err

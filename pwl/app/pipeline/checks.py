@@ -56,6 +56,8 @@ def check_env(exp: Experiment, ctx) -> None:
         if share > 0 and exp.obstacles.layout != "random":
             raise ConfigError(f"train.{stage}.occluded_share {share:g} needs obstacles.layout: random "
                               f"(layout is {exp.obstacles.layout!r})")
+    if "ppo" in exp.stages:  # the training envs' own box count: a random layout's, valid as obstacles.count
+        exp.with_obstacles_count(exp.stage_params("ppo").get("obstacles_count"))
     if "bc" in exp.stages and exp.stage_params("bc")["network"]["kind"] == "conv1d":
         if "ppo" in exp.stages[exp.stages.index("bc"):]:
             raise ConfigError("train.bc.network kind conv1d: stage ppo fine-tunes the MLP actor only "

@@ -182,6 +182,21 @@ class Experiment(StrictModel):
         update = {k: getattr(self.eval, k) for k in ("obstacles", "opponents") if getattr(self.eval, k) is not None}
         return self.model_copy(update=update) if update else self
 
+    def with_obstacles_count(self, count) -> "Experiment":
+        """The experiment whose random layouts draw `count` boxes (a training stage's `obstacles_count`, validated
+        as obstacles.count; None: the experiment itself)."""
+        if count is None:
+            return self
+        if self.obstacles.layout != "random":
+            raise ConfigError(f"train.ppo.obstacles_count needs obstacles.layout: random (layout is "
+                              f"{self.obstacles.layout!r})")
+        try:
+            obstacles = ObstaclesConfig.model_validate({**self.obstacles.model_dump(), "count": count})
+        except pydantic.ValidationError as e:
+            first = e.errors()[0]
+            raise ConfigError(f"train.ppo.obstacles_count {count!r}: {first['msg']}") from None
+        return self.model_copy(update={"obstacles": obstacles})
+
     def with_occluded_share(self, share: float) -> "Experiment":
         """The experiment whose random layouts put a box behind a wall in `share` of them (a training stage's
         `occluded_share`: obstacles.occluded_share for that stage only; 0: the experiment itself)."""

@@ -195,7 +195,7 @@ def _bc_done(exp, out_dir: Path) -> bool:
 def ppo_stage(exp, ctx) -> None:
     """Train PPO (from `agent.init`, or the checkpoint of an earlier stage such as `bc`); eval sees policy.pt."""
     params = PPOParams(**exp.stage_params("ppo"))
-    env_config = exp.env_config(ctx.raceline)
+    env_config = exp.with_obstacles_count(params.obstacles_count).env_config(ctx.raceline)
     env_fns = [partial(build_worker_env, env_config) for _ in range(params.num_envs)]
     demos = None
     if params.bc_coef > 0:  # regularised towards the expert's labels (checked by pwl/app/pipeline/checks.py)
