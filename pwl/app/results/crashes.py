@@ -73,13 +73,13 @@ def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_si
     for i, (bx, by) in enumerate(np.asarray(boxes, dtype=float).reshape(-1, 2)):
         corners = local([[bx - hx, by - hy], [bx + hx, by - hy], [bx + hx, by + hy], [bx - hx, by + hy]])
         objects.append(("box", i, corners, np.roll(corners, -1, axis=0)))
-    rects: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per opponent: its outline (world), its frame's axes
+    cars = []  # per opponent: its rear axle (world), its frame's axes (rows: forward, left), its extent lo, hi
     for k, (ox, oy, oth, ofront, orear, ohalf) in enumerate(np.asarray(
             opponents if opponents is not None else np.zeros((0, 6)), dtype=float).reshape(-1, 6)):
         axes = np.array([[math.cos(oth), math.sin(oth)], [-math.sin(oth), math.cos(oth)]])
-        outline = np.array([[ofront, ohalf], [-orear, ohalf], [-orear, -ohalf], [ofront, -ohalf]]) @ axes + (ox, oy)
-        rects[k] = (outline, axes)
-        corners = local(outline)
+        cars.append(((ox, oy), axes, (-orear, -ohalf), (ofront, ohalf)))
+        corners = local(np.array([[ofront, ohalf], [-orear, ohalf], [-orear, -ohalf], [ofront, -ohalf]]) @ axes
+                        + (ox, oy))
         objects.append(("opponent", k, corners, np.roll(corners, -1, axis=0)))
     if walls:
         a = np.vstack([local(w) for w in walls])
@@ -97,9 +97,9 @@ def contact(pose: tuple[float, float, float], vehicle, boxes: np.ndarray, box_si
                 bx, by = np.asarray(boxes, dtype=float).reshape(-1, 2)[index]
                 within = (np.abs(world[:, 0] - bx) <= hx) & (np.abs(world[:, 1] - by) <= hy)
             else:
-                ox, oy, _, ofront, orear, ohalf = np.asarray(opponents, dtype=float).reshape(-1, 6)[index]
-                u = (world - (ox, oy)) @ rects[index][1].T  # the car's corners in the opponent's frame
-                within = (u[:, 0] >= -orear) & (u[:, 0] <= ofront) & (np.abs(u[:, 1]) <= ohalf)
+                origin, axes, o_lo, o_hi = cars[index]
+                u = (world - origin) @ axes.T  # the car's corners in the opponent's frame
+                within = np.all((u >= o_lo) & (u <= o_hi), axis=1)
             pts.append(car[within])
         pts = np.vstack(pts)
         depth = float(lengths.sum()) + 1e-3 * len(pts)

@@ -219,8 +219,8 @@ def has_run_config(run_dir: str | Path) -> bool:
 
 
 def eval_set_of(run_dir: str | Path) -> tuple[Path, str] | None:
-    """(the run, the set's name) for an eval track set's folder `<run>/eval_<name>` (no config.yaml of its
-    own, its run's names `name` in eval.tracks); None otherwise."""
+    """(the run, the set's name) for a folder `<run>/eval_<name>` without a config.yaml of its own inside a run
+    folder (whether the run's eval.tracks has `name` is read_run_config's check); None otherwise."""
     d = Path(run_dir)
     if (d / "config.yaml").is_file() or not d.name.startswith("eval_") or not (d.parent / "config.yaml").is_file():
         return None
