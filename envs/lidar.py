@@ -89,6 +89,9 @@ class Lidar:
                 for k, mover in enumerate(self._movers):
                     poses[k] = mover.lidar_pose
             return self.scene.alphas(ox, oy, ends, self._scene_out) * r
+        for mover in self._movers:  # pymunk answers below: every body where its owner put it (Opponent.set_pose)
+            if getattr(mover, "stale", False):
+                mover.sync_index()
         if _cp is not None:
             # Chipmunk's own cpSpaceSegmentQueryFirst, as Space.segment_query_first calls it, minus the
             # wrapper's per-call conversions and result objects. It writes alpha = 1 when nothing is hit.

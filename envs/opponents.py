@@ -30,6 +30,7 @@ from envs.compiled import compiled_substeps
 from envs.clearance import footprint_distance
 from envs.config import OpponentError, OpponentsConfig, draw_count
 from envs.fast_project import reference_path
+from envs.world import reindex_moved
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
 from pwl.core.planning import ReferencePath, modified_path
@@ -110,6 +111,8 @@ class Opponent:
         self.shape = pymunk.Poly(self.body, [tuple(v) for v in box_corners(0.0, 0.0, 0.0, self.front, self.rear,
                                                                             self.half_width)])
         self.shape.filter = shape_filter
+        self._shapes = [self.shape]
+        self.stale = False  # the body and index lag `set_pose` (set_pose(index=False))
         space.add(self.body, self.shape)
         self.space = space
         self.speed = 1.0
@@ -134,17 +137,28 @@ class Opponent:
         self.set_pose(*pose)
         self.from_pose = tuple(pose)
 
-    def set_pose(self, x: float, y: float, theta: float) -> None:
-        self.x, self.y, self.theta = x, y, theta  # the body's pose (the model's may be a substep ahead)
+    def set_pose(self, x: float, y: float, theta: float, index: bool = True) -> None:
+        """The body's pose (the model's may be a substep ahead). `index=False` leaves pymunk's body and spatial
+        index where they were (`stale`) until `sync_index`: for a car no query can meet (`Opponents.advance_far`);
+        the compiled lidar reads `lidar_pose`, never the index."""
+        self.x, self.y, self.theta = x, y, theta
+        if index:
+            self.sync_index()
+        else:
+            self.stale = True
+
+    def sync_index(self) -> None:
+        """pymunk's body and spatial index at the pose `set_pose` gave."""
+        self.stale = False
+        x, y, theta = self.x, self.y, self.theta
         if _cp is not None:
             b = self.body._body
             _cp.cpBodySetPosition(b, (x, y))
             _cp.cpBodySetAngle(b, theta)
-            _cp.cpSpaceReindexShapesForBody(self.space._space, b)
         else:  # pragma: no cover
             self.body.position = (x, y)
             self.body.angle = theta
-            self.space.reindex_shapes_for_body(self.body)
+        reindex_moved(self.space, self.body, self._shapes)
 
     @property
     def lidar_pose(self) -> tuple[float, float, float]:
@@ -453,6 +467,9 @@ class Opponents:
         # pose at k % every == every - 1: only the last of each is seen (nothing queries in between)
         every, k0 = self.every, self._k
         steps, last_done, has_moves = _far_pattern(k0 % every, n, every)  # offsets from k0
+        # no query meets a far car: its pymunk body and index follow at the next step that queries (`sync_index`);
+        # the compiled lidar reads the poses (without it the lidar queries pymunk: indexed now)
+        index = self.env.world.lidar.scene is None
         self._k = k0 + n
         base = k0 - self._k0
         for car in self.cars:
@@ -469,8 +486,14 @@ class Opponents:
                 car.compiled.set_model(m, row)
                 car.controller.debug["lookahead_point"] = (row[6], row[7])
             if body is not None:
-                car.set_pose(*body)
+                car.set_pose(*body, index=index)
         return True
+
+    def sync_index(self) -> None:
+        """Every car's pymunk body and spatial index at its pose (`Opponent.set_pose`): before the ego's queries."""
+        for car in self.cars:
+            if car.stale:
+                car.sync_index()
 
     def clear_of(self, x: float, y: float, margin: float) -> bool:
         """Whether every car (where its body is now) is farther from the ego's rear axle at (x, y) than both
@@ -538,6 +561,7 @@ class Opponents:
     def touching(self) -> bool:
         """Whether the ego's footprint touches an opponent (pymunk, the same query as collisions)."""
         world = self.env.world
+        self.sync_index()
         mine = {id(car.shape) for car in self.cars}
         return any(id(hit.shape) in mine for hit in world.space.shape_query(world.car_shape)) or self.clearance() < 2e-3
 

@@ -386,6 +386,8 @@ class PathPlanningEnv(gym.Env):
                     clear = self._compiled.clear.tolist()
                     margin = self._compiled.margin.tolist()
         k = -1 if survived == 0 else self.substeps - 1
+        if opponents is not None and survived == 0:  # the loop queries pymunk: every car's body where it is
+            opponents.sync_index()
         for k in range(k + 1, self.substeps):
             if rows is None:
                 steer, speed = control(model.state)

@@ -25,6 +25,24 @@ try:  # the C library behind pymunk's queries (see Lidar.scan); the public API i
 except ImportError:  # pragma: no cover
     _ffi = _cp = None
 
+_NO_SHAPE = _ffi.new("cpShapeFilter *", {"group": 0, "categories": 0xFFFFFFFF, "mask": 0})[0] if _ffi else None
+
+
+def reindex_moved(space: pymunk.Space, body: pymunk.Body, shapes: list) -> None:
+    """Chipmunk's `cpSpaceReindexShapesForBody` for a body just moved, then a query of the cells its shapes
+    left. The spatial hash (`World._use_spatial_hash`) leaves a moved shape's old entries in their cells until a
+    query walks them, and every insertion walks the entries of its cells: a body that moves where nothing
+    queries (an opponent far from the ego, a crossing box between the ego's laps) made each reindex slower,
+    step after step (13 us after 10,000 planning steps, 112 us after 80,000). The query (a filter no shape
+    passes: it reports nothing) drops them; the index answers every query as before."""
+    if _cp is None:  # pragma: no cover
+        space.reindex_shapes_for_body(body)
+        return
+    old = [_cp.cpShapeGetBB(shape._shape) for shape in shapes]
+    _cp.cpSpaceReindexShapesForBody(space._space, body._body)
+    for bb in old:
+        _cp.cpSpaceBBQuery(space._space, bb, _NO_SHAPE, _cp.ext_cpSpaceBBQueryFunc, _ffi.NULL)
+
 
 # The footprints at two consecutive substep poses cover the footprint's sweep between them except for
 # slivers at the corners while the car turns (and a gap once it moves more than half its length). A
@@ -271,13 +289,12 @@ class World:
         self.obstacles = centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         self._obstacle_xy = xy = [(float(x), float(y)) for x, y in centres]
         self._obstacle_arr = np.array(xy, dtype=float).reshape(-1, 2)
-        for body, p in zip(self._box_bodies, xy):
+        for body, shape, p in zip(self._box_bodies, self.obstacle_shapes, xy):
             if _cp is not None:
                 _cp.cpBodySetPosition(body._body, p)
-                _cp.cpSpaceReindexShapesForBody(self.space._space, body._body)
             else:  # pragma: no cover
                 body.position = p
-                self.space.reindex_shapes_for_body(body)
+            reindex_moved(self.space, body, [shape])
 
     def _set_box_size(self, size) -> None:
         self.obstacle_size = (float(size[0]), float(size[1]))

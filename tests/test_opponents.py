@@ -315,3 +315,66 @@ def test_the_car_side_observation_has_the_envs_ego_speed(tmp_path):
         car = planner.observe(env.scan().astype(np.float32), (m.x, m.y, m.v, m.theta))
         assert car[-1] == np.float32(obs[-1]) == np.float32(m.v)  # the speed the car's odometry gives
         obs, *_ = env.step(np.zeros(10))
+
+
+def test_a_far_opponent_is_indexed_lazily_and_met_where_it_is(ring):
+    """From 10 m back the ego closes on a car at half its speed: while far (Opponents.advance_far) the car's
+    pymunk body lags its pose (`stale`), yet the rear-ending comes at the closed-form time (the body synced
+    before the ego's first query near it), and between steps a synced body is exactly at the car's pose."""
+    gap = 10.0
+    env = ring_env(ring, opponents={"count": 1, "speed": {"ratio": [0.5, 0.5]}, "gap_m": [gap, gap]})
+    env.reset(seed=7)
+    car = env.opponents.cars[0]
+    a = np.zeros(env.action_space.shape)
+    stale_steps, stats = 0, None
+    for _ in range(400):
+        _, _, term, trunc, info = env.step(a)
+        stale_steps += car.stale
+        if not car.stale:
+            assert tuple(car.body.position) == (car.x, car.y) and car.body.angle == car.theta
+        if term or trunc:
+            stats = info["episode_stats"]
+            break
+    assert stale_steps > 10
+    assert stats["collided"] and stats["opponent_collisions"] == 1
+    veh = env.vehicle
+    d = gap - (veh.length - veh.rear_overhang) - veh.rear_overhang
+    t_accel = 2.0 / veh.max_accel
+    expect = (d + 0.5 * 2.0 * t_accel) / (2.0 - 1.0)
+    assert abs(stats["sim_time_s"] - expect) < 0.25, (stats["sim_time_s"], expect)
+
+
+def test_a_moved_body_is_found_where_it_is_and_leaves_nothing_behind():
+    """`reindex_moved` (envs/world.py): a shape query finds the body at its new pose only; and 200,000 moves
+    with no query in between leave no entries behind in the spatial hash (chipmunk's own reindex alone keeps
+    each old cell's entry until a query walks it: 13 MB here), measured in a process of its own."""
+    import subprocess
+    import sys
+
+    from envs.world import reindex_moved
+
+    space = pymunk.Space()
+    space.use_spatial_hash(1.0, 10_000)
+    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    shape = pymunk.Poly.create_box(body, (0.5, 0.3))
+    space.add(body, shape)
+    for x in (0.0, 7.3, -3.1):
+        body.position = (x, 2.0)
+        reindex_moved(space, body, [shape])
+    at = lambda x: bool(space.point_query((x, 2.0), 0.0, pymunk.ShapeFilter()))  # noqa: E731
+    assert at(-3.1) and not at(0.0) and not at(7.3)
+    script = (
+        "import sys, pymunk\n"
+        "from pymunk._chipmunk import lib\n"
+        "from envs.world import reindex_moved\n"
+        "rss = lambda: int(open('/proc/self/statm').read().split()[1]) * 4096 / 1e6\n"
+        "s = pymunk.Space(); s.use_spatial_hash(1.0, 200000)\n"
+        "b = pymunk.Body(body_type=pymunk.Body.KINEMATIC); sh = pymunk.Poly.create_box(b, (0.5, 0.3)); s.add(b, sh)\n"
+        "r0 = rss()\n"
+        "for i in range(200000):\n"
+        "    lib.cpBodySetPosition(b._body, ((i * 0.05) % 100, 0.0))\n"
+        "    reindex_moved(s, b, [sh]) if sys.argv[1] == 'new' else lib.cpSpaceReindexShapesForBody(s._space, b._body)\n"
+        "print(rss() - r0)\n")
+    grown = {k: float(subprocess.run([sys.executable, "-c", script, k], capture_output=True, text=True,
+                                     check=True).stdout) for k in ("new", "old")}
+    assert grown["old"] > 6.0 and grown["new"] < 2.0, grown
