@@ -30,6 +30,7 @@ from envs.compiled import compiled_substeps
 from envs.clearance import footprint_distance
 from envs.config import OpponentError, OpponentsConfig, draw_count
 from envs.fast_project import reference_path
+from envs.room import Room, dedupe
 from envs.world import reindex_moved
 from pwl.core import registry
 from pwl.core.interfaces import VehicleParams
@@ -45,50 +46,6 @@ except ImportError:  # pragma: no cover
 
 class BoxInTheWay(OpponentError):
     """A box with no room beside it for an opponent (the env draws another random layout)."""
-
-
-# --------------------------------------------------------------------------- the room beside a line
-
-
-class Room:
-    """How far a car may move off a line to each side with its footprint clear of the walls by `margin`.
-
-    Tabled every `ds` m of the line at lateral steps of `dl` m (the footprint headed along the line, the
-    map's signed distance; `pwl.core.trackcheck.FootprintChecker`); `left(s)` / `right(s)` >= 0 are the
-    largest clear offsets, 0 where the line itself is not clear."""
-
-    def __init__(self, ref: ReferencePath, checker, margin: float, reach: float = 1.5, ds: float = 0.2,
-                 dl: float = 0.02):
-        self.ref, self.ds = ref, ds
-        n = max(int(math.ceil(ref.length / ds)), 4)
-        s = np.arange(n) * (ref.length / n)
-        self.s = s
-        pts = ref.sample(s)
-        steps = np.arange(0.0, reach + 1e-9, dl)
-        out = []
-        for sign in (1.0, -1.0):
-            off = sign * steps
-            x = pts[:, None, 0] - off[None, :] * np.sin(pts[:, None, 3])
-            y = pts[:, None, 1] + off[None, :] * np.cos(pts[:, None, 3])
-            th = np.broadcast_to(pts[:, None, 3], x.shape)
-            if checker is None:
-                clear = np.ones(x.shape, bool)
-            else:
-                clear = (checker.clearance(np.column_stack([x.ravel(), y.ravel(), th.ravel()])) >= margin
-                         ).reshape(x.shape)
-            first_blocked = np.where(clear.all(axis=1), len(steps), np.argmin(clear, axis=1))
-            out.append(np.where(first_blocked > 0, steps[np.maximum(first_blocked - 1, 0)], 0.0))
-        self._left, self._right = out
-
-    def _at(self, table: np.ndarray, s: np.ndarray) -> np.ndarray:
-        i = np.floor(np.mod(s, self.ref.length) / (self.ref.length / len(self.s))).astype(int) % len(self.s)
-        return np.minimum(table[i], table[(i + 1) % len(self.s)])
-
-    def left(self, s) -> np.ndarray:
-        return self._at(self._left, np.asarray(s, float))
-
-    def right(self, s) -> np.ndarray:
-        return self._at(self._right, np.asarray(s, float))
 
 
 # --------------------------------------------------------------------------- one opponent
@@ -248,7 +205,7 @@ class Opponents:
             wp = track.waypoints.copy()
             wp[:, 0] -= cfg.lane_offset_m * np.sin(wp[:, 3])
             wp[:, 1] += cfg.lane_offset_m * np.cos(wp[:, 3])
-            return reference_path(_dedupe(wp))
+            return reference_path(dedupe(wp))
         from pwl.core.track import load_waypoints
 
         file = cfg.line_file
@@ -596,11 +553,3 @@ def _opponent_filter() -> pymunk.ShapeFilter:
     from envs.world import CAT_CAR, CAT_OPPONENT
 
     return pymunk.ShapeFilter(categories=CAT_OPPONENT, mask=CAT_CAR)
-
-
-def _dedupe(wp: np.ndarray) -> np.ndarray:
-    """Waypoints without consecutive duplicates (a lane on the inside of a tight bend can fold)."""
-    keep = np.ones(len(wp), bool)
-    d = np.hypot(*(np.roll(wp[:, :2], -1, axis=0) - wp[:, :2]).T)
-    keep[1:] = d[:-1] > 1e-6
-    return wp[keep]
