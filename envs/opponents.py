@@ -264,6 +264,7 @@ class Opponents:
         self._stats = {"caught": [False] * len(self.cars), "passed_at": [None] * len(self.cars),
                        "overtaken": [False] * len(self.cars), "time_behind": 0.0, "min_clearance": math.inf,
                        "collisions": 0}
+        self._ego_front = ego_front  # after_step's gaps
         self._min_gate = 1.5 + math.hypot(ego_front, env.vehicle.width) + math.hypot(self.vehicle.length,
                                                                                      self.vehicle.width)
         # `clear_of`: the farthest body points from the rear axles, the ego's and an opponent's (+ rounding)
@@ -408,17 +409,22 @@ class Opponents:
         only the model steps and the bodies' moves to the model poses remain. False (nothing done) otherwise,
         or where a car's steps are not compiled."""
         ex, ey = start[0], start[1]
+        hypot = math.hypot
         reach = 0.0
         for r in rows[:n]:
-            reach = max(reach, math.hypot(r[0] - ex, r[1] - ey))
+            d = hypot(r[0] - ex, r[1] - ey)
+            if d > reach:
+                reach = d
         for car in self.cars:
             if car.rows is None:
                 return False
             cx, cy = car.x, car.y
-            own = math.hypot(car.model.x - cx, car.model.y - cy)
+            own = hypot(car.model.x - cx, car.model.y - cy)
             for r in car.rows:
-                own = max(own, math.hypot(r[0] - cx, r[1] - cy))
-            if math.hypot(cx - ex, cy - ey) - reach - own <= self._min_gate + 1e-9:
+                d = hypot(r[0] - cx, r[1] - cy)
+                if d > own:
+                    own = d
+            if hypot(cx - ex, cy - ey) - reach - own <= self._min_gate + 1e-9:
                 return False
         # substep k steps the model at k % every == 0 (row (k - _k0) // every) and moves the body to the model's
         # pose at k % every == every - 1: only the last of each is seen (nothing queries in between)
@@ -481,8 +487,7 @@ class Opponents:
             st["min_clearance"] = 0.0
         elif not collided:
             self.observe_clearance()
-        ego_front = env.vehicle.length - env.vehicle.rear_overhang
-        length = env.vehicle.length
+        ego_front, length = self._ego_front, env.vehicle.length
         for car in self.cars:
             m = car.model
             s_new, car.ref_hint, _ = ref.project((m.x, m.y), hint=car.ref_hint)
