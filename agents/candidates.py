@@ -6,9 +6,12 @@ transitions from the car's own lateral offset e and heading slope to a target of
 clip(P0 + e P1 + slope P2) with fixed (C, H) tables P0, P1, P2 for fixed stations (env.speed), so
 the candidates of an observation cost a few multiply-adds. The student with this head outputs C
 logits; its label is the index of the candidate whose offsets equal the expert's offsets (nearest in
-L2; a label farther than `LABEL_TOL` from every candidate is refused: another expert, or options such
-as env.action offsets_speed); its loss is the cross-entropy; its action is the argmax's candidate,
-computed from the observation with the lattice's own code (`LatticeAgent.path_candidates`).
+L2; a label farther than `LABEL_TOL` from every candidate is refused: another expert or other lattice
+options); its loss is the cross-entropy; its action is the argmax's candidate, computed from the
+observation with the lattice's own code (`LatticeAgent.path_candidates`). With env.action offsets_speed
+the classes are the pairs (candidate, speed level), C x K of them (the levels the lattice tries: 1 and its
+`speed_levels`), class k = candidate * K + level; a label whose speed ratio is no level (a swerve's own
+speed, `swerve_lat_accel_mps2`) is refused.
 
 Torch and numpy forward passes give the logits; PPO and PPO's numpy rollout policy take the regression
 actor only and refuse this one; the ONNX export (pwl/app/deploy/export.py `candidate_nodes`) writes the
@@ -48,16 +51,23 @@ class CandidateTable:
     def __init__(self, obs_spec: dict[str, Any], lattice: dict[str, Any] | None = None):
         from agents.lattice import LatticeAgent
 
-        if obs_spec.get("action", "offsets") != "offsets":
-            raise HeadError(f"a candidates head needs env.action offsets (has {obs_spec.get('action')}): the "
-                            "lattice's speed entry is not one of its candidates")
         self.params = dict(lattice or {})
-        self.lattice = LatticeAgent(obs_spec, int(obs_spec["horizon"]), **self.params)
+        with_speed = obs_spec.get("action", "offsets") == "offsets_speed"
+        self.lattice = LatticeAgent(obs_spec, int(obs_spec["horizon"]) + with_speed, **self.params)
         self._path, self.H = self.lattice._path, self.lattice.H
+        # the speed levels of the classes (LatticeAgent._choose_speed's, fastest first); offsets only: one
+        self.levels = (np.array(sorted(set(self.lattice.params.speed_levels) | {1.0}, reverse=True))
+                       if with_speed else None)
+        self.K = 1 if self.levels is None else len(self.levels)
 
     @property
     def size(self) -> int:
-        return self.lattice.candidates
+        return self.lattice.candidates * self.K
+
+    def action(self, obs: np.ndarray, k: int) -> np.ndarray:
+        """The env action of class k: its candidate's offsets, and its speed level (offsets_speed)."""
+        offsets = self.offsets(obs, k // self.K)
+        return offsets if self.levels is None else np.append(offsets, self.levels[k % self.K])
 
     def path(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, dtype=float)[self._path].reshape(self.H, 2)
@@ -70,12 +80,13 @@ class CandidateTable:
         """Index (n,) of the candidate nearest (L2) to each expert label; HeadError if one is farther than
         LABEL_TOL."""
         expert = np.asarray(expert, dtype=float)
-        if expert.ndim != 2 or expert.shape[1] != self.H or len(expert) != len(obs):
-            raise HeadError(f"{what}: expert labels of shape {expert.shape}, expected ({len(obs)}, {self.H})")
+        width = self.H + (self.levels is not None)
+        if expert.ndim != 2 or expert.shape[1] != width or len(expert) != len(obs):
+            raise HeadError(f"{what}: expert labels of shape {expert.shape}, expected ({len(obs)}, {width})")
         out = np.empty(len(obs), dtype=np.int64)
         far, worst = 0, 0.0
         for i, (o, y) in enumerate(zip(obs, expert)):
-            dist = np.linalg.norm(self.offsets(o) - y[None, :], axis=1)
+            dist = np.linalg.norm(self.offsets(o) - y[None, :self.H], axis=1)
             out[i] = int(np.argmin(dist))
             if dist[out[i]] > LABEL_TOL:
                 far, worst = far + 1, max(worst, float(dist[out[i]]))
@@ -83,6 +94,15 @@ class CandidateTable:
             raise HeadError(f"{what}: {far} of {len(obs)} expert labels are no candidate of the lattice "
                             f"{self.params or '(default params)'} (largest distance {worst:.3g} m > {LABEL_TOL:g} m; "
                             "labelled by another expert or with other lattice params / options?)")
+        if self.levels is not None:
+            gap = np.abs(expert[:, -1:] - self.levels[None, :])
+            level = np.argmin(gap, axis=1)
+            off = gap[np.arange(len(level)), level] > LABEL_TOL
+            if off.any():
+                raise HeadError(f"{what}: {int(off.sum())} of {len(obs)} expert speed ratios are no speed level of "
+                                f"the lattice {self.levels.tolist()} (e.g. {float(expert[off][0, -1]):.4g}: a swerve's "
+                                "own speed, agent swerve_lat_accel_mps2?)")
+            out = out * self.K + level
         return out
 
 
@@ -101,5 +121,5 @@ class CandidateActor(Actor):
     @torch.no_grad()
     def action(self, obs: np.ndarray) -> np.ndarray:
         logits = self(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
-        return self.table.offsets(obs, int(np.argmax(logits)))
+        return self.table.action(obs, int(np.argmax(logits)))
 

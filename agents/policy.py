@@ -176,7 +176,7 @@ class PolicyAgent(Agent):
         if self.table is not None:  # the logits of the candidates: the argmax's (or a sampled one's) offsets
             k = int(np.argmax(mean)) if deterministic else int(torch.multinomial(
                 torch.softmax(torch.from_numpy(mean).double(), 0), 1, generator=self.generator))
-            return self.table.offsets(obs, k).astype(np.float64)
+            return self.table.action(obs, k).astype(np.float64)
         if not deterministic:
             std = self.actor.log_std.exp()
             mean = (torch.from_numpy(mean) + std * torch.randn(mean.shape, generator=self.generator)).numpy()

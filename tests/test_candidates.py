@@ -150,8 +150,45 @@ def test_labels_that_are_no_candidate_are_refused(lattice_steps):
         table.labels(obs, actions + np.float32(1e-5))
     with pytest.raises(HeadError, match="no candidate"):  # another lattice's candidates
         CandidateTable(spec, {"targets": 7}).labels(obs, actions)
-    with pytest.raises(HeadError, match="env.action offsets"):
-        CandidateTable({**spec, "action": "offsets_speed"})
+    speed_spec = {**spec, "action": "offsets_speed"}
+    speed_table = CandidateTable(speed_spec)
+    with_level = np.column_stack([actions, np.full(len(actions), 0.45, np.float32)])
+    assert np.array_equal(speed_table.labels(obs, with_level), table.labels(obs, actions) * speed_table.K + 3)
+    with_level[7, -1] = 0.5  # a swerve's own speed: no level
+    with pytest.raises(HeadError, match="1 of .* no speed level"):
+        speed_table.labels(obs, with_level)
+    with pytest.raises(HeadError, match=r"expected \(\d+, 11\)"):  # the speed entry missing
+        speed_table.labels(obs, actions)
+
+
+def test_with_a_speed_entry_the_classes_are_the_lattices_candidate_and_speed_level():
+    """Among opponents (env.action offsets_speed) the motion-aware lattice slows down behind a car: each of its
+    actions is the class (candidate x K + level) the table labels it with, bit for bit, slow levels too."""
+    env = PathPlanningEnv({"opponents": {"count": 1, "speed": {"ratio": [0.4, 0.4]}, "gap_m": [3.0, 4.0]},
+                           "obstacles": {"layout": "random", "count": 2},
+                           "env": {"observation": ["lidar", "horizon_path", "ego_speed"], "predict_time": 2.0,
+                                   "action": "offsets_speed"}})
+    agent = LatticeAgent(env.obs_spec, env.action_space.shape[0], motion=True)
+    table = CandidateTable(env.obs_spec, {"motion": True})
+    assert table.K == 5 and table.size == agent.candidates * 5
+    obs_l, act_l, idx_l = [], [], []
+    for seed in (4, 5):
+        obs, _ = env.reset(seed=seed)
+        agent.reset()
+        for _ in range(80):
+            action = agent.act(obs)
+            obs_l.append(obs)
+            act_l.append(action)
+            idx_l.append(agent.last["index"])
+            obs, _, term, trunc, _ = env.step(action)
+            if term or trunc:
+                break
+    obs, actions = np.array(obs_l), np.array(act_l)
+    labels = table.labels(obs, actions)
+    assert np.array_equal(labels // table.K, idx_l)
+    assert (labels % table.K > 0).any()  # it did slow down (2 of the steps here)
+    for o, a, k in zip(obs, actions, labels):
+        np.testing.assert_array_equal(table.action(o, int(k)), a)
 
 
 def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattice_steps):
@@ -172,7 +209,6 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
                          (["stages=[collect,bc,dagger]", head], "train.dagger.head kind offsets"),
                          (["stages=[ppo]", f"agent.init={tmp_path / 'cls.pt'}", "train.ppo.bc_coef=0"],
                           "has a candidates head"),
-                         (["stages=[collect,bc]", head, "env.action=offsets_speed"], "needs env.action offsets"),
                          (["stages=[collect,bc]", head, "train.collect.expert=null"], "needs train.collect.expert"),
                          (["stages=[collect,bc]", head, "train.bc.target=zero"], "needs target expert"),
                          (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"],

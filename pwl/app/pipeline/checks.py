@@ -107,9 +107,6 @@ def _check_heads(exp: Experiment) -> None:
     if head == "candidates" and "ppo" in later:
         raise ConfigError("train.bc.head kind candidates: stage ppo fine-tunes the offsets head only "
                           "(stop before ppo, e.g. stages: [collect, bc, dagger, eval])")
-    if head == "candidates" and exp.env.action != "offsets":
-        raise ConfigError(f"train.bc.head kind candidates needs env.action offsets (has {exp.env.action}): the "
-                          "lattice's speed entry is not one of its candidates")
     collect = exp.stage_params("collect")
     if head == "candidates" and "collect" in exp.stages and collect["expert"] != "lattice":
         raise ConfigError(f"train.bc.head kind candidates classifies the lattice's candidates: needs "
