@@ -237,3 +237,23 @@ def test_collect_bc_dagger_eval_runs_with_the_head(tmp_path):
     actor.table.labels(obs, expert)  # every label a candidate (else HeadError)
     rows = (out / "episodes.csv").read_text().splitlines()
     assert len(rows) == 2  # one episode, driven by the dagger policy (agent ppo of the file: a PolicyAgent)
+
+
+def test_overtake_classify_is_overtake_with_the_classifier_and_no_ppo():
+    """assets/experiments/overtake_classify.yaml: overtake.yaml's experiment with the candidates heads, no ppo
+    stage and the bc agent; every other key the same."""
+    from pwl.app.pipeline.config import load_experiment
+
+    root = Path(__file__).resolve().parent.parent / "assets" / "experiments"
+    cls, reg = (load_experiment(root / f"{n}.yaml").model_dump() for n in ("overtake_classify", "overtake"))
+    assert cls["stages"] == ["collect", "bc", "dagger", "eval"] and reg["stages"] == ["collect", "bc", "dagger",
+                                                                                     "ppo", "eval"]
+    assert cls["train"]["bc"]["head"]["kind"] == cls["train"]["dagger"]["head"]["kind"] == "candidates"
+    assert cls["agent"]["name"] == "bc" and reg["agent"]["name"] == "ppo"
+    for d in (cls, reg):
+        for key in ("name", "output", "stages", "agent"):
+            d.pop(key)
+        for stage in ("bc", "dagger"):
+            d["train"][stage].pop("head", None)
+        d["train"].pop("ppo", None)
+    assert cls == reg
