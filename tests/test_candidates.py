@@ -24,12 +24,17 @@ NUDGE = {"env": {"predict_time": 2.0, "observation": ["lidar", "horizon_path"]},
 def lattice_steps():
     """Observations, actions and chosen indices of the lattice driving 3 episodes with random boxes."""
     env = PathPlanningEnv(NUDGE)
-    agent = LatticeAgent(env.obs_spec, env.action_space.shape[0])
+    obs, actions, index = drive(env, LatticeAgent(env.obs_spec, env.action_space.shape[0]), (1, 2, 3), 120)
+    return env.obs_spec, obs, actions.astype(np.float32), index
+
+
+def drive(env, agent, seeds, steps):
+    """(observations, actions, chosen candidate indices) of `agent` driving an episode per seed."""
     obs_l, act_l, idx_l = [], [], []
-    for seed in (1, 2, 3):
+    for seed in seeds:
         obs, _ = env.reset(seed=seed)
         agent.reset()
-        for _ in range(120):
+        for _ in range(steps):
             action = agent.act(obs)
             obs_l.append(obs)
             act_l.append(action)
@@ -37,7 +42,7 @@ def lattice_steps():
             obs, _, term, trunc, _ = env.step(action)
             if term or trunc:
                 break
-    return env.obs_spec, np.array(obs_l), np.array(act_l, dtype=np.float32), np.array(idx_l)
+    return np.array(obs_l), np.array(act_l), np.array(idx_l)
 
 
 def test_labels_are_the_lattices_own_choices(lattice_steps):
@@ -171,19 +176,7 @@ def test_with_a_speed_entry_the_classes_are_the_lattices_candidate_and_speed_lev
     agent = LatticeAgent(env.obs_spec, env.action_space.shape[0], motion=True)
     table = CandidateTable(env.obs_spec, {"motion": True})
     assert table.K == 5 and table.size == agent.candidates * 5
-    obs_l, act_l, idx_l = [], [], []
-    for seed in (4, 5):
-        obs, _ = env.reset(seed=seed)
-        agent.reset()
-        for _ in range(80):
-            action = agent.act(obs)
-            obs_l.append(obs)
-            act_l.append(action)
-            idx_l.append(agent.last["index"])
-            obs, _, term, trunc, _ = env.step(action)
-            if term or trunc:
-                break
-    obs, actions = np.array(obs_l), np.array(act_l)
+    obs, actions, idx_l = drive(env, agent, (4, 5), 80)
     labels = table.labels(obs, actions)
     assert np.array_equal(labels // table.K, idx_l)
     assert (labels % table.K > 0).any()  # it did slow down (2 of the steps here)
