@@ -15,7 +15,7 @@ speed, `swerve_lat_accel_mps2`) is refused.
 
 Torch and numpy forward passes give the logits; PPO and PPO's numpy rollout policy take the regression
 actor only and refuse this one; the ONNX export (pwl/app/deploy/export.py `candidate_nodes`) writes the
-argmax and the candidate tables into the graph.
+argmax and the candidate tables into the graph (offsets-only policies: a speed entry is refused).
 """
 from __future__ import annotations
 
@@ -77,8 +77,8 @@ class CandidateTable:
         return self.lattice.path_candidates(self.path(obs), rows)
 
     def labels(self, obs: np.ndarray, expert: np.ndarray, what: str = "train.bc.head candidates") -> np.ndarray:
-        """Index (n,) of the candidate nearest (L2) to each expert label; HeadError if one is farther than
-        LABEL_TOL."""
+        """Class (n,) of each expert label: the index of the candidate nearest (L2) to its offsets (with a speed
+        entry: x K + its speed level); HeadError if one is farther than LABEL_TOL."""
         expert = np.asarray(expert, dtype=float)
         width = self.H + (self.levels is not None)
         if expert.ndim != 2 or expert.shape[1] != width or len(expert) != len(obs):
@@ -107,7 +107,8 @@ class CandidateTable:
 
 
 class CandidateActor(Actor):
-    """An Actor whose outputs are the logits of the lattice's candidates; its action is the argmax's offsets."""
+    """An Actor whose outputs are the logits of the lattice's classes; its action is the argmax's (offsets, and
+    speed level with a speed entry)."""
 
     def __init__(self, obs_dim: int, obs_spec: dict[str, Any], lattice: dict[str, Any] | None = None,
                  hidden: int = 256, layers: int = 4, out_std: float = 0.01):

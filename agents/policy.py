@@ -173,7 +173,7 @@ class PolicyAgent(Agent):
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         mean = self.forward(obs)
-        if self.table is not None:  # the logits of the candidates: the argmax's (or a sampled one's) offsets
+        if self.table is not None:  # the logits of the candidates: the argmax's (or a sampled one's) action
             k = int(np.argmax(mean)) if deterministic else int(torch.multinomial(
                 torch.softmax(torch.from_numpy(mean).double(), 0), 1, generator=self.generator))
             return self.table.action(obs, k).astype(np.float64)

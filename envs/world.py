@@ -99,7 +99,10 @@ class _BoxPose:
 
 
 class World:
-    """pymunk Space holding the track walls, box obstacles and the car."""
+    """pymunk Space holding the track walls, box obstacles and the car.
+
+    Opponent cars (envs/opponents.py) are kinematic bodies in this space too; a far one's body may lag its
+    pose between steps (`Opponent.stale`): query the space yourself only after `env.opponents.sync_index()`."""
 
     def __init__(self, walls: list[np.ndarray], vehicle: VehicleParams = VehicleParams(),
                  lidar_beams: int = 108, lidar_fov: float = math.radians(270.0),

@@ -202,6 +202,8 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
                          (["stages=[collect,bc,dagger]", head], "train.dagger.head kind offsets"),
                          (["stages=[ppo]", f"agent.init={tmp_path / 'cls.pt'}", "train.ppo.bc_coef=0"],
                           "has a candidates head"),
+                         (["stages=[collect,bc]", head, "env.action=offsets_speed",
+                           "train.collect.expert_params={swerve_lat_accel_mps2: 3.0}"], "labels each swerve with its own"),
                          (["stages=[collect,bc]", head, "train.collect.expert=null"], "needs train.collect.expert"),
                          (["stages=[collect,bc]", head, "train.bc.target=zero"], "needs target expert"),
                          (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"],

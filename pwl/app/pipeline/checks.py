@@ -111,6 +111,13 @@ def _check_heads(exp: Experiment) -> None:
     if head == "candidates" and "collect" in exp.stages and collect["expert"] != "lattice":
         raise ConfigError(f"train.bc.head kind candidates classifies the lattice's candidates: needs "
                           f"train.collect.expert lattice (has {collect['expert']})")
+    if head == "candidates" and exp.env.action == "offsets_speed":  # a swerve's own speed is no speed level
+        for stage in ("collect", "dagger"):
+            if stage in exp.stages and (exp.stage_params(stage).get("expert_params") or {}).get(
+                    "swerve_lat_accel_mps2") is not None:
+                raise ConfigError(f"train.bc.head kind candidates with env.action offsets_speed: the classes are the "
+                                  f"lattice's speed levels, and train.{stage}.expert_params swerve_lat_accel_mps2 "
+                                  "labels each swerve with its own speed (unset it, or use the offsets head)")
     if "dagger" in later and exp.stage_params("dagger")["head"]["kind"] != head:
         raise ConfigError(f"train.dagger.head kind {exp.stage_params('dagger')['head']['kind']}: the bc policy it "
                           f"continues has head {head} (set train.dagger.head.kind: {head})")
