@@ -235,8 +235,8 @@ def test_collect_bc_dagger_eval_runs_with_the_head(tmp_path):
 
 
 def test_overtake_classify_is_overtake_with_the_classifier_and_no_ppo():
-    """assets/experiments/overtake_classify.yaml: overtake.yaml's experiment with the candidates heads, no ppo
-    stage and the bc agent; every other key the same."""
+    """assets/experiments/overtake_classify.yaml: overtake.yaml's experiment with the candidates heads, 8 DAgger
+    rounds, no ppo stage and the bc agent; every other key the same."""
     from pwl.app.pipeline.config import load_experiment
 
     root = Path(__file__).resolve().parent.parent / "assets" / "experiments"
@@ -251,4 +251,5 @@ def test_overtake_classify_is_overtake_with_the_classifier_and_no_ppo():
         for stage in ("bc", "dagger"):
             d["train"][stage].pop("head", None)
         d["train"].pop("ppo", None)
+    assert (cls["train"]["dagger"].pop("rounds"), reg["train"]["dagger"].pop("rounds")) == (8, 4)
     assert cls == reg

@@ -1,6 +1,6 @@
 # overtake.yaml's student as a classifier of the lattice's (candidate, speed level) pairs (issue 23;
-# train.bc.head / train.dagger.head kind candidates, agents/candidates.py): the same pool, opponents, data and
-# DAgger rounds, no PPO stage (it fine-tunes the offsets head only). The regression student averages where
+# train.bc.head / train.dagger.head kind candidates, agents/candidates.py): the same pool, opponents and data,
+# 8 DAgger rounds instead of 4, no PPO stage (it fine-tunes the offsets head only). The regression student averages where
 # the teacher's choices split (pass left or right, wait or go); the classifier picks one of them.
 # Measured against overtake.yaml's DAgger student on the same episodes: docs/overtaking.md.
 # python -m pwl.run assets/experiments/overtake_classify.yaml
@@ -45,7 +45,7 @@ train:
     eval_episodes: 2
     head: {kind: candidates}
   dagger:
-    rounds: 4
+    rounds: 8  # overtake.yaml's 4 rounds: 21 of 50 clean laps on skir (8: 24; docs/overtaking.md)
     steps: 15000
     samples: 1000000
     expert_params: {motion: true, wall_margin_m: 0.12}
