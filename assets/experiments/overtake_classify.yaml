@@ -45,7 +45,7 @@ train:
     eval_episodes: 2
     head: {kind: candidates}
   dagger:
-    rounds: 8  # overtake.yaml's 4 rounds: 21 of 50 clean laps on skir (8: 24; docs/overtaking.md)
+    rounds: 8  # overtake.yaml's 4: 21 / 18 of 50 clean laps on skir over two seeds, 8: 24 / 25 (docs/overtaking.md)
     steps: 15000
     samples: 1000000
     expert_params: {motion: true, wall_margin_m: 0.12}
