@@ -55,9 +55,8 @@ class CandidateTable:
         with_speed = obs_spec.get("action", "offsets") == "offsets_speed"
         self.lattice = LatticeAgent(obs_spec, int(obs_spec["horizon"]) + with_speed, **self.params)
         self._path, self.H = self.lattice._path, self.lattice.H
-        # the speed levels of the classes (LatticeAgent._choose_speed's, fastest first); offsets only: one
-        self.levels = (np.array(sorted(set(self.lattice.params.speed_levels) | {1.0}, reverse=True))
-                       if with_speed else None)
+        # the speed levels of the classes (the lattice's, fastest first); offsets only: none
+        self.levels = np.array(self.lattice.speed_levels) if with_speed else None
         self.K = 1 if self.levels is None else len(self.levels)
 
     @property

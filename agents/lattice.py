@@ -134,6 +134,8 @@ class LatticeAgent(Agent):
         self.tracker = MotionTracker(self._dt) if p.motion else None
         self._point_cluster = np.zeros(0, int)
         self.speed_ratio = 1.0  # the speed entry of the last action (env.action: offsets_speed)
+        # the speed levels `_choose_speed` tries behind a mover, fastest first (the candidates head's classes too)
+        self.speed_levels = sorted(set(p.speed_levels) | {1.0}, reverse=True)
         self._speed = sl.get("ego_speed")  # observation ego_speed: the tracker's own motion from it
         self._ego_speed: float | None = None
         self.last_tracks: list = []
@@ -408,7 +410,7 @@ class LatticeAgent(Agent):
         p = self.params
         # slower only behind everything that moves: never brake beside a car being passed (no abort mid-pass)
         behind = bool(moving) and all(float(ss.min()) > self.front + 0.05 for ss, _, _ in moving)
-        levels = sorted(set(p.speed_levels) | {1.0}, reverse=True) if behind else [1.0]
+        levels = self.speed_levels if behind else [1.0]
         best_total, choice = math.inf, None
         for ratio in levels:
             out = self._choose(ctx, moving, S, ratio)

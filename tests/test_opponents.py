@@ -110,13 +110,17 @@ def test_rear_ending_an_opponent_is_an_opponent_collision_at_the_closed_form_tim
     stats = run_zero(env, 400)["episode_stats"]
     assert stats["collided"] and stats["opponent_collisions"] == 1 and stats["min_opponent_clearance_m"] == 0.0
     assert stats["opponents_caught"] == 1 and stats["overtakes"] == 0
-    # the ego's nose meets the opponent's tail: (gap - front - rear) closed at 2 - 1 m/s, on the 4 m circle
-    # the rear axles are `gap` apart along the arc (chord ~ arc), plus the ego's spin-up from rest
-    veh = env.vehicle
+    expect = rear_end_time(env.vehicle, gap)
+    assert abs(stats["sim_time_s"] - expect) < 0.25, (stats["sim_time_s"], expect)
+
+
+def rear_end_time(veh, gap: float) -> float:
+    """When the ego (2 m/s, from rest) rear-ends a car at 1 m/s whose rear axle starts `gap` m ahead: its nose
+    meets the car's tail once (gap - front - rear) is closed at 2 - 1 m/s, plus the ego's spin-up (on the 4 m
+    circle the rear axles are `gap` apart along the arc; chord ~ arc where they meet)."""
     d = gap - (veh.length - veh.rear_overhang) - veh.rear_overhang
     t_accel = 2.0 / veh.max_accel
-    expect = (d + 0.5 * 2.0 * t_accel) / (2.0 - 1.0)
-    assert abs(stats["sim_time_s"] - expect) < 0.25, (stats["sim_time_s"], expect)
+    return (d + 0.5 * 2.0 * t_accel) / (2.0 - 1.0)
 
 
 def test_the_lattice_overtakes_on_the_ring_and_the_pass_is_counted(ring):
@@ -337,10 +341,7 @@ def test_a_far_opponent_is_indexed_lazily_and_met_where_it_is(ring):
             break
     assert stale_steps > 10
     assert stats["collided"] and stats["opponent_collisions"] == 1
-    veh = env.vehicle
-    d = gap - (veh.length - veh.rear_overhang) - veh.rear_overhang
-    t_accel = 2.0 / veh.max_accel
-    expect = (d + 0.5 * 2.0 * t_accel) / (2.0 - 1.0)
+    expect = rear_end_time(env.vehicle, gap)
     assert abs(stats["sim_time_s"] - expect) < 0.25, (stats["sim_time_s"], expect)
 
 
