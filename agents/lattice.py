@@ -34,7 +34,8 @@ from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, VehicleParams
 from pwl.core.planning import candidate_offsets, start_state
 from pwl.core.registry import register
-from agents.lattice_geometry import _segments, _sliding, quintic_basis, swerve_ratios
+from pwl.core.perception import frenet, obstacle_beams, segments as _segments, start_curvature
+from agents.lattice_geometry import _sliding, quintic_basis, swerve_ratios
 from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
@@ -58,6 +59,8 @@ def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
         if "lidar_history" not in obs_spec:
             raise LatticeError("observation lidar_history without its depth in the obs spec (lidar_history: k)")
         sizes["lidar_history"] = beams * int(obs_spec["lidar_history"])
+    if "moving_objects" in obs_spec["observation"]:  # slots x [present, s, l, vs, vl, moving]
+        sizes["moving_objects"] = 6 * int(obs_spec.get("moving_objects", 3))
     out, start = {}, 0
     for name in obs_spec["observation"]:
         out[name] = slice(start, start + sizes[name])
@@ -196,21 +199,9 @@ class LatticeAgent(Agent):
         a, b = pts[:-1], pts[1:]
         step = b - a
         joined = hit[:-1] & hit[1:] & (np.einsum("ij,ij->i", step, step) < self.params.join_m ** 2)
-        # Clusters for classification use a tighter gap: a few beam spacings at that range.
-        gap = np.maximum(self.params.cluster_gap_m, 3.0 * self._dtheta * np.minimum(r[:-1], r[1:]))
-        tight = hit[:-1] & hit[1:] & (np.einsum("ij,ij->i", step, step) < gap ** 2)
-        first = np.flatnonzero(np.concatenate([[True], ~tight]))  # clusters are runs of beams
-        last = np.concatenate([first[1:] - 1, [len(r) - 1]])
-        cluster = np.repeat(np.arange(len(first)), last - first + 1)  # cluster id of every beam
-        ext = np.hypot(pts[last, 0] - pts[first, 0], pts[last, 1] - pts[first, 1])
-        # An obstacle is short and stands in front of what the beams beside it see (both neighbours
-        # farther, or no return); wall fragments seen at grazing angles have a nearer neighbour.
-        rr = np.where(hit, r, self._range)
-        jump = self.params.occlusion_jump_m
-        before = np.concatenate([[self._range], rr])[first]  # range of beam first - 1
-        after = np.concatenate([rr, [self._range]])[last + 1]
-        occludes = (before > rr[first] + jump) & (after > rr[last] + jump) & hit[first]
-        small_beam = ((ext < self.params.obstacle_extent_m) & occludes)[cluster]
+        p = self.params
+        cluster, small_beam = obstacle_beams(r, pts, hit, self._range, self._dtheta, p.cluster_gap_m,
+                                             p.occlusion_jump_m, p.obstacle_extent_m)
         keep = hit
         if box is not None:  # only what is near the horizon path (pairs: if either end is near)
             near = np.all((pts > box[0] - self.params.join_m) & (pts < box[1] + self.params.join_m), axis=1)
@@ -228,18 +219,7 @@ class LatticeAgent(Agent):
     @staticmethod
     def frenet(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, l) of points on the polyline `path` (H, 2) (ends extended), and the stations of its points."""
-        seg_len, u, S = _segments(path)
-        rel = points[:, None, :] - path[None, :-1, :]  # (P, K, 2)
-        t = rel[..., 0] * u[None, :, 0] + rel[..., 1] * u[None, :, 1]
-        lo = np.zeros(len(seg_len))
-        hi = seg_len.copy()
-        lo[0], hi[-1] = -np.inf, np.inf  # extend the first segment backwards, the last forwards
-        tc = np.clip(t, lo, hi)
-        cross = u[None, :, 0] * rel[..., 1] - u[None, :, 1] * rel[..., 0]
-        d2 = (t - tc) ** 2 + cross ** 2
-        k = np.argmin(d2, axis=1)
-        idx = np.arange(len(points))
-        return S[k] + tc[idx, k], cross[idx, k], S
+        return frenet(points, path)
 
     # ---------------------------------------------------------------- planning
 
@@ -531,10 +511,7 @@ class LatticeAgent(Agent):
         centroids = np.array([[s_pts[ids == c].mean(), l_pts[ids == c].mean()] for c in clusters]).reshape(-1, 2)
         v = (self._ego_speed if self._ego_speed is not None  # the car's own speed (observation ego_speed), else
              else self.speed_ratio * S[-1] / self._predict_time)  # the speed commanded last (of the reference speed)
-        p0, p1, p2 = path[0], path[1], path[2]  # the path's curvature at the car
-        a, b = p1 - p0, p2 - p1
-        kappa = 2.0 * float(a[0] * b[1] - a[1] * b[0]) / max(np.hypot(*a) * np.hypot(*b) * np.hypot(*(p2 - p0)), 1e-9)
-        tracks = self.tracker.update(centroids, ego_advance(v, self._dt, e, slope, kappa))
+        tracks = self.tracker.update(centroids, ego_advance(v, self._dt, e, slope, start_curvature(path)))
         self.last_tracks = tracks
         moving_ids = [c for c, t in zip(clusters, tracks) if t.moving]
         if not moving_ids:

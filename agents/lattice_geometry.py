@@ -1,5 +1,4 @@
-"""The lattice planner's small geometry helpers (agents/lattice.py): the quintic transition basis, a polyline's
-segments and stations, sliding-window minima / maxima over grid columns, and the speed of a swerve."""
+"""The lattice planner's small geometry helpers (agents/lattice.py): the quintic transition basis, sliding-window minima / maxima over grid columns, and the speed of a swerve."""
 from __future__ import annotations
 
 import numpy as np
@@ -11,13 +10,6 @@ def quintic_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h0 = 1.0 - u3 * (10.0 - 15.0 * u + 6.0 * u2)
     h1 = u - u3 * (6.0 - 8.0 * u + 3.0 * u2)
     return h0, h1
-
-
-def _segments(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Segment lengths, unit directions and the stations (arc length) of the points of a polyline (H, 2)."""
-    seg = np.diff(path, axis=0)
-    seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
-    return seg_len, seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)])
 
 
 def _sliding(x: np.ndarray, n: int, op) -> np.ndarray:

@@ -1,106 +1,18 @@
-"""Moving objects from consecutive lidar scans, for the lattice planner (agents/lattice.py, issue 23).
+"""Moving objects in space-time, for the lattice planner (agents/lattice.py, issue 23).
 
-What the planner sees is the scan and the horizon path in the car frame: no pose, no odometry. Positions
-are therefore kept in Frenet coordinates of the horizon path (s along it, l along its left normal), which is
-cut from the fixed raceline at the car's projection: l is independent of where the car is, and s is
-measured from the car's projection, which advances by the car's own arc length along the raceline per
-planning step, ds = v dt cos(psi) / (1 - kappa e) (v the reference speed, psi and e the car's heading and
-lateral error relative to the path, kappa the path's curvature at its start).
-
-Per scan, the obstacle clusters of the planner (short clusters standing in front of what is behind them)
-are reduced to their centroid and extent; each is associated with the nearest track predicted from the
-previous scan (constant velocity) within `gate_m`, else starts a new track. Velocities are the centroid's
-displacement per planning step, smoothed exponentially (`alpha`); a track is moving once it has been seen
-`confirm` times and its speed relative to the track exceeds `min_speed_mps` along or `min_lateral_mps`
-across. A centroid shifts as the visible faces of an object change (a car seen from behind, then from the
-side): the smoothing and the thresholds keep static boxes static, and the planner treats a confirmed
-mover as moving until it is lost.
+The clusters, their tracks and the car's own advance along the path are pwl/core/perception.py's (shared with
+the observation component `moving_objects`); here a tracked mover's points are placed where the car would meet
+them.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from pwl.core.perception import MotionTracker, Track, ego_advance
 
-@dataclass
-class Track:
-    """One tracked object: centroid (s, l) in the current path frame, velocity, extent, hits."""
-
-    s: float
-    l: float
-    vs: float = 0.0
-    vl: float = 0.0
-    hits: int = 1
-    misses: int = 0
-    moving: bool = False
-    ident: int = 0
-
-
-class MotionTracker:
-    """Nearest-neighbour tracking of obstacle clusters across planning steps (module docstring)."""
-
-    def __init__(self, dt: float, gate_m: float = 0.6, alpha: float = 0.5, confirm: int = 3,
-                 min_speed_mps: float = 0.4, min_lateral_mps: float = 0.15, max_misses: int = 3):
-        self.dt = float(dt)
-        self.gate_m, self.alpha, self.confirm = gate_m, alpha, confirm
-        self.min_speed, self.min_lateral, self.max_misses = min_speed_mps, min_lateral_mps, max_misses
-        self.tracks: list[Track] = []
-        self._next = 0
-
-    def reset(self) -> None:
-        self.tracks = []
-        self._next = 0
-
-    def update(self, centroids: np.ndarray, ds_ego: float) -> list[Track]:
-        """Associate this scan's cluster centroids (k, 2) [s, l] (path frame now; the car moved `ds_ego` along
-        the raceline since the last scan) with the tracks; returns the track of each centroid, in order."""
-        dt = self.dt
-        for t in self.tracks:  # predicted into the current frame
-            t.s += t.vs * dt - ds_ego
-            t.l += t.vl * dt
-        c = np.asarray(centroids, float).reshape(-1, 2)
-        out: list[Track | None] = [None] * len(c)
-        free = list(range(len(self.tracks)))
-        if len(c) and free:
-            P = np.array([[self.tracks[j].s, self.tracks[j].l] for j in free])
-            D = np.hypot(c[:, None, 0] - P[None, :, 0], c[:, None, 1] - P[None, :, 1])
-            # greedy nearest pairs (few objects): the closest pair first
-            for _ in range(min(len(c), len(free))):
-                i, j = np.unravel_index(np.argmin(D), D.shape)
-                if not D[i, j] <= self.gate_m:
-                    break
-                t = self.tracks[free[j]]
-                a = self.alpha if t.hits > 1 else 1.0  # the first velocity is the first displacement
-                vs_meas = t.vs + (c[i, 0] - t.s) / dt  # predicted t.s already holds t.vs dt
-                vl_meas = t.vl + (c[i, 1] - t.l) / dt
-                t.vs = (1 - a) * t.vs + a * vs_meas
-                t.vl = (1 - a) * t.vl + a * vl_meas
-                t.s, t.l = float(c[i, 0]), float(c[i, 1])
-                t.hits += 1
-                t.misses = -1  # seen this step (incremented to 0 below)
-                t.moving = t.moving or (t.hits >= self.confirm and
-                                        (abs(t.vs) > self.min_speed or abs(t.vl) > self.min_lateral))
-                out[i] = t
-                D[i, :] = np.inf
-                D[:, j] = np.inf
-        for t in self.tracks:
-            t.misses += 1
-        self.tracks = [t for t in self.tracks if t.misses <= self.max_misses]
-        for i, t in enumerate(out):
-            if t is None:
-                t = Track(float(c[i, 0]), float(c[i, 1]), ident=self._next)
-                self._next += 1
-                self.tracks.append(t)
-                out[i] = t
-        return out  # type: ignore[return-value]
-
-
-def ego_advance(v: float, dt: float, e: float, slope: float, kappa: float) -> float:
-    """The car's arc length along the path per planning step: v dt cos(psi) / (1 - kappa e), psi = atan(slope)."""
-    denom = 1.0 - kappa * e
-    return v * dt * math.cos(math.atan(slope)) / (denom if denom > 0.2 else 0.2)
+__all__ = ["MotionTracker", "Track", "ego_advance", "space_time_points"]
 
 
 def space_time_points(s: np.ndarray, l: np.ndarray, vs: float, vl: float, v_ego: float, length: float,

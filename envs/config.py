@@ -21,7 +21,8 @@ from pwl.core.errors import UserError
 from pwl.core.interfaces import StrictModel, VehicleParams
 from pwl.core.paths import SKIR
 
-ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets", "lidar_history", "ego_speed"]
+ObservationPart = Literal["lidar", "horizon_path", "pose", "prev_offsets", "lidar_history", "ego_speed",
+                          "moving_objects"]
 
 
 class TrackConfig(StrictModel):
@@ -415,6 +416,8 @@ class EnvConfig(StrictModel):
     observation: list[ObservationPart] = ["lidar", "horizon_path", "pose"]
     # scans in the observation component lidar_history (newest first; 1: the same values as lidar)
     lidar_history: int = pydantic.Field(2, ge=1, le=16)
+    # objects in the observation component moving_objects (the scan's tracked obstacle clusters, nearest first)
+    moving_objects: int = pydantic.Field(3, ge=1, le=16)
     reward: RewardConfig = RewardConfig()
     vehicle: VehicleConfig = VehicleConfig()
     # sensor and actuation realism, domain randomisation (envs/realism.py); all off by default
@@ -453,6 +456,9 @@ class EnvConfig(StrictModel):
         if self.lidar_history != 2 and "lidar_history" not in self.observation:  # 2: the default (dumped configs)
             raise ValueError(f"lidar_history {self.lidar_history} is only read by the observation component "
                              "lidar_history: add it to env.observation")
+        if self.moving_objects != 3 and "moving_objects" not in self.observation:  # 3: the default
+            raise ValueError(f"moving_objects {self.moving_objects} is only read by the observation component "
+                             "moving_objects: add it to env.observation")
         if self.time_limit_s is not None and self.time_limit_s < 1.0 / self.planner_hz - 1e-9:
             raise ValueError(f"time_limit_s {self.time_limit_s:g} s is shorter than one planning step "
                              f"(1 / planner_hz = {1.0 / self.planner_hz:g} s)")

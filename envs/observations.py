@@ -140,16 +140,53 @@ class EgoSpeed(Component):
         return np.array([self.env.model.v])
 
 
+class MovingObjects(Component):
+    """The scan's obstacle clusters, tracked across planning steps (pwl/core/perception.py, the lattice planner's
+    own perception): `env.moving_objects` slots, nearest first, each [present, s, l, vs, vl, moving] in the
+    horizon path's frame (s along it from the car, l to its left [m]; their rates [m/s]). Computed from the
+    policy's scan, the horizon path and the car's own speed: nothing a car does not sense. A step is a call at a
+    new `env._steps` (as `lidar_history`); step 0 starts the tracks afresh."""
+
+    name = "moving_objects"
+
+    def __init__(self, env: "PathPlanningEnv"):
+        super().__init__(env)
+        from pwl.core.perception import ObjectFeatures
+
+        c = env.cfg.env
+        self.features = ObjectFeatures(c.lidar_beams, np.radians(c.lidar_fov_deg), c.lidar_range, c.lidar_offset,
+                                       c.planner_hz, c.moving_objects)
+        self._step = -1
+        self._value = np.zeros(self.features.size)
+
+    def bounds(self):
+        c = self.env.cfg.env
+        per = np.array([1.0, c.lidar_range, c.lidar_range, 20.0, 20.0, 1.0])
+        lo = np.tile(per * np.array([0, -1, -1, -1, -1, 0]), c.moving_objects)
+        return lo, np.tile(per, c.moving_objects)
+
+    def value(self):
+        env = self.env
+        step = env._steps
+        if step != self._step:
+            if step == 0:
+                self.features.reset()
+            self._value = self.features(env.policy_scan(), env.local_horizon_path, float(env.model.v))
+            self._step = step
+        return self._value
+
+
 def component_size(name: str, env_cfg) -> int:
     """How many entries component `name` adds to the observation under an env config (no env needed)."""
     c = env_cfg
     sizes = {"lidar": c.lidar_beams, "horizon_path": 2 * c.horizon, "pose": 2, "prev_offsets": c.horizon,
-             "lidar_history": c.lidar_history * c.lidar_beams, "ego_speed": 1}
+             "lidar_history": c.lidar_history * c.lidar_beams, "ego_speed": 1,
+             "moving_objects": 6 * c.moving_objects}
     return int(sizes[name])
 
 
 COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory,
-                                                               EgoSpeed)}
+                                                               EgoSpeed, MovingObjects)}
 
 
 class Observation:

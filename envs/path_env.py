@@ -47,7 +47,8 @@ def obs_spec_of(cfg) -> dict[str, Any]:
             **({"speed_scale": cfg.speed_scale} if cfg.speed_scale != 1.0 else {}), **vehicle_spec(cfg.vehicle),
             **({"action": cfg.action, "min_speed_ratio": cfg.min_speed_ratio} if cfg.action != "offsets" else {}),
             **({"lidar_filter": cfg.lidar_filter} if cfg.lidar_filter != "none" else {}),
-            **spec_entry(cfg), **({"lidar_history": cfg.lidar_history} if "lidar_history" in cfg.observation else {})}
+            **spec_entry(cfg), **({"lidar_history": cfg.lidar_history} if "lidar_history" in cfg.observation else {}),
+            **({"moving_objects": cfg.moving_objects} if "moving_objects" in cfg.observation else {})}
 
 
 class PathPlanningEnv(gym.Env):

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from pwl.core.interfaces import VehicleParams
+from pwl.core.perception import ObjectFeatures
 from pwl.core.planning import ReferencePath, modified_path, world_to_car
 from pwl.core.scans import LIDAR_FILTERS, fill_dropouts
 from pwl.ros.messages import MessageError
@@ -85,6 +86,11 @@ class Planner:
         self.speed = spec.get("speed")
         self.range_max = float(spec["lidar_range"])
         self.beams = BeamSelector(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])))
+        self.objects = None  # moving_objects: the scan's tracked obstacle clusters (pwl/core/perception.py)
+        if "moving_objects" in self.components:
+            self.objects = ObjectFeatures(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])),
+                                          self.range_max, float(spec.get("lidar_offset", 0.0)),
+                                          float(spec.get("planner_hz", 10.0)), int(spec.get("moving_objects", 3)))
         self.lidar_filter = str(spec.get("lidar_filter", "none"))
         if self.lidar_filter not in LIDAR_FILTERS:
             raise MessageError(f"the policy's lidar_filter {self.lidar_filter!r} is none of {', '.join(LIDAR_FILTERS)}")
@@ -99,6 +105,8 @@ class Planner:
         self.last_offsets = np.zeros(self.horizon_points)
         self.horizon: np.ndarray | None = None
         self.scans: np.ndarray | None = None  # lidar_history: the last k scans, newest first
+        if self.objects is not None:
+            self.objects.reset()
 
     def observe(self, ranges: np.ndarray, state: State) -> np.ndarray:
         """The observation at `state` with scan `ranges` (the policy's beams); cuts the horizon path."""
@@ -106,8 +114,10 @@ class Planner:
         s, self._idx, _ = self.ref.project((x, y), hint=self._idx)
         speed = self.speed if self.speed is not None else float(self.ref.sample(np.array([s]))[0, 2])
         self.horizon = self.ref.horizon(s, speed * self.predict_time, self.horizon_points, speed)
+        local = world_to_car(self.horizon, (x, y, theta))
         parts = {"lidar": lambda: ranges,
-                 "horizon_path": lambda: world_to_car(self.horizon, (x, y, theta)).ravel(),
+                 "horizon_path": lambda: local.ravel(),
+                 "moving_objects": lambda: self.objects(ranges, local[:, :2], v),
                  "pose": lambda: np.array([x, y]),
                  "prev_offsets": lambda: self.last_offsets,
                  "lidar_history": lambda: self._history(ranges),

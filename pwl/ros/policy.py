@@ -48,6 +48,8 @@ def observation_layout(spec: dict[str, Any]) -> list[dict[str, Any]]:
         if "lidar_history" not in spec:
             raise PolicyFileError("observation component lidar_history without its depth (lidar_history) in the spec")
         sizes["lidar_history"] = int(spec["lidar_beams"]) * int(spec["lidar_history"])
+    if "moving_objects" in spec["observation"]:  # slots x [present, s, l, vs, vl, moving] (pwl/core/perception.py)
+        sizes["moving_objects"] = 6 * int(spec.get("moving_objects", 3))
     out, start = [], 0
     for name in spec["observation"]:
         if name not in sizes:

@@ -119,9 +119,26 @@ def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str,
             parts.extend(scan(frames[max(k - j, 0)]) for j in range(int(obs_spec["lidar_history"])))
         elif name == "ego_speed":  # the car's speed at the decision (the frame's v)
             parts.append(np.array([f["v"]], dtype=float))
+        elif name == "moving_objects":  # the tracks replayed from the episode's first frame
+            parts.append(_objects(frames, k, obs_spec, scan))
         else:
             raise ValueError(f"observation component {name!r} cannot be rebuilt from a steps record")
     return np.concatenate(parts, dtype=np.float32)
+
+
+def _objects(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any], scan) -> np.ndarray:
+    """The observation component moving_objects at step k: its tracker run over frames 0..k, as the env ran it."""
+    from pwl.core.perception import ObjectFeatures
+    from pwl.core.planning import world_to_car
+
+    feats = ObjectFeatures(int(obs_spec["lidar_beams"]), np.radians(float(obs_spec["lidar_fov_deg"])),
+                           float(obs_spec["lidar_range"]), float(obs_spec.get("lidar_offset", 0.0)),
+                           float(obs_spec.get("planner_hz", 10.0)), int(obs_spec.get("moving_objects", 3)))
+    out = np.zeros(feats.size)
+    for f in frames[: k + 1]:
+        local = world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"]))
+        out = feats(scan(f), local, float(f["v"]))
+    return out
 
 
 def make_teacher(name: str, cfg: dict[str, Any], obs_spec: dict[str, Any]):
