@@ -171,7 +171,10 @@ class MovingObjects(Component):
         if step != self._step:
             if step == 0:
                 self.features.reset()
-            self._value = self.features(env.policy_scan(), env.local_horizon_path, float(env.model.v))
+            # from the values the policy sees (float32), so that the car side computes the same to the last bit
+            f32 = np.float32
+            self._value = self.features(np.asarray(env.policy_scan(), f32), env.local_horizon_path.astype(f32),
+                                        float(f32(env.model.v)))
             self._step = step
         return self._value
 

@@ -111,14 +111,31 @@ def test_the_car_side_pipeline_and_the_failure_analysis_compute_the_same(tmp_pat
     spec = obs_spec_of({"env": env.cfg.env.model_dump(mode="json", exclude_unset=True)})
     obs, _ = env.reset(seed=5)
     frames, observations = [], []
-    for t in range(30):
+    for t in range(100):
         m = env.model
         car = planner.observe(env.scan().astype(np.float32), (m.x, m.y, m.v, m.theta))
-        np.testing.assert_allclose(car[-18:], obs[-18:], atol=1e-4)
+        np.testing.assert_array_equal(car[-18:], obs[-18:])  # from the same float32 inputs: the same bits
         frames.append({"lidar": env.scan().copy(), "horizon_path": env.horizon_path.copy(),
                        "x": m.x, "y": m.y, "theta": m.theta, "v": m.v, "offsets": np.zeros(10)})
         observations.append(obs)
         obs, *_ = env.step(np.zeros(10))
     assert any(o[-18] == 1.0 for o in observations)
-    for k in (0, 10, 29):
-        np.testing.assert_allclose(record_observation(frames, k, spec)[-18:], observations[k][-18:], atol=1e-4)
+    for k in (0, 10, 60, 99):
+        np.testing.assert_allclose(record_observation(frames, k, spec)[-18:], observations[k][-18:], atol=1e-5)
+
+
+@pytest.mark.parametrize("recipe, base", [("moving_boxes_objects", "moving_boxes"),
+                                          ("overtake_objects", "overtake_classify")])
+def test_the_objects_recipes_are_their_base_with_the_component(recipe, base):
+    from pathlib import Path
+
+    from pwl.app.pipeline.config import load_experiment
+
+    root = Path(__file__).resolve().parent.parent / "assets" / "experiments"
+    new, old = (load_experiment(root / f"{n}.yaml").model_dump() for n in (recipe, base))
+    assert new["env"]["observation"] == old["env"]["observation"] + ["moving_objects"]
+    for d in (new, old):
+        for key in ("name", "output"):
+            d.pop(key)
+        d["env"].pop("observation")
+    assert new == old

@@ -207,6 +207,7 @@ class ObjectFeatures:
 
     def __call__(self, ranges: np.ndarray, path: np.ndarray, v: float) -> np.ndarray:
         """The features for one scan, the car-frame horizon path (H, 2) and the car's own speed [m/s]."""
+        path = np.asarray(path, dtype=float)
         c = self.centroids(ranges)
         e, slope = start_state(path)
         if len(c):

@@ -117,7 +117,8 @@ class Planner:
         local = world_to_car(self.horizon, (x, y, theta))
         parts = {"lidar": lambda: ranges,
                  "horizon_path": lambda: local.ravel(),
-                 "moving_objects": lambda: self.objects(ranges, local[:, :2], v),
+                 "moving_objects": lambda: self.objects(np.asarray(ranges, np.float32), local.astype(np.float32),
+                                                        float(np.float32(v))),
                  "pose": lambda: np.array([x, y]),
                  "prev_offsets": lambda: self.last_offsets,
                  "lidar_history": lambda: self._history(ranges),

@@ -137,7 +137,7 @@ def _objects(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any], sca
     out = np.zeros(feats.size)
     for f in frames[: k + 1]:
         local = world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"]))
-        out = feats(scan(f), local, float(f["v"]))
+        out = feats(np.asarray(scan(f), np.float32), local.astype(np.float32), float(np.float32(f["v"])))
     return out
 
 
