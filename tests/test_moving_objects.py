@@ -127,6 +127,8 @@ def test_the_car_side_pipeline_and_the_failure_analysis_compute_the_same(tmp_pat
 @pytest.mark.parametrize("recipe, base", [("moving_boxes_objects", "moving_boxes"),
                                           ("overtake_objects", "overtake_classify")])
 def test_the_objects_recipes_are_their_base_with_the_component(recipe, base):
+    """overtake_objects = overtake_classify + moving_objects; moving_boxes_objects = moving_boxes + moving_objects
+    + the candidates heads, without its ppo stage (the bc agent)."""
     from pathlib import Path
 
     from pwl.app.pipeline.config import load_experiment
@@ -134,6 +136,15 @@ def test_the_objects_recipes_are_their_base_with_the_component(recipe, base):
     root = Path(__file__).resolve().parent.parent / "assets" / "experiments"
     new, old = (load_experiment(root / f"{n}.yaml").model_dump() for n in (recipe, base))
     assert new["env"]["observation"] == old["env"]["observation"] + ["moving_objects"]
+    if base == "moving_boxes":
+        assert new["stages"] == ["collect", "bc", "dagger", "eval"] and old["stages"][3] == "ppo"
+        assert new["agent"]["name"] == "bc" and new["train"]["dagger"]["head"]["kind"] == "candidates"
+        for d in (new, old):
+            for key in ("stages", "agent"):
+                d.pop(key)
+            for stage in ("bc", "dagger"):
+                d["train"][stage].pop("head", None)
+            d["train"].pop("ppo", None)
     for d in (new, old):
         for key in ("name", "output"):
             d.pop(key)

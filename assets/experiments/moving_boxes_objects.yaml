@@ -1,12 +1,16 @@
-# moving_boxes.yaml with one more observation component: `moving_objects` (envs/observations.py), the scan's
-# obstacle clusters tracked across planning steps by the lattice teacher's own perception (pwl/core/perception.py):
-# per object its place and velocity in the horizon path's frame, computed from the scan, the horizon path and
-# the car's speed (nothing the car does not sense). From 3 raw scans the student has to infer where a crossing
-# box will be when the car gets there; here it is given what the teacher plans with.
-# Measured: docs/overtaking.md.  python -m pwl.run assets/experiments/moving_boxes_objects.yaml
+# The learned planner among moving boxes as a classifier of the lattice teacher's own choices, with what the
+# teacher plans with in the observation (issue 23): moving_boxes.yaml's experiment with
+# - `moving_objects` in env.observation (envs/observations.py): the scan's obstacle clusters tracked across
+#   planning steps by the teacher's own perception (pwl/core/perception.py), per object its place and velocity
+#   in the horizon path's frame, from the scan, the horizon path and the car's speed (no privileged state);
+# - train.bc.head / train.dagger.head kind candidates (agents/candidates.py): classes are the teacher's
+#   (candidate, speed level) pairs; the regression student takes the conditional median of choices that split
+#   (swerve now or later, wait or go) and reacts late. No PPO stage (it fine-tunes the offsets head only).
+# Measured against moving_boxes.yaml on the same episodes: docs/overtaking.md.
+# python -m pwl.run assets/experiments/moving_boxes_objects.yaml
 name: moving_boxes_objects
 seed: 0
-stages: [collect, bc, dagger, ppo, eval]
+stages: [collect, bc, dagger, eval]
 track:
   map: ../tracks/skir/skir_map.yaml
   raceline: ../tracks/skir/skir_raceline.csv
@@ -23,7 +27,7 @@ env:
 controller:
   name: pure_pursuit
 agent:
-  name: ppo
+  name: bc
 train:
   collect:
     steps: 40000
@@ -37,23 +41,14 @@ train:
     loss: l1
     eval_every: 500000
     eval_episodes: 2
+    head: {kind: candidates}
   dagger:
     rounds: 6
     steps: 15000
     samples: 1000000
     expert_params: {motion: true, wall_margin_m: 0.12, lateral_spread_mps: 0.2}
     streams: 2
-  ppo:  # fine-tuning a good policy: small steps (nudge_random.yaml, docs/nudging.md)
-    total_steps: 300000
-    num_envs: 8
-    num_steps: 256
-    num_minibatches: 4
-    update_epochs: 10
-    learning_rate: 5.0e-5
-    target_kl: 0.05
-    log_std_init: -2.3
-    critic_warmup: 8
-    bc_coef: 5.0
+    head: {kind: candidates}
 eval:
   episodes: 100
   video: true
