@@ -150,3 +150,32 @@ def test_the_objects_recipes_are_their_base_with_the_component(recipe, base):
             d.pop(key)
         d["env"].pop("observation")
     assert new == old
+
+
+def test_the_compiled_centroids_are_the_numpy_rule():
+    """pwl/core/perception_kernel.py against `obstacle_beams` (the lattice planner's code) on random scans with
+    discs, drop-outs and runs of equal ranges, and on the env's scans among boxes."""
+    from pwl.core.perception_kernel import obstacle_centroids
+
+    feats = ObjectFeatures(108, FOV, RANGE, 0.1, HZ, slots=3)
+    rng = np.random.default_rng(0)
+    scans = []
+    for _ in range(300):
+        r = np.repeat(rng.uniform(0.5, 8.0, 12), 9)[:108] + rng.normal(0, 0.02, 108)
+        r[rng.random(108) < 0.1] = RANGE  # no return
+        scans.append(np.clip(r, 0.05, RANGE))
+    env = env_with()
+    env.reset(seed=1)
+    for _ in range(60):
+        scans.append(env.policy_scan().astype(np.float32).astype(float))
+        if any(env.step(np.zeros(10))[2:4]):
+            env.reset()
+    found = 0
+    for r in scans:
+        a = obstacle_centroids(r, feats._cos, feats._sin, 0.1, RANGE, feats._dtheta, feats.gap_m, feats.jump_m,
+                               feats.extent_m)
+        b = feats.centroids_numpy(r)
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        found += len(a)
+    assert found > 100

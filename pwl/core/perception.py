@@ -24,6 +24,7 @@ odometry but the car's own speed, nothing the car could not sense.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,6 +182,11 @@ class ObjectFeatures:
         self.dt = 1.0 / float(hz)
         self.gap_m, self.jump_m, self.extent_m = gap_m, jump_m, extent_m
         self.tracker = MotionTracker(self.dt)
+        self._kernel = None
+        if os.environ.get("PWL_JIT", "1") != "0":
+            from pwl.core.perception_kernel import obstacle_centroids
+
+            self._kernel = obstacle_centroids
 
     @property
     def size(self) -> int:
@@ -190,7 +196,15 @@ class ObjectFeatures:
         self.tracker.reset()
 
     def centroids(self, ranges: np.ndarray) -> np.ndarray:
-        """Car-frame centroids (k, 2) of the scan's obstacle clusters."""
+        """Car-frame centroids (k, 2) of the scan's obstacle clusters (compiled: pwl/core/perception_kernel.py)."""
+        r = np.asarray(ranges, dtype=float)
+        if self._kernel is not None:
+            return self._kernel(r, self._cos, self._sin, self.lidar_offset, self.range_max, self._dtheta,
+                                self.gap_m, self.jump_m, self.extent_m)
+        return self.centroids_numpy(r)
+
+    def centroids_numpy(self, ranges: np.ndarray) -> np.ndarray:
+        """`centroids` with `obstacle_beams` (the lattice planner's code; `PWL_JIT=0`)."""
         r = np.asarray(ranges, dtype=float)
         pts = np.column_stack([self.lidar_offset + r * self._cos, r * self._sin])
         hit = r < self.range_max * 0.999
