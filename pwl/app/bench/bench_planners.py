@@ -4,7 +4,8 @@ way the agents run them (the policy through agents.networks.NumpyMLP, as PolicyA
 torch forward pass of the same actor is reported as `policy_act_torch_us`), and the policy with the
 candidates head (agents/candidates.py: its logits, the argmax, that candidate's offsets from the
 observation) through the agent that evaluates it (`policy_candidates_act_us`, BCAgent on a saved
-policy.pt).
+policy.pt); the lattice with motion tracking (`lattice_motion_plan_us`, the teacher among movers) and the
+observation component moving_objects (`moving_objects_us`, what a student among movers adds per step).
 
 Observations are recorded from one lattice-driven lap of skir with 3 random boxes and the
 nudging observation `[lidar, horizon_path]` (predict_time 2 s), so both planners see the same
@@ -63,6 +64,9 @@ def bench_planners(rounds: int = 5) -> dict:
     lattice_us = per_call_us(lattice.act, observations, rounds)
     checked = LatticeAgent(spec, spec["horizon"], **CLOSED_LOOP)  # the closed-loop check (agents/closed_loop.py)
     checked_us = per_call_us(checked.act, observations, rounds)
+    motion = LatticeAgent(spec, spec["horizon"], motion=True)  # the teacher among movers (agents/tracking.py)
+    motion_us = per_call_us(motion.act, observations, rounds)
+    objects_us = per_call_us(objects_of(spec), observations, rounds)
     with one_torch_thread():
         actor = Actor(spec["obs_dim"], spec["horizon"]).eval()
 
@@ -79,7 +83,22 @@ def bench_planners(rounds: int = 5) -> dict:
     return {"lattice_plan_us": lattice_us, "lattice_candidates": lattice.candidates, "policy_act_us": policy_us,
             "lattice_closed_loop_plan_us": checked_us,
             "policy_act_torch_us": torch_us, "lattice_vs_policy_cost": lattice_us / policy_us,
-            "policy_candidates_act_us": candidates_us, "lattice_vs_candidates_cost": lattice_us / candidates_us}
+            "policy_candidates_act_us": candidates_us, "lattice_vs_candidates_cost": lattice_us / candidates_us,
+            "lattice_motion_plan_us": motion_us, "moving_objects_us": objects_us}
+
+
+def objects_of(spec: dict):
+    """observation -> the observation component moving_objects of its scan and horizon path (at 2 m/s), as the
+    env computes it (pwl/core/perception.py ObjectFeatures, 3 slots)."""
+    import math
+
+    from agents.lattice import observation_slices
+    from pwl.core.perception import ObjectFeatures
+
+    sl = observation_slices(spec)
+    feats = ObjectFeatures(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])),
+                           float(spec["lidar_range"]), float(spec["lidar_offset"]), float(spec["planner_hz"]), 3)
+    return lambda obs: feats(obs[sl["lidar"]], obs[sl["horizon_path"]].reshape(-1, 2), 2.0)
 
 
 def bench_student(checkpoint: str, rounds: int = 5) -> dict:
