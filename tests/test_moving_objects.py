@@ -179,3 +179,29 @@ def test_the_compiled_centroids_are_the_numpy_rule():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
         found += len(a)
     assert found > 100
+
+
+def test_the_car_plans_a_policy_that_sees_time_once_per_planning_period(tmp_path):
+    """A 40 Hz lidar and a 10 Hz policy with moving_objects: every 4th scan is planned (the tracker's scans are
+    a planning period apart, as in the env); a policy without time-dependent components plans every scan."""
+    pytest.importorskip("onnx")
+    from pwl.ros.pipeline import Pipeline, Scan
+    from tests.helpers import car_side_planner
+
+    class Sink:  # the tracker: takes the paths
+        def set_path(self, path):
+            pass
+
+    for observation, planned in ((["lidar", "horizon_path", "moving_objects"], 10), (["lidar", "horizon_path"], 40)):
+        env = PathPlanningEnv({**BOXES, "env": {"predict_time": 2.0, "observation": observation}})
+        env.reset(seed=1)
+        planner = car_side_planner(tmp_path / str(planned), env)
+        planner.plan = lambda *args: np.zeros((10, 4))  # the plan itself is not under test
+        pipe = Pipeline(planner, Sink())
+        m = env.model
+        pipe.on_odom((m.x, m.y, m.v, m.theta))
+        scan = Scan(env.scan().astype(np.float32), -FOV / 2, FOV / 107)
+        done = [k for k in range(40) if pipe.on_scan(int(k * 25e6), scan)]  # 1 s of a 40 Hz lidar
+        assert len(done) == planned
+        if planned == 10:
+            assert done == list(range(0, 40, 4))

@@ -9,8 +9,10 @@ range_max, what the simulator gives where nothing is hit; then the policy's `lid
 pwl/core/scans.py, as the env applies it), the horizon path cut from the raceline at
 the car's projection and moved into the car frame for `horizon_path`, the rear axle's position for
 `pose`, the previous offsets for `prev_offsets`, the last k scans (newest first, the first scan
-repeated until there are k) for `lidar_history`. The raceline is projected as the env does: the
-first scan searches the whole loop, later ones a window around the last match.
+repeated until there are k) for `lidar_history`, the scan's tracked obstacle clusters for `moving_objects`
+(pwl/core/perception.py). A policy with either of those two saw scans one planning period apart: scans of a
+faster lidar that come less than 0.9 of a period after the last planned one are not planned. The raceline is
+projected as the env does: the first scan searches the whole loop, later ones a window around the last match.
 
 `Pipeline.replay` orders a recording the way the simulator ran: messages in time order, and a scan
 stamped at the same time as an odometry message is planned before that pose's command (the
@@ -187,6 +189,11 @@ class Pipeline:
     def __init__(self, planner: Planner, tracker: Tracker):
         self.planner, self.tracker = planner, tracker
         self.state: State | None = None
+        # a policy that sees time (the last k scans, tracked objects) was trained on scans one planning period
+        # apart: a faster lidar's scans in between are not planned (10 % of a period of jitter allowed)
+        timed = {"lidar_history", "moving_objects"} & set(planner.components)
+        self.min_period_ns = 0.9e9 / float(planner.spec.get("planner_hz", 10.0)) if timed else 0.0
+        self._last_plan_ns: int | None = None
         self.paths: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, horizon, modified) per plan
         self.keep_paths = False
 
@@ -194,9 +201,13 @@ class Pipeline:
         self.state = state
 
     def on_scan(self, t_ns: int, scan: Scan) -> bool:
-        """Plan from the scan and the latest pose; False (nothing planned) before the first pose."""
+        """Plan from the scan and the latest pose; False (nothing planned) before the first pose, and for a
+        policy that sees time, for a scan less than 0.9 of its planning period after the last planned one."""
         if self.state is None:
             return False
+        if self._last_plan_ns is not None and t_ns - self._last_plan_ns < self.min_period_ns:
+            return False
+        self._last_plan_ns = t_ns
         modified = self.planner.plan(scan.ranges, scan.angle_min, scan.angle_increment, self.state)
         self.tracker.set_path(modified)
         if self.keep_paths:
