@@ -205,3 +205,18 @@ def test_the_car_plans_a_policy_that_sees_time_once_per_planning_period(tmp_path
         assert len(done) == planned
         if planned == 10:
             assert done == list(range(0, 40, 4))
+
+
+def test_the_compiled_frenet_is_the_numpy_one():
+    from pwl.core.perception import frenet
+    from pwl.core.perception_kernel import frenet_points
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        th = np.cumsum(rng.normal(0, 0.2, 10))
+        path = np.column_stack([np.cumsum(0.4 * np.cos(th)), np.cumsum(0.4 * np.sin(th))]) - [0.3, 0.0]
+        pts = rng.uniform(-3, 6, (7, 2))
+        s, l = frenet_points(pts, path)
+        s_ref, l_ref, _ = frenet(pts, path)
+        np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(l, l_ref, rtol=0, atol=1e-12)

@@ -146,7 +146,7 @@ def test_update_in_two_threads_is_cleanrls_joint_step(max_grad_norm):
     from concurrent.futures import ThreadPoolExecutor
 
     p = ppo.PPOParams(update_epochs=1, num_minibatches=1, max_grad_norm=max_grad_norm, ent_coef=0.01,
-                      learning_rate=1e-3)
+                      learning_rate=1e-3, matmul_precision="highest")  # float32 as CleanRL (auto: bf16 where the CPU has it)
     torch.manual_seed(0)
     agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
     batch = _random_batch(256, 12, 4, agent)

@@ -182,11 +182,11 @@ class ObjectFeatures:
         self.dt = 1.0 / float(hz)
         self.gap_m, self.jump_m, self.extent_m = gap_m, jump_m, extent_m
         self.tracker = MotionTracker(self.dt)
-        self._kernel = None
+        self._kernel = self._frenet = None
         if os.environ.get("PWL_JIT", "1") != "0":
-            from pwl.core.perception_kernel import obstacle_centroids
+            from pwl.core.perception_kernel import frenet_points, obstacle_centroids
 
-            self._kernel = obstacle_centroids
+            self._kernel, self._frenet = obstacle_centroids, frenet_points
 
     @property
     def size(self) -> int:
@@ -225,7 +225,7 @@ class ObjectFeatures:
         c = self.centroids(ranges)
         e, slope = start_state(path)
         if len(c):
-            s, l, _ = frenet(c, path)
+            s, l = self._frenet(c, path) if self._frenet is not None else frenet(c, path)[:2]
             sl = np.column_stack([s, l])
         else:
             sl = np.zeros((0, 2))

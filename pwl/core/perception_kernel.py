@@ -43,3 +43,33 @@ def obstacle_centroids(r, cos, sin, lidar_offset, range_max, dtheta, gap_m, jump
             k += 1
         first = i + 1
     return out[:k]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def frenet_points(points, path):
+    """(s, l) of points (P, 2) on the polyline `path` (H, 2), ends extended: `perception.frenet`, point by point."""
+    h = path.shape[0]
+    seg_len = np.empty(h - 1)
+    ux = np.empty(h - 1)
+    uy = np.empty(h - 1)
+    S = np.zeros(h)
+    for j in range(h - 1):
+        dx, dy = path[j + 1, 0] - path[j, 0], path[j + 1, 1] - path[j, 1]
+        n = max(math.hypot(dx, dy), 1e-9)
+        seg_len[j], ux[j], uy[j] = n, dx / n, dy / n
+        S[j + 1] = S[j] + n
+    s = np.empty(len(points))
+    lat = np.empty(len(points))
+    for i in range(len(points)):
+        best = np.inf
+        for j in range(h - 1):
+            rx, ry = points[i, 0] - path[j, 0], points[i, 1] - path[j, 1]
+            t = rx * ux[j] + ry * uy[j]
+            lo = -np.inf if j == 0 else 0.0
+            hi = np.inf if j == h - 2 else seg_len[j]
+            tc = min(max(t, lo), hi)
+            cross = ux[j] * ry - uy[j] * rx
+            d2 = (t - tc) ** 2 + cross ** 2
+            if d2 < best:
+                best, s[i], lat[i] = d2, S[j] + tc, cross
+    return s, lat
