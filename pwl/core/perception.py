@@ -188,6 +188,13 @@ class ObjectFeatures:
 
             self._kernel, self._frenet = obstacle_centroids, frenet_points
 
+    @classmethod
+    def of_spec(cls, obs_spec: dict) -> "ObjectFeatures":
+        """The component of a policy's obs spec (envs/path_env.py `obs_spec_of`): its lidar, rate and slots."""
+        return cls(int(obs_spec["lidar_beams"]), math.radians(float(obs_spec["lidar_fov_deg"])),
+                   float(obs_spec["lidar_range"]), float(obs_spec.get("lidar_offset", 0.0)),
+                   float(obs_spec.get("planner_hz", 10.0)), int(obs_spec.get("moving_objects", 3)))
+
     @property
     def size(self) -> int:
         return self.slots * len(FEATURES)

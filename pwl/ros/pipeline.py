@@ -90,9 +90,7 @@ class Planner:
         self.beams = BeamSelector(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])))
         self.objects = None  # moving_objects: the scan's tracked obstacle clusters (pwl/core/perception.py)
         if "moving_objects" in self.components:
-            self.objects = ObjectFeatures(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])),
-                                          self.range_max, float(spec.get("lidar_offset", 0.0)),
-                                          float(spec.get("planner_hz", 10.0)), int(spec.get("moving_objects", 3)))
+            self.objects = ObjectFeatures.of_spec(spec)
         self.lidar_filter = str(spec.get("lidar_filter", "none"))
         if self.lidar_filter not in LIDAR_FILTERS:
             raise MessageError(f"the policy's lidar_filter {self.lidar_filter!r} is none of {', '.join(LIDAR_FILTERS)}")

@@ -90,14 +90,11 @@ def bench_planners(rounds: int = 5) -> dict:
 def objects_of(spec: dict):
     """observation -> the observation component moving_objects of its scan and horizon path (at 2 m/s), as the
     env computes it (pwl/core/perception.py ObjectFeatures, 3 slots)."""
-    import math
-
     from agents.lattice import observation_slices
     from pwl.core.perception import ObjectFeatures
 
     sl = observation_slices(spec)
-    feats = ObjectFeatures(int(spec["lidar_beams"]), math.radians(float(spec["lidar_fov_deg"])),
-                           float(spec["lidar_range"]), float(spec["lidar_offset"]), float(spec["planner_hz"]), 3)
+    feats = ObjectFeatures.of_spec(spec)  # the spec has no moving_objects: the default 3 slots
     return lambda obs: feats(obs[sl["lidar"]], obs[sl["horizon_path"]].reshape(-1, 2), 2.0)
 
 

@@ -95,50 +95,68 @@ def obs_spec_of(cfg: dict[str, Any]) -> dict[str, Any]:
 def record_observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any]) -> np.ndarray:
     """Planning step `k`'s observation rebuilt from the record: what the env's `Observation` gave the agent
     (the frame is the step's decision state: its pose, scan and horizon path before the car moved)."""
+    observation = None
+    for observation in _record_observations(frames[: k + 1], obs_spec, k):
+        pass
+    return observation
+
+
+def record_observations(frames: list[dict[str, Any]], obs_spec: dict[str, Any]):
+    """`record_observation` of every step in order (the moving_objects tracks run once over the episode)."""
+    return _record_observations(frames, obs_spec, 0)
+
+
+def _record_observations(frames: list[dict[str, Any]], obs_spec: dict[str, Any], first: int):
+    """The rebuilt observations of steps `first`.. of `frames` (the tracks of moving_objects run from step 0)."""
+    from pwl.core.perception import ObjectFeatures
     from pwl.core.planning import world_to_car
+
+    names = obs_spec["observation"]
+    feats = ObjectFeatures.of_spec(obs_spec) if "moving_objects" in names else None
+    for k, f in enumerate(frames):
+        if feats is None and k < first:
+            continue
+        local = world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"]))
+        # moving_objects from the float32 values the policy saw, as the env computes it
+        objects = feats(np.asarray(_scan(f, obs_spec), np.float32), local.astype(np.float32),
+                        float(np.float32(f["v"]))) if feats is not None else None
+        if k >= first:
+            yield _observation(frames, k, obs_spec, local, objects)
+
+
+def _scan(frame: dict[str, Any], obs_spec: dict[str, Any]) -> np.ndarray:
+    """The policy's scan of a frame (the records keep the sensed scan; the policy's lidar_filter applied)."""
     from pwl.core.scans import fill_dropouts
 
+    ranges = np.asarray(frame["lidar"], dtype=float)
+    if obs_spec.get("lidar_filter", "none") == "fill_dropouts":
+        return fill_dropouts(ranges, float(obs_spec["lidar_range"]))
+    return ranges
+
+
+def _observation(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any], local: np.ndarray,
+                 objects: np.ndarray | None) -> np.ndarray:
+    """Step k's observation from its frame, its car-frame horizon path and its moving_objects value."""
     f, h = frames[k], int(obs_spec["horizon"])
-    filtered = obs_spec.get("lidar_filter", "none") == "fill_dropouts"  # the records keep the sensed scan
-
-    def scan(frame):
-        ranges = np.asarray(frame["lidar"], dtype=float)
-        return fill_dropouts(ranges, float(obs_spec["lidar_range"])) if filtered else ranges
-
     parts = []
     for name in obs_spec["observation"]:
         if name == "lidar":
-            parts.append(scan(f))
+            parts.append(_scan(f, obs_spec))
         elif name == "horizon_path":
-            parts.append(world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"])).ravel())
+            parts.append(local.ravel())
         elif name == "pose":
             parts.append(np.array([f["x"], f["y"]], dtype=float))
         elif name == "prev_offsets":
             parts.append(np.asarray(frames[k - 1]["offsets"], dtype=float) if k > 0 else np.zeros(h))
         elif name == "lidar_history":  # newest first; before the episode's first scan: the first scan
-            parts.extend(scan(frames[max(k - j, 0)]) for j in range(int(obs_spec["lidar_history"])))
+            parts.extend(_scan(frames[max(k - j, 0)], obs_spec) for j in range(int(obs_spec["lidar_history"])))
         elif name == "ego_speed":  # the car's speed at the decision (the frame's v)
             parts.append(np.array([f["v"]], dtype=float))
-        elif name == "moving_objects":  # the tracks replayed from the episode's first frame
-            parts.append(_objects(frames, k, obs_spec, scan))
+        elif name == "moving_objects":  # the tracks run from the episode's first frame
+            parts.append(objects)
         else:
             raise ValueError(f"observation component {name!r} cannot be rebuilt from a steps record")
     return np.concatenate(parts, dtype=np.float32)
-
-
-def _objects(frames: list[dict[str, Any]], k: int, obs_spec: dict[str, Any], scan) -> np.ndarray:
-    """The observation component moving_objects at step k: its tracker run over frames 0..k, as the env ran it."""
-    from pwl.core.perception import ObjectFeatures
-    from pwl.core.planning import world_to_car
-
-    feats = ObjectFeatures(int(obs_spec["lidar_beams"]), np.radians(float(obs_spec["lidar_fov_deg"])),
-                           float(obs_spec["lidar_range"]), float(obs_spec.get("lidar_offset", 0.0)),
-                           float(obs_spec.get("planner_hz", 10.0)), int(obs_spec.get("moving_objects", 3)))
-    out = np.zeros(feats.size)
-    for f in frames[: k + 1]:
-        local = world_to_car(np.asarray(f["horizon_path"], dtype=float), (f["x"], f["y"], f["theta"]))
-        out = feats(np.asarray(scan(f), np.float32), local.astype(np.float32), float(np.float32(f["v"])))
-    return out
 
 
 def make_teacher(name: str, cfg: dict[str, Any], obs_spec: dict[str, Any]):
@@ -172,8 +190,8 @@ def teacher_plans(frames: list[dict[str, Any]], teacher, obs_spec: dict[str, Any
     teacher.reset()
     m, h = float(obs_spec["max_offset"]), int(obs_spec["horizon"])
     plans, clear = [], []
-    for k in range(len(frames)):
-        plan = np.asarray(teacher.act(record_observation(frames, k, obs_spec), deterministic=True), dtype=float)[:h]
+    for observation in record_observations(frames, obs_spec):
+        plan = np.asarray(teacher.act(observation, deterministic=True), dtype=float)[:h]
         plans.append(np.clip(plan, -m, m))
         last = getattr(teacher, "last", None)
         clear.append(last.get("clearance") if isinstance(last, dict) else None)
