@@ -32,15 +32,13 @@ import numpy as np
 
 from pwl.core.errors import UserError
 from pwl.core.interfaces import Agent, VehicleParams
+from pwl.core.obs_layout import ObsSpecError, spec_layout
 from pwl.core.planning import candidate_offsets, start_state
 from pwl.core.registry import register
 from pwl.core.perception import frenet, obstacle_beams, segments as _segments, start_curvature
 from agents.lattice_geometry import _sliding, quintic_basis, swerve_ratios
 from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
-
-COMPONENT_SIZES = {"pose": 2, "ego_speed": 1}  # lidar: lidar_beams, horizon_path: 2 * horizon
-
 
 class LatticeError(UserError):
     """The observation does not contain what the planner needs."""
@@ -52,19 +50,11 @@ def observation_slices(obs_spec: dict[str, Any]) -> dict[str, slice]:
     With `lidar_history` (k scans, newest first) and no `lidar`, "lidar" is the newest scan of it."""
     if "obs_slices" in obs_spec:
         return {k: slice(int(a), int(b)) for k, (a, b) in obs_spec["obs_slices"].items()}
+    try:
+        out = {name: slice(start, start + size) for name, start, size in spec_layout(obs_spec)}
+    except ObsSpecError as e:
+        raise LatticeError(str(e)) from None
     beams = int(obs_spec["lidar_beams"])
-    sizes = {"lidar": beams, "horizon_path": 2 * int(obs_spec["horizon"]),
-             "prev_offsets": int(obs_spec["horizon"]), **COMPONENT_SIZES}
-    if "lidar_history" in obs_spec["observation"]:
-        if "lidar_history" not in obs_spec:
-            raise LatticeError("observation lidar_history without its depth in the obs spec (lidar_history: k)")
-        sizes["lidar_history"] = beams * int(obs_spec["lidar_history"])
-    if "moving_objects" in obs_spec["observation"]:  # slots x [present, s, l, vs, vl, moving]
-        sizes["moving_objects"] = 6 * int(obs_spec.get("moving_objects", 3))
-    out, start = {}, 0
-    for name in obs_spec["observation"]:
-        out[name] = slice(start, start + sizes[name])
-        start += sizes[name]
     if "lidar" not in out and "lidar_history" in out:
         out["lidar"] = slice(out["lidar_history"].start, out["lidar_history"].start + beams)
     return out

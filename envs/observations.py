@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from pwl.core.obs_layout import component_sizes
+
 if TYPE_CHECKING:  # pragma: no cover
     from envs.path_env import PathPlanningEnv
 
@@ -182,10 +184,7 @@ class MovingObjects(Component):
 def component_size(name: str, env_cfg) -> int:
     """How many entries component `name` adds to the observation under an env config (no env needed)."""
     c = env_cfg
-    sizes = {"lidar": c.lidar_beams, "horizon_path": 2 * c.horizon, "pose": 2, "prev_offsets": c.horizon,
-             "lidar_history": c.lidar_history * c.lidar_beams, "ego_speed": 1,
-             "moving_objects": 6 * c.moving_objects}
-    return int(sizes[name])
+    return component_sizes(c.lidar_beams, c.horizon, c.lidar_history, c.moving_objects)[name]
 
 
 COMPONENTS: dict[str, type[Component]] = {c.name: c for c in (Lidar, HorizonPath, Pose, PrevOffsets, LidarHistory,

@@ -62,6 +62,26 @@ def test_the_obs_specs_size_of_every_component_is_the_observations():
         assert env.obs_spec["obs_dim"] == obs.shape[0], name
 
 
+def test_every_reader_of_the_obs_spec_places_each_component_where_the_env_puts_it():
+    """The lattice's slices (agents/lattice.py), an export's layout (pwl/ros/policy.py) and the env agree
+    (pwl/core/obs_layout.py): each component's part of the observation is that component's own value."""
+    from agents.lattice import observation_slices
+    from envs.observations import COMPONENTS
+    from pwl.ros.policy import observation_layout
+
+    names = list(COMPONENTS)
+    env = PathPlanningEnv({"env": {"observation": names, "lidar_beams": 54, "horizon": 7, "lidar_history": 2,
+                                   "moving_objects": 2}})
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(np.full(7, 0.1))
+    slices, layout = observation_slices(env.obs_spec), observation_layout(env.obs_spec)
+    assert [e["name"] for e in layout] == names
+    for entry, component in zip(layout, env.observe.components):
+        part = slice(entry["start"], entry["start"] + entry["size"])
+        assert slices[entry["name"]] == part
+        np.testing.assert_array_equal(obs[part], np.asarray(component.value(), dtype=np.float32), err_msg=entry["name"])
+
+
 def test_prev_offsets_are_the_clipped_offsets_of_the_last_step():
     """`prev_offsets`: zeros after reset, then exactly the (clipped) offsets the env applied last."""
     env = PathPlanningEnv({"env": {"observation": ["prev_offsets", "horizon_path"], "max_offset": 0.5}})

@@ -29,9 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pwl.core.obs_layout import OBJECT_FEATURES
 from pwl.core.planning import start_state
 
-FEATURES = ("present", "s", "l", "vs", "vl", "moving")  # per slot of `ObjectFeatures`
+FEATURES = OBJECT_FEATURES  # per slot of `ObjectFeatures`
 
 
 def segments(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

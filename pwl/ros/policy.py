@@ -29,6 +29,7 @@ import numpy as np
 
 from pwl.core.errors import UserError
 from pwl.core.mlp import mlp_forward
+from pwl.core.obs_layout import ObsSpecError, spec_layout
 from pwl.core.planning import candidate_offsets, start_state
 
 FORMAT = "pwl-onnx/1"
@@ -42,20 +43,12 @@ class PolicyFileError(UserError):
 
 def observation_layout(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """The observation vector's components in order: [{"name", "start", "size"}, ...] (envs/observations.py)."""
-    sizes = {"lidar": int(spec["lidar_beams"]), "horizon_path": 2 * int(spec["horizon"]), "pose": 2,
-             "prev_offsets": int(spec["horizon"]), "ego_speed": 1}
-    if "lidar_history" in spec["observation"]:  # k scans, newest first
-        if "lidar_history" not in spec:
-            raise PolicyFileError("observation component lidar_history without its depth (lidar_history) in the spec")
-        sizes["lidar_history"] = int(spec["lidar_beams"]) * int(spec["lidar_history"])
-    if "moving_objects" in spec["observation"]:  # slots x [present, s, l, vs, vl, moving] (pwl/core/perception.py)
-        sizes["moving_objects"] = 6 * int(spec.get("moving_objects", 3))
-    out, start = [], 0
-    for name in spec["observation"]:
-        if name not in sizes:
-            raise PolicyFileError(f"unknown observation component {name!r}")
-        out.append({"name": name, "start": start, "size": sizes[name]})
-        start += sizes[name]
+    try:
+        layout = spec_layout(spec)
+    except ObsSpecError as e:
+        raise PolicyFileError(str(e)) from None
+    out = [{"name": name, "start": start, "size": size} for name, start, size in layout]
+    start = layout[-1][1] + layout[-1][2] if layout else 0
     if start != int(spec["obs_dim"]):
         raise PolicyFileError(f"the observation components add up to {start} values, the spec says {spec['obs_dim']}")
     return out
