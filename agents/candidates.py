@@ -13,8 +13,8 @@ the classes are the pairs (candidate, speed level), C x K of them (the levels th
 `speed_levels`), class k = candidate * K + level; a label whose speed ratio is no level (a swerve's own
 speed, `swerve_lat_accel_mps2`) is refused.
 
-Torch and numpy forward passes give the logits; PPO and PPO's numpy rollout policy take the regression
-actor only and refuse this one; the ONNX export (pwl/app/deploy/export.py `candidate_nodes`) writes the
+Torch and numpy forward passes give the logits; PPO fine-tunes it as a policy over its classes (softmax of the
+logits, agents/ppo_model.py `CandidateRolloutPolicy`, the BC term its cross-entropy); the ONNX export (pwl/app/deploy/export.py `candidate_nodes`) writes the
 argmax and the candidate tables into the graph (offsets-only policies: a speed entry is refused).
 """
 from __future__ import annotations

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from agents.policy import CheckpointError, save_policy
 from agents.ppo_model import (ActorCritic, RolloutPolicy, agent_from_checkpoint, build_agent, fit_obs_norm,  # noqa: F401
-                              floor_obs_norm, renormalise, rollout_values)
+                              floor_obs_norm, renormalise, rollout_policy, rollout_values)
 from agents.ppo_update import ActorCriticAdam, mean_of_numbers, ppo_update, resolve_precision
 from agents.rollout import (Batch, EpisodeJournal, EpisodeTracker, ReplayError, RolloutBuffer, lockstep_rollout,
                             replay_episodes, run_group)
@@ -359,7 +359,7 @@ def collect_rollout(envs, groups: list[tuple[int, int]], run: Run, buffer: Rollo
     """
     if interrupts.requested:  # a Ctrl-C during the last update: not a whole rollout more
         raise Stop
-    policy = RolloutPolicy(run.agent)
+    policy = rollout_policy(run.agent)
     T, N, A = buffer.num_steps, buffer.num_envs, buffer.actions.shape[-1]
     sampler_state = run.sampler.get_state()
     noise = torch.randn((T, N, A), generator=run.sampler).numpy()
@@ -406,7 +406,7 @@ def log_row(run: Run, episodes: list[dict], stats: dict, batch: Batch, lr: float
         "episodes": len(episodes),
         "lap_time_s": mean_of_numbers(e.get("lap_time_s") for e in episodes),
         "mean_abs_offset_m": mean_of_numbers(e.get("mean_abs_offset_m") for e in episodes),
-        "log_std": run.agent.actor.log_std.mean().item(),
+        "log_std": math.nan if run.agent.categorical else run.agent.actor.log_std.mean().item(),
         "explained_variance": math.nan if var_y == 0 else 1.0 - float(np.var(y - v)) / var_y,
         "learning_rate": lr,
         "rollout_s": times["rollout"], "env_s": times["env"], "update_s": times["update"],
@@ -428,6 +428,16 @@ def save(run: Run, out: Path, exp, snapshot: bool = False) -> None:
     for path in paths:
         save_policy(path, run.agent.actor, run.obs_spec, "ppo", config,
                     update=run.update, global_step=run.global_step, init=run.init)
+
+
+def _demo_tensors(agent: ActorCritic, demos: tuple[np.ndarray, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The BC term's (observations, targets): the expert's actions, or for a classifier (agents/candidates.py)
+    the classes of its choices (HeadError if a label is no candidate of the actor's lattice)."""
+    obs = torch.as_tensor(demos[0], dtype=torch.float32)
+    if agent.categorical:
+        return obs, torch.as_tensor(agent.actor.table.labels(np.asarray(demos[0]), np.asarray(demos[1]),
+                                                             "train.ppo BC term"))
+    return obs, torch.as_tensor(demos[1], dtype=torch.float32)
 
 
 def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], gym.Env]] | None = None,
@@ -456,7 +466,7 @@ def train(exp, ctx, params: PPOParams | None = None, env_fns: list[Callable[[], 
              f"{'parallel' if parallel else 'serial'} actor/critic update in {level}")
     try:
         run = start(exp, ctx, p, envs, out)
-        demo_tensors = None if demos is None else tuple(torch.as_tensor(a, dtype=torch.float32) for a in demos)
+        demo_tensors = None if demos is None else _demo_tensors(run.agent, demos)
         # train.csv is rewritten from the checkpoint's rows: rows logged after it (a crash) are replaced
         logger = TrainLog(out / CSV_NAME, TRAIN_COLUMNS, p.log, rows=run.rows)
         buffer = RolloutBuffer(p.num_steps, p.num_envs, envs.single_observation_space.shape[0],

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from scipy import special
 from torch import nn
 
 from agents.networks import Actor, Critic, NumpyMLP
@@ -19,11 +20,17 @@ if TYPE_CHECKING:
 
 
 class ActorCritic(nn.Module):
-    """The BC actor (mean offsets + state-independent log-std) and a critic of the same shape."""
+    """The BC actor (mean offsets + state-independent log-std, or a classifier of the lattice's candidates:
+    agents/candidates.py) and a critic of the same shape."""
 
     def __init__(self, actor: Actor, critic: Critic):
         super().__init__()
         self.actor, self.critic = actor, critic
+
+    @property
+    def categorical(self) -> bool:
+        """The actor's outputs are the logits of classes (a candidates head), not mean offsets."""
+        return hasattr(self.actor, "table")
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.actor(obs)
@@ -58,6 +65,33 @@ class RolloutPolicy:
         return action, logprob.sum(-1)
 
 
+class CandidateRolloutPolicy:
+    """The rollout of a classifier of the lattice's candidates (agents/candidates.py `CandidateActor`): per env a
+    class drawn from softmax(logits) by the inverse of its CDF at u = Phi(noise[:, 0]) (one standard normal per
+    env and step, drawn up front as the regression's noise), its log-prob, and its env action (the candidate's
+    offsets from the observation, and its speed level). A frozen copy: build one per rollout."""
+
+    def __init__(self, agent: ActorCritic):
+        self.actor = NumpyMLP(agent.actor)
+        self.table = agent.actor.table
+
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(env actions (n, act_dim), log-probs (n,), classes (n,)) for `obs` (n, obs_dim), `noise` (n, >= 1)."""
+        logits = self.actor(obs).astype(np.float64)
+        logp = logits - logits.max(axis=1, keepdims=True)
+        logp -= np.log(np.exp(logp).sum(axis=1, keepdims=True))
+        cdf = np.cumsum(np.exp(logp), axis=1)
+        u = special.ndtr(np.asarray(noise, dtype=np.float64)[:, 0]) * cdf[:, -1]
+        k = np.minimum((cdf < u[:, None]).sum(axis=1), cdf.shape[1] - 1)
+        actions = np.stack([self.table.action(o, int(c)) for o, c in zip(obs, k)]).astype(np.float32)
+        return actions, logp[np.arange(len(k)), k].astype(np.float32), k.astype(np.int64)
+
+
+def rollout_policy(agent: ActorCritic) -> RolloutPolicy | CandidateRolloutPolicy:
+    """The rollout's numpy policy of `agent` (a frozen copy of its actor)."""
+    return CandidateRolloutPolicy(agent) if agent.categorical else RolloutPolicy(agent)
+
+
 @torch.no_grad()
 def rollout_values(agent: ActorCritic, obs: torch.Tensor) -> np.ndarray:
     """V(obs) in float32 for a (..., obs_dim) batch (one forward pass), as float64 (..., )."""
@@ -74,8 +108,6 @@ def build_agent(obs_dim: int, act_dim: int, params: PPOParams, init: Path | None
         actor, blob = load_policy(init, obs_spec, allow_model_mismatch)  # CheckpointError if the obs spec differs
         if "conv" in blob["arch"]:
             raise CheckpointError(f"{init}: a conv1d actor (train.bc.network); PPO fine-tunes the MLP actor only")
-        if "head" in blob["arch"]:
-            raise CheckpointError(f"{init}: a candidates head (train.bc.head); PPO fine-tunes the offsets head only")
         actor.train()
     else:
         actor = Actor(obs_dim, act_dim, params.hidden, params.layers)
@@ -128,9 +160,9 @@ def fit_obs_norm(envs, agent: ActorCritic, first_obs: np.ndarray, steps: int, sa
     From scratch the fresh actor simply gets the statistics; a BC actor is `renormalise`d (same actions).
     """
     seen, count, nxt = [first_obs], 0, first_obs
-    policy = RolloutPolicy(agent)
+    policy = rollout_policy(agent)
     while count < steps:
-        action, _ = policy.act(nxt, torch.randn((len(nxt), agent.actor.act_dim), generator=sampler).numpy())
+        action, *_ = policy.act(nxt, torch.randn((len(nxt), agent.actor.act_dim), generator=sampler).numpy())
         nxt, _, _, _, _ = envs.step(action)
         seen.append(nxt)
         count += len(nxt)

@@ -50,6 +50,28 @@ def _dist(agent: ActorCritic, obs: torch.Tensor, bf16: bool) -> torch.distributi
     return torch.distributions.Normal(mean, agent.actor.log_std.expand_as(mean).exp(), validate_args=False)
 
 
+def _logprob_entropy(agent: ActorCritic, obs: torch.Tensor, batch: Batch, mb: torch.Tensor | None,
+                     bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The log-probs of the rollout's actions on rows `mb` (all with None) and the policy's entropies there:
+    a Normal over the offsets (summed over them), or for a classifier (agents/candidates.py) the softmax over
+    its classes at the classes drawn (`batch.choices`)."""
+    rows = slice(None) if mb is None else mb
+    if agent.categorical:
+        logp = torch.log_softmax(agent.actor(obs, bf16=bf16), dim=-1)
+        return logp.gather(-1, batch.choices[rows].unsqueeze(-1)).squeeze(-1), -(logp.exp() * logp).sum(-1)
+    dist = _dist(agent, obs, bf16)
+    return dist.log_prob(batch.actions[rows]).sum(-1), dist.entropy().sum(-1)
+
+
+def _bc_loss(agent: ActorCritic, demo: tuple[torch.Tensor, torch.Tensor], bf16: bool) -> torch.Tensor:
+    """The BC term on demonstrations: L1 of the mean offsets to the expert's, or for a classifier the
+    cross-entropy to the expert's classes (agents/candidates.py, as its BC stage)."""
+    out = agent.actor(demo[0], bf16=bf16)
+    if agent.categorical:
+        return nn.functional.cross_entropy(out, demo[1])
+    return nn.functional.l1_loss(out, demo[1])
+
+
 @contextlib.contextmanager
 def matmul_precision(level: str):
     """torch's float32 matmul precision set to `level` inside the block, restored after."""
@@ -70,13 +92,12 @@ def mean_of_numbers(xs) -> float:
 def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor, obs: torch.Tensor, backward: bool,
                 demo: tuple[torch.Tensor, torch.Tensor] | None = None, bf16: bool = False) -> tuple:
     """Clipped surrogate (paper eq. 6) on minibatch `mb` (`obs` = batch.obs[mb]) - entropy bonus
-    (+ bc_coef x L1 to the expert on `demo`); backward if asked.
+    (+ bc_coef x the BC term on `demo`, `_bc_loss`); backward if asked.
 
     eq. 6: alpha_{k+1} = argmax_alpha E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)], rho =
     pi_alpha(a|s) / pi_alpha_k(a|s) (the paper's g is the clipped term); minimised here as its
     negative over the minibatch, with the advantages A from GAE."""
-    dist = _dist(agent, obs, bf16)
-    newlogprob, entropy = dist.log_prob(batch.actions[mb]).sum(-1), dist.entropy().sum(-1)
+    newlogprob, entropy = _logprob_entropy(agent, obs, batch, mb, bf16)
     logratio = newlogprob - batch.logprobs[mb]
     ratio = logratio.exp()
     with torch.no_grad():
@@ -87,7 +108,7 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
     pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - p.clip_coef, 1 + p.clip_coef)).mean()
     entropy_loss = entropy.mean()
-    bc_loss = nn.functional.l1_loss(agent.actor(demo[0], bf16=bf16), demo[1]) if demo is not None else None
+    bc_loss = _bc_loss(agent, demo, bf16) if demo is not None else None
     if backward:
         loss = pg_loss - p.ent_coef * entropy_loss
         (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
@@ -134,7 +155,7 @@ def _relabel(agent: ActorCritic, batch: Batch, bf16: bool) -> Batch:
     policy's log-ratio is not 0 but noise (std ~0.06 at log-std -2.3, measured on a nudging data
     set), which would read as policy change in the clip and the KL."""
     with torch.no_grad():
-        logprobs = _dist(agent, batch.obs, bf16).log_prob(batch.actions).sum(-1)
+        logprobs, _ = _logprob_entropy(agent, batch.obs, batch, None, bf16)
     return dataclasses.replace(batch, logprobs=logprobs)
 
 

@@ -32,8 +32,9 @@ from agents.vector import env_rng_states, rng_state, set_env_rng_states, slice_i
 
 
 class Policy(Protocol):
-    def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(actions, log-probs) of (n, obs_dim) float32 observations with standard normal noise (n, act_dim)."""
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(actions, log-probs) of (n, obs_dim) float32 observations with standard normal noise (n, act_dim);
+        a policy over classes (agents/ppo_model.py `CandidateRolloutPolicy`) adds the classes drawn, (n,) int."""
 
 
 # what the trainer reads of the infos of a step that ended an episode (RolloutBuffer: laps are
@@ -62,6 +63,7 @@ class GroupRollout:
     # (step, env of the group) -> that env's np_random state just before the reset of that step (EpisodeJournal)
     reset_rngs: dict[tuple[int, int], dict] = field(default_factory=dict)
     rngs: Optional[list[dict]] = None  # the envs' np_random states after the last step (a whole rollout only)
+    choices: Optional[np.ndarray] = None  # (T, n) int64: the classes drawn, for a policy over classes
 
     @classmethod
     def start(cls, obs: np.ndarray, autoreset: np.ndarray, num_steps: int, act_dim: int) -> "GroupRollout":
@@ -74,8 +76,12 @@ class GroupRollout:
     def act(self, policy: Policy, noise: np.ndarray) -> np.ndarray:
         """The actions of the next step (stored with the observations they were taken from)."""
         t = self.steps
-        action, logprob = policy.act(self.next_obs, noise)
+        action, logprob, *choice = policy.act(self.next_obs, noise)
         self.obs[t], self.actions[t], self.logprobs[t] = self.next_obs, action, logprob
+        if choice:
+            if self.choices is None:
+                self.choices = np.zeros(self.logprobs.shape, np.int64)
+            self.choices[t] = choice[0]
         self.valid[t] = ~self.autoreset  # a reset step is no transition
         return action
 
@@ -185,6 +191,7 @@ class Batch:
     advantages: torch.Tensor
     returns: torch.Tensor
     values: torch.Tensor
+    choices: Optional[torch.Tensor] = None  # (K,) int64: the classes drawn (a policy over classes), else None
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -213,6 +220,7 @@ class RolloutBuffer:
         self.valid = np.zeros((T, N), dtype=bool)
         self.advantages = np.zeros((T, N))
         self.returns = np.zeros((T, N))
+        self.choices: Optional[torch.Tensor] = None  # (T, N) int64, from rollouts of a policy over classes
 
     def add_group(self, lo: int, roll: GroupRollout) -> None:
         """Store the rollout of envs lo..lo+n-1; rewards scaled, only on valid steps."""
@@ -220,6 +228,10 @@ class RolloutBuffer:
         self.obs[:, lo:hi] = torch.from_numpy(roll.obs)
         self.actions[:, lo:hi] = torch.from_numpy(roll.actions)
         self.logprobs[:, lo:hi] = torch.from_numpy(roll.logprobs)
+        if roll.choices is not None:
+            if self.choices is None:
+                self.choices = torch.zeros((self.num_steps, self.num_envs), dtype=torch.int64)
+            self.choices[:, lo:hi] = torch.from_numpy(roll.choices)
         self.valid[:, lo:hi] = valid = roll.valid
         self.rewards[:, lo:hi] = np.where(valid, roll.rewards, 0.0) * self.reward_scale
         lap = np.zeros_like(valid)
@@ -241,7 +253,8 @@ class RolloutBuffer:
         keep = np.flatnonzero(self.valid.reshape(-1))
         return Batch(obs=_flat(self.obs, keep), actions=_flat(self.actions, keep),
                      logprobs=_flat(self.logprobs, keep), advantages=_flat(self.advantages, keep),
-                     returns=_flat(self.returns, keep), values=_flat(self.values, keep))
+                     returns=_flat(self.returns, keep), values=_flat(self.values, keep),
+                     choices=None if self.choices is None else self.choices.reshape(-1)[torch.from_numpy(keep)])
 
 
 def _flat(a, keep: np.ndarray) -> torch.Tensor:

@@ -198,10 +198,7 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
     data["expert"] = data["expert"] + np.float32(1e-5)
     save_dataset(tmp_path / "off.npz", data, dataset_meta(exp, env))
     head = "train.bc.head.kind=candidates"
-    for sets, expect in (([head], "stage ppo fine-tunes the offsets head only"),
-                         (["stages=[collect,bc,dagger]", head], "train.dagger.head kind offsets"),
-                         (["stages=[ppo]", f"agent.init={tmp_path / 'cls.pt'}", "train.ppo.bc_coef=0"],
-                          "has a candidates head"),
+    for sets, expect in ((["stages=[collect,bc,dagger]", head], "train.dagger.head kind offsets"),
                          (["stages=[collect,bc]", head, "env.action=offsets_speed",
                            "train.collect.expert_params={swerve_lat_accel_mps2: 3.0}"], "labels each swerve with its own"),
                          (["stages=[collect,bc]", head, "train.collect.expert=null"], "needs train.collect.expert"),

@@ -100,13 +100,11 @@ def check_planners(exp: Experiment, env) -> None:
 
 
 def _check_heads(exp: Experiment) -> None:
-    """train.bc.head candidates (agents/candidates.py): no ppo after it; dagger continues with the same head."""
+    """train.bc.head candidates (agents/candidates.py): a lattice expert; dagger continues with the same head (ppo
+    fine-tunes either head)."""
     if "bc" not in exp.stages:
         return
     head, later = exp.stage_params("bc")["head"]["kind"], exp.stages[exp.stages.index("bc"):]
-    if head == "candidates" and "ppo" in later:
-        raise ConfigError("train.bc.head kind candidates: stage ppo fine-tunes the offsets head only "
-                          "(stop before ppo, e.g. stages: [collect, bc, dagger, eval])")
     collect = exp.stage_params("collect")
     if head == "candidates" and "collect" in exp.stages and collect["expert"] != "lattice":
         raise ConfigError(f"train.bc.head kind candidates classifies the lattice's candidates: needs "
@@ -141,9 +139,6 @@ def check_checkpoints(exp: Experiment, env) -> None:
             if "conv" in blob.get("arch", {}):
                 raise ConfigError(f"agent.init: {exp.agent.init} is a conv1d actor (train.bc.network); stage ppo "
                                   "fine-tunes the MLP actor only")
-            if "head" in blob.get("arch", {}):
-                raise ConfigError(f"agent.init: {exp.agent.init} has a candidates head (train.bc.head); stage ppo "
-                                  "fine-tunes the offsets head only")
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
         if stage == "bc":  # its own data set if given (it is the one used), else the latest of this run
