@@ -145,3 +145,21 @@ def test_ppo_fine_tunes_a_dagger_classifier_end_to_end(tmp_path):
     train = pd.read_csv(out / "train.csv")
     assert len(train) >= 2 and train["bc_loss"].iloc[-1] > 0 and train["log_std"].isna().all()
     assert len((out / "episodes.csv").read_text().splitlines()) == 2
+
+
+def test_nudge_random_classify_ppo_is_the_classifier_recipe_with_nudge_randoms_ppo_stage():
+    """assets/experiments/nudge_random_classify_ppo.yaml: nudge_random_classify.yaml's collect, bc and dagger,
+    nudge_random.yaml's ppo stage (but its log-std), the ppo agent; every other key the same."""
+    from pwl.app.pipeline.config import load_experiment
+
+    root = NUDGE_RANDOM.parent
+    new, cls, reg = (load_experiment(root / f"{n}.yaml").model_dump()
+                     for n in ("nudge_random_classify_ppo", "nudge_random_classify", "nudge_random"))
+    assert new["stages"] == ["collect", "bc", "dagger", "ppo", "eval"] and new["agent"]["name"] == "ppo"
+    reg["train"]["ppo"].pop("log_std_init")  # a Normal's: a classifier's spread is its softmax
+    assert new["train"]["ppo"] == reg["train"]["ppo"]
+    for d in (new, cls):
+        for key in ("name", "output", "stages", "agent"):
+            d.pop(key)
+        d["train"].pop("ppo", None)
+    assert new == cls

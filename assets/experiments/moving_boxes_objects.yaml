@@ -5,7 +5,7 @@
 #   in the horizon path's frame, from the scan, the horizon path and the car's speed (no privileged state);
 # - train.bc.head / train.dagger.head kind candidates (agents/candidates.py): classes are the teacher's
 #   (candidate, speed level) pairs; the regression student takes the conditional median of choices that split
-#   (swerve now or later, wait or go) and reacts late. No PPO stage (it fine-tunes the offsets head only).
+#   (swerve now or later, wait or go) and reacts late. No PPO stage (the imitation alone; PPO fine-tunes a classifier too: nudge_random_classify_ppo.yaml).
 # Measured against moving_boxes.yaml on the same episodes: docs/overtaking.md.
 # python -m pwl.run assets/experiments/moving_boxes_objects.yaml
 name: moving_boxes_objects

@@ -3,7 +3,7 @@
 # candidates, agents/candidates.py); the label of a sample is the candidate the lattice chose, the loss the
 # cross-entropy, and the action the argmax's offsets built from the observation (the lattice's own code).
 # collect (lattice + DART steering noise) -> bc -> dagger (6 rounds) -> eval on layouts from seeds never used
-# in training (1,000,000 x (seed + 1) + k). No ppo stage (it fine-tunes the offsets head only).
+# in training (1,000,000 x (seed + 1) + k). No ppo stage (nudge_random_classify_ppo.yaml adds it).
 # python -m pwl.run assets/experiments/nudge_random_classify.yaml
 name: nudge_random_classify
 seed: 0

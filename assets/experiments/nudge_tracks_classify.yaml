@@ -1,6 +1,6 @@
 # nudge_tracks.yaml's student as a classifier of the lattice's candidates (issue 29; train.bc.head /
 # train.dagger.head kind candidates, agents/candidates.py; nudge_random_classify.yaml on skir): the same pool
-# (skir + 16 generated tracks), data and DAgger rounds, no PPO stage (it fine-tunes the offsets head only).
+# (skir + 16 generated tracks), data and DAgger rounds, no PPO stage (the imitation alone; PPO fine-tunes a classifier too: nudge_random_classify_ppo.yaml).
 # On 20 generated tracks it never saw, 3 random boxes: 97/100 clean laps on two training seeds (docs/nudging.md,
 # "The classifier on unseen generated tracks").  python -m pwl.run assets/experiments/nudge_tracks_classify.yaml
 # That measurement, after the run: --set "stages=[eval]" --set agent.checkpoint=results/nudge_tracks_classify/dagger_policy.pt

@@ -1,6 +1,6 @@
 # overtake.yaml's student as a classifier of the lattice's (candidate, speed level) pairs (issue 23;
 # train.bc.head / train.dagger.head kind candidates, agents/candidates.py): the same pool, opponents and data,
-# 8 DAgger rounds instead of 4, no PPO stage (it fine-tunes the offsets head only). The regression student averages where
+# 8 DAgger rounds instead of 4, no PPO stage (the imitation alone; PPO fine-tunes a classifier too: nudge_random_classify_ppo.yaml). The regression student averages where
 # the teacher's choices split (pass left or right, wait or go); the classifier picks one of them.
 # Measured against overtake.yaml's DAgger student on the same episodes: docs/overtaking.md.
 # python -m pwl.run assets/experiments/overtake_classify.yaml
