@@ -283,8 +283,10 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
         torch.manual_seed(exp.seed)  # fresh weights: the same for a seed whatever ran before in the process
         agent, _ = build_agent(obs_dim, act_dim, p, Path(init) if init else None, obs_spec,
                                exp.agent.allow_model_mismatch)
+        # str(Path(...)): a string of its own, not the config's agent.init object, so that policy.pt's pickle
+        # (its memo of shared objects) is the same when the run is resumed and `init` comes from the checkpoint
         run = Run(agent, ActorCriticAdam(agent, p.learning_rate), sampler, shuffler,
-                  obs_spec, str(init) if init else None, tracker, journal)
+                  obs_spec, str(Path(init)) if init else None, tracker, journal)
         run.next_obs, _ = envs.reset(seed=exp.seed)
         starts = [{"seed": exp.seed + i} for i in range(p.num_envs)]  # how every vector env seeds env i
         if (init is None or p.refit_obs_norm) and p.obs_norm_steps > 0:

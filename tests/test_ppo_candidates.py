@@ -163,3 +163,42 @@ def test_nudge_random_classify_ppo_is_the_classifier_recipe_with_nudge_randoms_p
             d.pop(key)
         d["train"].pop("ppo", None)
     assert new == cls
+
+
+def test_a_classifier_run_stopped_and_resumed_ends_as_the_uninterrupted_one(tmp_path, setting):
+    """A crash after an update, then train.ppo.resume: the episodes in progress replay from the journal (env
+    actions; the classes are the rollout's own) and policy.pt is the uninterrupted run's byte for byte."""
+    from functools import partial
+
+    from agents import ppo
+    from agents.policy import save_policy
+    from pwl.app.pipeline.config import load_experiment
+    from pwl.app.pipeline.stages import RunContext
+    from pwl.app.pipeline.workers import build_worker_env
+
+    spec, _, agent = setting
+    save_policy(tmp_path / "cls.pt", agent.actor, spec, "bc")
+
+    def run(out, on_update=None, resume=False):
+        exp = load_experiment(NUDGE_RANDOM, [
+            f"output={out}", "stages=[ppo]", f"agent.init={tmp_path / 'cls.pt'}", "train.ppo.bc_coef=0",
+            "train.ppo.total_steps=400", "train.ppo.num_envs=2", "train.ppo.num_steps=50", "train.ppo.critic_warmup=0",
+            "train.ppo.snapshot_every=0", "train.ppo.select=null", "train.ppo.checkpoint_every=1",
+            "train.ppo.vector=sync", "train.ppo.progress_bar=false", f"train.ppo.resume={str(resume).lower()}"])
+        fns = [partial(build_worker_env, exp.env_config()) for _ in range(2)]
+        return ppo.train(exp, RunContext(out_dir=out), env_fns=fns, on_update=on_update)
+
+    import shutil
+
+    out = tmp_path / "run"
+    want = run(out).read_bytes()
+    shutil.rmtree(out)
+
+    def crash(update, _agent):
+        if update == 2:
+            raise RuntimeError("crash")
+
+    with pytest.raises(RuntimeError, match="crash"):
+        run(out, crash)
+    assert ppo.load_checkpoint(out / ppo.CHECKPOINT_NAME)["update"] == 1
+    assert run(out, resume=True).read_bytes() == want
