@@ -17,7 +17,10 @@ one log row. The actor is the BC `Actor` (4 x 256 tanh, state-independent log-st
 - the envs on every free core (`vector: auto`, agents/vector.py), each worker acting and stepping
   its groups of envs through the whole rollout with a numpy copy of the actor (`groups`,
   agents/rollout.py); the update in bfloat16 where the CPU has it (`matmul_precision: auto`,
-  agents/ppo_update.py), fused Adam; TensorBoard if asked (`log`).
+  agents/ppo_update.py), fused Adam; TensorBoard if asked (`log`);
+- a classifier actor (the lattice's candidates, agents/candidates.py) trained as a policy over its
+  classes (agents/ppo_model.py `CandidateRolloutPolicy`; the update's categorical log-probs,
+  agents/ppo_update.py `_logprob_entropy`).
 
 The budget `total_steps` is counted in planning steps (one env step = 0.1 s of simulation).
 """
