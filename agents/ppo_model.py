@@ -32,13 +32,22 @@ class ActorCritic(nn.Module):
         """The actor's outputs are the logits of classes (a candidates head), not mean offsets."""
         return hasattr(self.actor, "table")
 
-    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        mean = self.actor(obs)
-        return torch.distributions.Normal(mean, self.actor.log_std.expand_as(mean).exp())
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal | torch.distributions.Categorical:
+        """The policy at `obs`: Normal(mean offsets, exp(log_std)), or a classifier's softmax over its classes."""
+        out = self.actor(obs)
+        if self.categorical:
+            return torch.distributions.Categorical(logits=out)
+        return torch.distributions.Normal(out, self.actor.log_std.expand_as(out).exp())
 
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
                              generator: torch.Generator | None = None):
+        """(action, its log-prob, the entropy, V(obs)); a classifier's action is its class index."""
         dist = self.dist(obs)
+        if self.categorical:
+            if action is None:
+                action = torch.multinomial(dist.probs.reshape(-1, dist.probs.shape[-1]), 1,
+                                           generator=generator).reshape(dist.probs.shape[:-1])
+            return action, dist.log_prob(action), dist.entropy(), self.critic(obs)
         if action is None:  # sampled from our own generator: no global random state
             action = dist.loc + dist.scale * torch.randn(dist.loc.shape, generator=generator)
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(obs)

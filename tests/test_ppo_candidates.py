@@ -72,6 +72,11 @@ def test_the_updates_log_probs_and_entropies_are_the_categorical_distributions(s
         dist = torch.distributions.Categorical(logits=agent.actor(o))
     torch.testing.assert_close(logp, dist.log_prob(choices), rtol=0, atol=1e-5)
     torch.testing.assert_close(entropy, dist.entropy(), rtol=0, atol=1e-5)
+    with torch.no_grad():  # the actor-critic's own view: the same distribution
+        action, logp2, entropy2, _ = agent.get_action_and_value(o, choices)
+    assert isinstance(agent.dist(o), torch.distributions.Categorical) and torch.equal(action, choices)
+    torch.testing.assert_close(logp2, dist.log_prob(choices), rtol=0, atol=1e-5)
+    torch.testing.assert_close(entropy2, dist.entropy(), rtol=0, atol=1e-5)
 
 
 def test_the_update_moves_probability_towards_classes_with_positive_advantage(setting):
