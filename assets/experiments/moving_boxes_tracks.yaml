@@ -28,7 +28,7 @@ agent:
   name: bc
 train:
   collect:
-    steps: 40000
+    steps: 80000  # twice moving_boxes_objects.yaml's data: seven tracks share it (40k + 6 x 15k lapped 71 / 72 / 69)
     steer_noise: 0.05
     expert: lattice
     expert_params: {motion: true, wall_margin_m: 0.12, lateral_spread_mps: 0.2}
@@ -41,8 +41,8 @@ train:
     eval_episodes: 2
     head: {kind: candidates}
   dagger:
-    rounds: 6
-    steps: 15000
+    rounds: 8
+    steps: 20000
     samples: 1000000
     expert_params: {motion: true, wall_margin_m: 0.12, lateral_spread_mps: 0.2}
     streams: 2
