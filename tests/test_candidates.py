@@ -204,7 +204,10 @@ def test_what_the_head_cannot_do_is_refused_in_one_line(tmp_path, capsys, lattic
                          (["stages=[collect,bc]", head, "train.collect.expert=null"], "needs train.collect.expert"),
                          (["stages=[collect,bc]", head, "train.bc.target=zero"], "needs target expert"),
                          (["stages=[bc]", head, f"train.bc.dataset={tmp_path / 'off.npz'}"],
-                          "40 of 40 expert labels are no candidate")):
+                          "40 of 40 expert labels are no candidate"),
+                         (["stages=[ppo]", f"agent.init={tmp_path / 'cls.pt'}",  # PPO's BC term on the same data
+                           f"train.ppo.bc_dataset={tmp_path / 'off.npz'}"],
+                          f"train.ppo.bc_dataset: {tmp_path / 'off.npz'}: 40 of 40 expert labels are no candidate")):
         err = assert_refused(capsys, NUDGE_RANDOM, f"output={tmp_path / 'out'}", *sets, out=tmp_path / "out",
                              expect=expect)
         assert len(err.strip().splitlines()) == 1, err

@@ -47,11 +47,10 @@ def observation_layout(spec: dict[str, Any]) -> list[dict[str, Any]]:
         layout = spec_layout(spec)
     except ObsSpecError as e:
         raise PolicyFileError(str(e)) from None
-    out = [{"name": name, "start": start, "size": size} for name, start, size in layout]
-    start = layout[-1][1] + layout[-1][2] if layout else 0
-    if start != int(spec["obs_dim"]):
-        raise PolicyFileError(f"the observation components add up to {start} values, the spec says {spec['obs_dim']}")
-    return out
+    total = sum(size for _, _, size in layout)
+    if total != int(spec["obs_dim"]):
+        raise PolicyFileError(f"the observation components add up to {total} values, the spec says {spec['obs_dim']}")
+    return [{"name": name, "start": start, "size": size} for name, start, size in layout]
 
 
 def _check_file(path: Path) -> None:

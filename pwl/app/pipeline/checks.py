@@ -125,6 +125,7 @@ def check_checkpoints(exp: Experiment, env) -> None:
     """Load every policy/dataset the stages will read and compare its spec with `env`'s."""
     produced: set[str] = set()
     source = None  # the stage that wrote the latest demonstrations so far
+    classes = None  # the lattice params of the classifier the stages train so far (a candidates head), else None
     spec = env.obs_spec
     for stage in exp.stages:
         if stage in ("bc", "dagger") and exp.stage_params(stage)["weight"]["kind"] == "slow" \
@@ -139,6 +140,8 @@ def check_checkpoints(exp: Experiment, env) -> None:
             if "conv" in blob.get("arch", {}):
                 raise ConfigError(f"agent.init: {exp.agent.init} is a conv1d actor (train.bc.network); stage ppo "
                                   "fine-tunes the MLP actor only")
+            head = blob.get("arch", {}).get("head")
+            classes = None if head is None else dict(head.get("lattice") or {})
         if stage == "ppo" and exp.stage_params("ppo").get("resume"):
             _check_ppo_resume(Path(exp.output_dir), spec)
         if stage == "bc":  # its own data set if given (it is the one used), else the latest of this run
@@ -147,13 +150,16 @@ def check_checkpoints(exp: Experiment, env) -> None:
                                   bc.get("target") == "expert", source)
             if bc.get("dataset") is not None and bc["weight"]["kind"] == "replan":
                 _check_episode_steps(Path(bc["dataset"]))
-            if bc.get("dataset") is not None and bc["head"]["kind"] == "candidates":
-                _check_candidate_labels(Path(bc["dataset"]), spec, exp.stage_params("collect")["expert_params"])
+            classes = exp.stage_params("collect")["expert_params"] if bc["head"]["kind"] == "candidates" else None
+            if bc.get("dataset") is not None and classes is not None:
+                _check_candidate_labels(Path(bc["dataset"]), spec, classes)
         if stage == "dagger":
             _check_demonstrations(exp, env, "stage dagger", None, None, True, source)
         if stage == "ppo" and exp.stage_params("ppo").get("bc_coef", 0) > 0:
-            _check_demonstrations(exp, env, "train.ppo.bc_coef > 0", "train.ppo.bc_dataset",
-                                  exp.stage_params("ppo").get("bc_dataset"), True, source)
+            given = exp.stage_params("ppo").get("bc_dataset")
+            _check_demonstrations(exp, env, "train.ppo.bc_coef > 0", "train.ppo.bc_dataset", given, True, source)
+            if given is not None and classes is not None:  # a classifier's BC term trains on the labels' classes
+                _check_candidate_labels(Path(given), spec, classes, "train.ppo.bc_dataset")
         if "dataset" in getattr(registry.get("stage", stage), "produces", ()):
             source = stage
         produced |= set(getattr(registry.get("stage", stage), "produces", ()))
@@ -176,12 +182,13 @@ def _check_demonstrations(exp: Experiment, env, who: str, key: str | None, given
                               "(e.g. lattice)")
 
 
-def _check_candidate_labels(path: Path, spec: dict, lattice: dict) -> None:
-    """train.bc.head candidates on a given data set: every expert label is one of the lattice's candidates."""
+def _check_candidate_labels(path: Path, spec: dict, lattice: dict, who: str = "train.bc.head candidates") -> None:
+    """A classifier trained on a given data set (`who` reads it): every expert label is one of the lattice's
+    candidates."""
     from agents.candidates import CandidateTable
 
     with np.load(path, allow_pickle=False) as z:
-        CandidateTable(spec, lattice).labels(z["obs"], z["expert"], f"train.bc.head candidates: {path}")
+        CandidateTable(spec, lattice).labels(z["obs"], z["expert"], f"{who}: {path}")
 
 
 def _check_episode_steps(path: Path) -> None:
