@@ -97,6 +97,8 @@ class PPOParams(StrictModel):
     clip_vloss: bool = True
     norm_adv: bool = True
     ent_coef: float = 0.0
+    # x the clipped surrogate: 0 leaves the BC term alone (an ablation: what the return adds to the fine-tune)
+    pg_coef: float = pydantic.Field(1.0, ge=0)
     vf_coef: float = pydantic.Field(0.5, ge=0)
     max_grad_norm: float = pydantic.Field(0.5, gt=0)
     target_kl: Optional[float] = pydantic.Field(None, gt=0)  # stop an update's epochs early above this

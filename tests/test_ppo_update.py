@@ -48,6 +48,22 @@ def test_bc_term_pulls_the_actor_to_the_expert_and_only_when_asked(bc_coef):
         assert stats["bc_loss"] > 0
 
 
+@pytest.mark.parametrize("pg_coef", [0.0, 1.0])
+def test_pg_coef_zero_leaves_the_actor_to_the_bc_term(pg_coef):
+    """`pg_coef` scales the clipped surrogate: with 0 and no BC term a rollout with non-zero advantages leaves the
+    actor exactly where it was (only the critic learns); with 1 (the default) the same update moves it."""
+    torch.manual_seed(0)
+    p = ppo.PPOParams(update_epochs=2, num_minibatches=2, learning_rate=1e-3, pg_coef=pg_coef,
+                      matmul_precision="highest")
+    agent, _ = ppo.build_agent(12, 4, p, None, TOY_SPEC)
+    batch = _random_batch(256, 12, 4, agent)
+    actor, critic = ({k: v.clone() for k, v in net.state_dict().items()} for net in (agent.actor, agent.critic))
+    ppo.ppo_update(agent, ActorCriticAdam(agent, p.learning_rate), p, batch, np.random.default_rng(0))
+    assert not all(torch.equal(critic[k], v) for k, v in agent.critic.state_dict().items())
+    unchanged = all(torch.equal(actor[k], v) for k, v in agent.actor.state_dict().items())
+    assert unchanged == (pg_coef == 0.0)
+
+
 def test_numpy_rollout_policy_gives_torch_normals_numbers():
     """RolloutPolicy (numpy float32) = torch's Normal(actor(obs), exp(log_std)) on the same noise:
     actions, log-probs (and the critic's values in one batch) agree to float32 rounding."""
