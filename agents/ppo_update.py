@@ -110,7 +110,7 @@ def _actor_loss(agent: ActorCritic, p: PPOParams, batch: Batch, mb: torch.Tensor
     entropy_loss = entropy.mean()
     bc_loss = _bc_loss(agent, demo, bf16) if demo is not None else None
     if backward:
-        loss = (pg_loss if p.pg_coef == 1.0 else p.pg_coef * pg_loss) - p.ent_coef * entropy_loss
+        loss = p.pg_coef * pg_loss - p.ent_coef * entropy_loss
         (loss + p.bc_coef * bc_loss if bc_loss is not None else loss).backward()
     return pg_loss.item(), entropy_loss.item(), kl, clipfrac, math.nan if bc_loss is None else bc_loss.item()
 
