@@ -103,6 +103,9 @@ class PPOParams(StrictModel):
     max_grad_norm: float = pydantic.Field(0.5, gt=0)
     target_kl: Optional[float] = pydantic.Field(None, gt=0)  # stop an update's epochs early above this
     log_std_init: float = -1.6  # initial log-std of every offset (std 0.2 m); small keeps BC's behaviour
+    # a classifier's (train.bc.head: candidates) rollout and update policy softmax(logits / temperature):
+    # < 1 samples nearer its argmax, which is what is evaluated (the BC term keeps the plain logits)
+    temperature: float = pydantic.Field(1.0, gt=0)
     critic_warmup: int = pydantic.Field(0, ge=0)  # rollouts of value-only updates before the actor moves
     # + bc_coef x L1(actor mean - expert offsets) on bc_batch demonstrations per actor step (DAPG-style, 0 = off):
     # a fine-tune stays near its teacher where PPO's return says nothing (docs/nudging.md)
@@ -302,6 +305,7 @@ def start(exp, ctx, p: PPOParams, envs, out: Path) -> Run:
         for i, begun in enumerate(starts):
             journal.began(i, begun)
         run.autoreset, run.env_rngs = np.zeros(p.num_envs, dtype=bool), env_rng_states(envs)
+    run.agent.temperature = p.temperature  # a classifier's softmax(logits / temperature); offsets ignore it
     run.committed_step, run.params = run.global_step, p.model_dump(mode="json")
     run.t0 = time.perf_counter()
     return run

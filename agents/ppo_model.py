@@ -23,9 +23,14 @@ class ActorCritic(nn.Module):
     """The BC actor (mean offsets + state-independent log-std, or a classifier of the lattice's candidates:
     agents/candidates.py) and a critic of the same shape."""
 
-    def __init__(self, actor: Actor, critic: Critic):
+    def __init__(self, actor: Actor, critic: Critic, temperature: float = 1.0):
         super().__init__()
         self.actor, self.critic = actor, critic
+        self.temperature = temperature  # a classifier's policy: softmax(logits / temperature) (train.ppo)
+
+    def logits(self, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        """A classifier's logits of its policy at `obs`: the actor's outputs / the temperature."""
+        return self.actor(obs, bf16=bf16) / self.temperature
 
     @property
     def categorical(self) -> bool:
@@ -34,9 +39,9 @@ class ActorCritic(nn.Module):
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal | torch.distributions.Categorical:
         """The policy at `obs`: Normal(mean offsets, exp(log_std)), or a classifier's softmax over its classes."""
-        out = self.actor(obs)
         if self.categorical:
-            return torch.distributions.Categorical(logits=out)
+            return torch.distributions.Categorical(logits=self.logits(obs))
+        out = self.actor(obs)
         return torch.distributions.Normal(out, self.actor.log_std.expand_as(out).exp())
 
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
@@ -76,17 +81,18 @@ class RolloutPolicy:
 
 class CandidateRolloutPolicy:
     """The rollout of a classifier of the lattice's candidates (agents/candidates.py `CandidateActor`): per env a
-    class drawn from softmax(logits) by the inverse of its CDF at u = Phi(noise[:, 0]) (one standard normal per
+    class drawn from softmax(logits / temperature) by the inverse of its CDF at u = Phi(noise[:, 0]) (one standard normal per
     env and step, drawn up front as the regression's noise), its log-prob, and its env action (the candidate's
     offsets from the observation, and its speed level). A frozen copy: build one per rollout."""
 
     def __init__(self, agent: ActorCritic):
         self.actor = NumpyMLP(agent.actor)
         self.table = agent.actor.table
+        self.temperature = float(agent.temperature)
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(env actions (n, act_dim), log-probs (n,), classes (n,)) for `obs` (n, obs_dim), `noise` (n, >= 1)."""
-        logits = self.actor(obs).astype(np.float64)
+        logits = self.actor(obs).astype(np.float64) / self.temperature
         logp = logits - logits.max(axis=1, keepdims=True)
         logp -= np.log(np.exp(logp).sum(axis=1, keepdims=True))
         cdf = np.cumsum(np.exp(logp), axis=1)

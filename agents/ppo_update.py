@@ -57,7 +57,7 @@ def _logprob_entropy(agent: ActorCritic, obs: torch.Tensor, batch: Batch, mb: to
     its classes at the classes drawn (`batch.choices`)."""
     rows = slice(None) if mb is None else mb
     if agent.categorical:
-        logp = torch.log_softmax(agent.actor(obs, bf16=bf16), dim=-1)
+        logp = torch.log_softmax(agent.logits(obs, bf16=bf16), dim=-1)
         return logp.gather(-1, batch.choices[rows].unsqueeze(-1)).squeeze(-1), -(logp.exp() * logp).sum(-1)
     dist = _dist(agent, obs, bf16)
     return dist.log_prob(batch.actions[rows]).sum(-1), dist.entropy().sum(-1)

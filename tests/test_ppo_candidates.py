@@ -79,6 +79,49 @@ def test_the_updates_log_probs_and_entropies_are_the_categorical_distributions(s
     torch.testing.assert_close(entropy2, dist.entropy(), rtol=0, atol=1e-5)
 
 
+def test_a_temperature_divides_the_logits_of_the_rollout_and_the_update(setting):
+    """train.ppo.temperature T: the rollout draws from softmax(logits / T) with its log-probs, the update's
+    log-probs and entropies are that distribution's, and a small T draws the argmax (what the eval drives)."""
+    import copy
+
+    spec, obs, agent0 = setting
+    agent = copy.deepcopy(agent0)
+    agent.temperature = 0.5
+    o = torch.as_tensor(obs)
+    with torch.no_grad():
+        logits = agent.actor(o).double()
+    probs = torch.softmax(logits[0] / 0.5, -1).numpy()
+    n = 20_000
+    noise = np.random.default_rng(1).standard_normal((n, spec["horizon"]))
+    _, logp, k = rollout_policy(agent).act(np.repeat(obs[:1], n, axis=0), noise)
+    freq = np.bincount(k, minlength=len(probs)) / n
+    assert np.abs(freq - probs).max() < 4 * np.sqrt(probs.max() / n)
+    np.testing.assert_allclose(logp, np.log(probs[k]), rtol=0, atol=1e-5)
+    choices = torch.randint(0, agent.actor.table.size, (len(o),), generator=torch.Generator().manual_seed(2))
+    batch = rollout.Batch(o, torch.zeros(len(o), 10), torch.zeros(len(o)), torch.zeros(len(o)), torch.zeros(len(o)),
+                          torch.zeros(len(o)), choices=choices)
+    with torch.no_grad():
+        up_logp, up_entropy = _logprob_entropy(agent, o, batch, None, bf16=False)
+    dist = torch.distributions.Categorical(logits=logits / 0.5)
+    torch.testing.assert_close(up_logp.double(), dist.log_prob(choices), rtol=0, atol=1e-5)
+    torch.testing.assert_close(up_entropy.double(), dist.entropy(), rtol=0, atol=1e-5)
+    assert (up_entropy.double() < torch.distributions.Categorical(logits=logits).entropy()).all()
+    agent.temperature = 1e-3
+    _, _, k = rollout_policy(agent).act(obs, np.random.default_rng(3).standard_normal((len(obs), spec["horizon"])))
+    np.testing.assert_array_equal(k, logits.argmax(-1).numpy())
+
+
+def test_a_temperature_on_an_offsets_actor_is_refused_before_anything_is_written(tmp_path, capsys):
+    """The temperature is a classifier's: on nudge_random.yaml's regression actor, exit 2, one line, no folder."""
+    from pwl.app.pipeline.run import main
+
+    out = tmp_path / "run"
+    sets = ["stages=[ppo]", "train.ppo.temperature=0.5", "train.ppo.bc_coef=0", f"output={out}"]
+    assert main([str(NUDGE_RANDOM), *[a for s in sets for a in ("--set", s)]]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train.ppo.temperature" in err[0] and not out.exists()
+
+
 def test_the_update_moves_probability_towards_classes_with_positive_advantage(setting):
     """Half the observations took class a with advantage +1, half class b with advantage -1: after the
     update a is more probable and b less on every observation (the clipped surrogate's direction)."""
