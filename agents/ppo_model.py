@@ -81,9 +81,10 @@ class RolloutPolicy:
 
 class CandidateRolloutPolicy:
     """The rollout of a classifier of the lattice's candidates (agents/candidates.py `CandidateActor`): per env a
-    class drawn from softmax(logits / temperature) by the inverse of its CDF at u = Phi(noise[:, 0]) (one standard normal per
-    env and step, drawn up front as the regression's noise), its log-prob, and its env action (the candidate's
-    offsets from the observation, and its speed level). A frozen copy: build one per rollout."""
+    class drawn from softmax(logits / temperature) by the inverse of its CDF at u = Phi(noise[:, 0]) (one
+    standard normal per env and step, drawn up front as the regression's noise), its log-prob, and its env
+    action (the candidate's offsets from the observation, and its speed level). A frozen copy: build one per
+    rollout."""
 
     def __init__(self, agent: ActorCritic):
         self.actor = NumpyMLP(agent.actor)
