@@ -23,10 +23,10 @@ class ActorCritic(nn.Module):
     """The BC actor (mean offsets + state-independent log-std, or a classifier of the lattice's candidates:
     agents/candidates.py) and a critic of the same shape."""
 
-    def __init__(self, actor: Actor, critic: Critic, temperature: float = 1.0):
+    def __init__(self, actor: Actor, critic: Critic):
         super().__init__()
         self.actor, self.critic = actor, critic
-        self.temperature = temperature  # a classifier's policy: softmax(logits / temperature) (train.ppo)
+        self.temperature = 1.0  # a classifier's policy: softmax(logits / temperature) (train.ppo sets it)
 
     def logits(self, obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
         """A classifier's logits of its policy at `obs`: the actor's outputs / the temperature."""

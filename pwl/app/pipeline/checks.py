@@ -160,8 +160,9 @@ def check_checkpoints(exp: Experiment, env) -> None:
             _check_demonstrations(exp, env, "train.ppo.bc_coef > 0", "train.ppo.bc_dataset", given, True, source)
             if given is not None and classes is not None:  # a classifier's BC term trains on the labels' classes
                 _check_candidate_labels(Path(given), spec, classes, "train.ppo.bc_dataset")
-        if stage == "ppo" and exp.stage_params("ppo").get("temperature", 1.0) != 1.0 and classes is None:
-            raise ConfigError(f"train.ppo.temperature {exp.stage_params('ppo')['temperature']:g} divides a "
+        temperature = exp.stage_params("ppo").get("temperature", 1.0) if stage == "ppo" else 1.0
+        if temperature != 1.0 and classes is None:
+            raise ConfigError(f"train.ppo.temperature {temperature:g} divides a "
                               "classifier's logits (train.bc.head kind candidates); this ppo stage fine-tunes offsets, "
                               "whose spread is train.ppo.log_std_init")
         if "dataset" in getattr(registry.get("stage", stage), "produces", ()):
