@@ -40,6 +40,13 @@ from agents.lattice_geometry import _sliding, quintic_basis, swerve_ratios
 from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
+def path_turn(path: np.ndarray) -> float:
+    """How far the horizon path (H, 2) turns: |heading of its last segment - heading of its first| [rad]."""
+    d = np.diff(path, axis=0)
+    a0, a1 = math.atan2(d[0, 1], d[0, 0]), math.atan2(d[-1, 1], d[-1, 0])
+    return abs(math.remainder(a1 - a0, 2 * math.pi))
+
+
 class LatticeError(UserError):
     """The observation does not contain what the planner needs."""
 
@@ -381,10 +388,15 @@ class LatticeAgent(Agent):
         # slower only behind everything that moves: never brake beside a car being passed (no abort mid-pass)
         behind = bool(moving) and all(float(ss.min()) > self.front + 0.05 for ss, _, _ in moving)
         levels = self.speed_levels if behind else [1.0]
+        # no pass of a mover that drives along the track (a car, not a crossing box) started in a bend: follow
+        no_pass = (behind and p.pass_max_turn_rad is not None and ctx["turn"] > p.pass_max_turn_rad
+                   and any(t.vs > 0.25 * S[-1] / self._predict_time for _, _, t in moving))
         best_total, choice = math.inf, None
         for ratio in levels:
             out = self._choose(ctx, moving, S, ratio)
             total = out[2][out[0]] + p.w_slow * (1.0 - ratio) + p.w_speed_change * abs(ratio - self.speed_ratio)
+            if no_pass and abs(self._d[out[0]]) >= 0.15:  # a swerve: the start of a pass
+                total += p.w_pass
             if total < best_total:
                 best_total, choice = total, (*out, ratio)
         return choice
@@ -417,7 +429,7 @@ class LatticeAgent(Agent):
         idx = {"lo": base + lo_b, "hi1": base + np.minimum(hi_b + 1, NB - 1), "lo1": base + np.maximum(lo_b - 1, 0),
                "c": base + c_b, "c1": base + np.minimum(c_b + 1, NB - 1)}
         ctx = {"A": A, "grid": grid, "idx": idx, "lo": lo, "hi": hi, "boxes": boxes, "wall_cost": None,
-               "clear_w": np.full(len(A), 10.0)}
+               "clear_w": np.full(len(A), 10.0), "turn": path_turn(path)}
         if walls.any():
             rows_w = self._clearance(walls, idx, lo, hi)
             # Per row, never ask for more wall clearance than the raceline itself has there (it was

@@ -53,6 +53,11 @@ class LatticeParams(StrictModel):
     closed_loop_trigger_m: float = pydantic.Field(0.6, ge=0, le=10, description="check when the chosen plan's "
                                                   "modelled box clearance is below this")
     closed_loop_dt: float = pydantic.Field(0.02, gt=0, le=0.2, description="the rollouts' time step [s]")
+    # behind a mover that drives along the track (faster than 0.25 x the car's reference speed: a car, not a
+    # crossing box), no pass is started while the horizon path turns by more than this (None: off): a pass
+    # begun where the track bends ends beside the other car in the bend, squeezed against the wall
+    pass_max_turn_rad: float | None = pydantic.Field(None, gt=0, le=10)
+    w_pass: float = pydantic.Field(50.0, ge=0)  # added to a speed level's plan that swerves where passes are off
     w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
     w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
     # racing speed (env.action offsets_speed): each plan is driven at the speed ratio at which its swerve's peak

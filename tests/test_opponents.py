@@ -379,3 +379,35 @@ def test_a_moved_body_is_found_where_it_is_and_leaves_nothing_behind():
     grown = {k: float(subprocess.run([sys.executable, "-c", script, k], capture_output=True, text=True,
                                      check=True).stdout) for k in ("new", "old")}
     assert grown["old"] > 6.0 and grown["new"] < 2.0, grown
+
+
+def test_path_turn_of_an_arc_is_its_length_over_its_radius():
+    from agents.lattice import path_turn
+    for radius, length in ((4.0, 4.0), (1.5, 3.0), (10.0, 2.0)):
+        phi = np.linspace(0.0, length / radius, 10)
+        path = np.column_stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi))])
+        # the first and last segments' headings are those of their chords: phi[1] / 2 and (phi[-2] + phi[-1]) / 2
+        assert path_turn(path) == pytest.approx((phi[-2] + phi[-1]) / 2 - phi[1] / 2, rel=1e-12)
+        assert path_turn(path * [1.0, -1.0]) == pytest.approx(path_turn(path), rel=1e-12)  # a right turn
+
+
+@pytest.mark.parametrize("max_turn, passes", [(0.8, False), (1.2, True)])
+def test_no_pass_is_started_where_the_horizon_path_bends_more_than_pass_max_turn_rad(ring, max_turn, passes):
+    """On the ring (radius 4 m) the 4 m horizon path turns by ~0.9 rad everywhere: below 0.9 the lattice follows
+    the slower car for the whole episode without touching it, above it passes as without the rule."""
+    env = ring_env(ring, opponents={"count": 1, "speed": {"ratio": [0.5, 0.5]}, "gap_m": [4.0, 4.0]},
+                   env={"observation": ["lidar", "horizon_path", "ego_speed"], "action": "offsets_speed"})
+    agent = LatticeAgent(env.obs_spec, env.action_space.shape[0], motion=True, pass_max_turn_rad=max_turn)
+    obs, _ = env.reset(seed=11)
+    agent.reset()
+    car, rel = env.opponents.cars[0], []
+    while True:
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        rel.append(car.progress - env._progress)
+        if term or trunc:
+            break
+    stats = info["episode_stats"]
+    assert not stats["collided"] and stats["opponents_caught"] == 1, stats
+    assert stats["overtakes"] == int(passes)
+    if not passes:  # the opponent's rear axle stayed ahead of the ego's front all along
+        assert min(rel) > env.vehicle.length - env.vehicle.rear_overhang

@@ -28,6 +28,7 @@ agent:
   name: lattice
   motion: true
   wall_margin_m: 0.12
+  pass_max_turn_rad: 1.2  # no pass started while the horizon path turns more than this (follow through hairpins)
 eval:
   episodes: 100
   video: true
