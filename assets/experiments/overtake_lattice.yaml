@@ -24,6 +24,7 @@ env:
   reward: {survival: 100.0, offset_l2: 1.0, offset_l1: 1.0, collision: 1000.0}
 controller:
   name: pure_pursuit
+  lookahead: 0.6  # 0.8 cuts skir's hairpins beside a car being passed (docs/overtaking.md)
 agent:
   name: lattice
   motion: true
