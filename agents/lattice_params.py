@@ -2,6 +2,7 @@
 options for moving objects, the closed-loop check and racing speed."""
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import pydantic
@@ -56,7 +57,7 @@ class LatticeParams(StrictModel):
     # behind a mover that drives along the track (faster than 0.25 x the car's reference speed: a car, not a
     # crossing box), no pass is started while the horizon path turns by more than this (None: off): a pass
     # begun where the track bends ends beside the other car in the bend, squeezed against the wall
-    pass_max_turn_rad: float | None = pydantic.Field(None, gt=0, le=10)
+    pass_max_turn_rad: float | None = pydantic.Field(None, gt=0, le=math.pi)  # a path turns by at most pi
     w_pass: float = pydantic.Field(50.0, ge=0)  # added to a speed level's plan that swerves where passes are off
     w_slow: float = 20.0  # x (1 - speed level): the time a slower plan loses (following is the last resort)
     w_speed_change: float = 2.0  # x |change of the speed level| from the last plan: no dithering
