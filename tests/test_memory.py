@@ -42,7 +42,9 @@ def test_kept_memory_cuts_the_page_faults_of_training_steps():
 
     if not keep_freed_memory():
         pytest.skip("no glibc mallopt here")
-    plain, kept = _faults_per_step("plain"), _faults_per_step("keep")
+    # the median of 3 runs each: on a loaded machine one run's count can be off by a factor of two
+    plain = sorted(_faults_per_step("plain") for _ in range(3))[1]
+    kept = sorted(_faults_per_step("keep") for _ in range(3))[1]
     if plain < 50:
         pytest.skip(f"this C library keeps the memory anyway ({plain:.0f} faults per step)")
     assert kept <= 0.5 * plain, (plain, kept)
