@@ -40,6 +40,7 @@ from agents.lattice_geometry import _sliding, quintic_basis, swerve_ratios
 from agents.lattice_params import LatticeParams
 from agents.tracking import MotionTracker, ego_advance, space_time_points
 
+
 def path_turn(path: np.ndarray) -> float:
     """How far the horizon path (H, 2) turns: |heading of its last segment - heading of its first| [rad]."""
     d = np.diff(path, axis=0)
@@ -349,7 +350,7 @@ class LatticeAgent(Agent):
             best, A, cost, clear_w, clear_b = self._choose(ctx, moving, S, 1.0)
             ratio = 1.0
         else:
-            best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S)
+            best, A, cost, clear_w, clear_b, ratio = self._choose_speed(ctx, moving, S, path)
         if ctx["swerve"] is not None:  # the chosen plan's own swerve speed
             ratio = min(ratio, float(ctx["swerve"][best]))
         if self.closed_loop is not None:
@@ -379,17 +380,18 @@ class LatticeAgent(Agent):
         stats["changed"] += chosen != best
         return chosen
 
-    def _choose_speed(self, ctx: dict[str, Any], moving, S):
+    def _choose_speed(self, ctx: dict[str, Any], moving, S, path):
         """Follow or overtake: each speed level's best plan, costed with its own plan cost (the moving objects met
         at that speed) + w_slow (1 - level) + w_speed_change |level - last level|; the cheapest wins. Levels below
         1 are tried only while every moving object is wholly ahead of the car's front (once beside one, the pass
-        is completed at full speed); without moving objects slowing down changes nothing the planner sees."""
+        is completed at full speed); without moving objects slowing down changes nothing the planner sees. With
+        `pass_max_turn_rad`, behind a car a swerving plan costs w_pass more while the horizon `path` turns further."""
         p = self.params
         # slower only behind everything that moves: never brake beside a car being passed (no abort mid-pass)
         behind = bool(moving) and all(float(ss.min()) > self.front + 0.05 for ss, _, _ in moving)
         levels = self.speed_levels if behind else [1.0]
         # no pass of a mover that drives along the track (a car, not a crossing box) started in a bend: follow
-        no_pass = (behind and p.pass_max_turn_rad is not None and ctx["turn"] > p.pass_max_turn_rad
+        no_pass = (behind and p.pass_max_turn_rad is not None and path_turn(path) > p.pass_max_turn_rad
                    and any(t.vs > 0.25 * S[-1] / self._predict_time for _, _, t in moving))
         best_total, choice = math.inf, None
         for ratio in levels:
@@ -429,7 +431,7 @@ class LatticeAgent(Agent):
         idx = {"lo": base + lo_b, "hi1": base + np.minimum(hi_b + 1, NB - 1), "lo1": base + np.maximum(lo_b - 1, 0),
                "c": base + c_b, "c1": base + np.minimum(c_b + 1, NB - 1)}
         ctx = {"A": A, "grid": grid, "idx": idx, "lo": lo, "hi": hi, "boxes": boxes, "wall_cost": None,
-               "clear_w": np.full(len(A), 10.0), "turn": path_turn(path)}
+               "clear_w": np.full(len(A), 10.0)}
         if walls.any():
             rows_w = self._clearance(walls, idx, lo, hi)
             # Per row, never ask for more wall clearance than the raceline itself has there (it was
